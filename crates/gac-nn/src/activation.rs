@@ -1,0 +1,95 @@
+//! Element-wise activations. Their backward passes use the forward's *output*, which is all
+//! LeakyReLU (slope > 0), ReLU and Tanh need, so a network caches one buffer per activation.
+
+use crate::scalar::Scalar;
+use crate::{ensure_len, Mode};
+
+/// The activation kinds gac uses.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub enum Activation {
+    Identity,
+    Relu,
+    /// `max(x, 0) + slope * min(x, 0)`; PyTorch's default slope is 0.01. The slope must be > 0
+    /// (the backward pass reads the sign of the output).
+    LeakyRelu(f64),
+    Tanh,
+}
+
+impl Activation {
+    /// LeakyReLU with PyTorch's default slope, 0.01.
+    pub const LEAKY: Activation = Activation::LeakyRelu(0.01);
+
+    /// Applies the activation in place.
+    pub fn apply<T: Scalar>(self, x: &mut [T]) {
+        match self {
+            Activation::Identity => {}
+            Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(T::zero())),
+            Activation::LeakyRelu(slope) => {
+                let s = T::of(slope);
+                x.iter_mut().for_each(|v| {
+                    if *v < T::zero() {
+                        *v *= s
+                    }
+                })
+            }
+            Activation::Tanh => x.iter_mut().for_each(|v| *v = v.tanh()),
+        }
+    }
+
+    /// Turns `d loss / d y` into `d loss / d x` in place, given the forward output `y`.
+    pub fn backward_in_place<T: Scalar>(self, y: &[T], grad: &mut [T]) {
+        assert!(y.len() >= grad.len(), "activation backward: output cache shorter than gradient");
+        match self {
+            Activation::Identity => {}
+            Activation::Relu => grad.iter_mut().zip(y).for_each(|(g, &y)| {
+                if y <= T::zero() {
+                    *g = T::zero()
+                }
+            }),
+            Activation::LeakyRelu(slope) => {
+                let s = T::of(slope);
+                grad.iter_mut().zip(y).for_each(|(g, &y)| {
+                    if y < T::zero() {
+                        *g *= s
+                    }
+                })
+            }
+            Activation::Tanh => grad.iter_mut().zip(y).for_each(|(g, &y)| *g *= T::one() - y * y),
+        }
+    }
+}
+
+/// An activation as a stand-alone layer that owns its output cache.
+#[derive(Clone, Debug)]
+pub struct ActivationLayer<T> {
+    pub kind: Activation,
+    output: Vec<T>,
+    len: usize,
+    cached: bool,
+}
+
+impl<T: Scalar> ActivationLayer<T> {
+    pub fn new(kind: Activation) -> Self {
+        if let Activation::LeakyRelu(s) = kind {
+            assert!(s > 0.0, "LeakyReLU slope must be positive, got {s}");
+        }
+        Self { kind, output: Vec::new(), len: 0, cached: false }
+    }
+
+    pub fn forward(&mut self, x: &[T], mode: Mode) -> &[T] {
+        ensure_len(&mut self.output, x.len());
+        self.len = x.len();
+        self.output[..x.len()].copy_from_slice(x);
+        self.kind.apply(&mut self.output[..x.len()]);
+        self.cached = mode == Mode::Train;
+        &self.output[..self.len]
+    }
+
+    /// Writes `d loss / d x` into `dx`, given `d loss / d y`.
+    pub fn backward(&self, dy: &[T], dx: &mut [T]) {
+        assert!(self.cached, "ActivationLayer::backward without a training-mode forward");
+        assert_eq!(dy.len(), self.len, "activation backward: gradient length");
+        dx[..self.len].copy_from_slice(dy);
+        self.kind.backward_in_place(&self.output[..self.len], &mut dx[..self.len]);
+    }
+}

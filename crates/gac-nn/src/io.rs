@@ -1,0 +1,308 @@
+//! safetensors files with PyTorch `state_dict` names and shapes, written atomically.
+//!
+//! A file written by [`save_module`] loads into the equivalent PyTorch module with
+//! `module.load_state_dict(safetensors.torch.load_file(path))`. Reading never panics on bad
+//! input: a truncated or corrupt file, a missing tensor, a shape, dtype or NaN problem is an
+//! [`NnError`] that names the file and the tensor.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs;
+use std::io::Write;
+use std::ops::Range;
+use std::path::Path;
+
+use safetensors::tensor::{Metadata, TensorView};
+use safetensors::{Dtype, SafeTensors};
+
+use crate::adam::Adam;
+use crate::error::NnError;
+use crate::param::{prefixed, Module};
+use crate::scalar::Scalar;
+
+/// Writes `bytes` to `path` so that a crash leaves either the old file or the new one: write a
+/// temporary file beside it, fsync it, rename it over the target, then fsync the directory.
+pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    fs::create_dir_all(dir)?;
+    let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.join(format!(".{file_name}.tmp-{}", std::process::id()));
+    let result = (|| {
+        let mut file = fs::File::create(&tmp)?;
+        file.write_all(bytes)?;
+        file.sync_all()?;
+        drop(file);
+        fs::rename(&tmp, path)?;
+        if let Ok(d) = fs::File::open(dir) {
+            // Not every filesystem supports syncing a directory; the rename is done either way.
+            let _ = d.sync_all();
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// Collects named tensors and string metadata, then writes one safetensors file.
+#[derive(Default, Debug)]
+pub struct TensorWriter {
+    tensors: BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>,
+    metadata: HashMap<String, String>,
+}
+
+impl TensorWriter {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds a tensor; a repeated name is a programming error.
+    pub fn add<T: Scalar>(&mut self, name: &str, shape: &[usize], values: &[T]) -> &mut Self {
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            values.len(),
+            "tensor {name}: shape {shape:?} for {} values",
+            values.len()
+        );
+        let mut bytes = Vec::with_capacity(std::mem::size_of_val(values));
+        for &v in values {
+            if T::DTYPE == Dtype::F32 {
+                bytes.extend_from_slice(&(v.as_f64() as f32).to_le_bytes());
+            } else {
+                bytes.extend_from_slice(&v.as_f64().to_le_bytes());
+            }
+        }
+        let old = self.tensors.insert(name.to_string(), (T::DTYPE, shape.to_vec(), bytes));
+        assert!(old.is_none(), "tensor {name} added twice");
+        self
+    }
+
+    /// Adds every parameter of `module` under `prefix` (empty for none).
+    pub fn add_module<T: Scalar>(&mut self, prefix: &str, module: &dyn Module<T>) -> &mut Self {
+        module.visit_params(&mut |p| {
+            self.add(&prefixed(prefix, &p.name), &p.shape, &p.value);
+        });
+        self
+    }
+
+    /// Adds Adam's moments (`<param>.exp_avg`, `<param>.exp_avg_sq`) and its step count.
+    pub fn add_adam<T: Scalar>(&mut self, prefix: &str, adam: &Adam<T>, module: &dyn Module<T>) -> &mut Self {
+        let mut index = 0;
+        module.visit_params(&mut |p| {
+            if let (Some(m), Some(v)) = (adam.exp_avg.get(index), adam.exp_avg_sq.get(index)) {
+                self.add(&prefixed(prefix, &format!("{}.exp_avg", p.name)), &p.shape, m);
+                self.add(&prefixed(prefix, &format!("{}.exp_avg_sq", p.name)), &p.shape, v);
+            }
+            index += 1;
+        });
+        self.meta(&prefixed(prefix, "adam.step"), &adam.step.to_string());
+        self.meta(&prefixed(prefix, "adam.config"), &serde_json::to_string(&adam.config).expect("config serialises"));
+        self
+    }
+
+    pub fn meta(&mut self, key: &str, value: &str) -> &mut Self {
+        self.metadata.insert(key.to_string(), value.to_string());
+        self
+    }
+
+    pub fn to_bytes(&self) -> Result<Vec<u8>, NnError> {
+        let views = self
+            .tensors
+            .iter()
+            .map(|(name, (dtype, shape, bytes))| {
+                TensorView::new(*dtype, shape.clone(), bytes)
+                    .map(|v| (name.clone(), v))
+                    .map_err(|e| NnError::Invalid(format!("tensor {name}: {e}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let meta = if self.metadata.is_empty() { None } else { Some(self.metadata.clone()) };
+        safetensors::serialize(views, meta).map_err(|e| NnError::Invalid(format!("serialising tensors: {e}")))
+    }
+
+    /// Writes the file atomically (see [`atomic_write`]).
+    pub fn write(&self, path: &Path) -> Result<(), NnError> {
+        let bytes = self.to_bytes()?;
+        atomic_write(path, &bytes).map_err(|source| NnError::Io { path: path.display().to_string(), source })
+    }
+}
+
+/// A safetensors file read into memory and validated once.
+#[derive(Debug)]
+pub struct TensorFile {
+    path: String,
+    bytes: Vec<u8>,
+    data_start: usize,
+    index: HashMap<String, (Dtype, Vec<usize>, Range<usize>)>,
+    metadata: HashMap<String, String>,
+}
+
+impl TensorFile {
+    pub fn open(path: &Path) -> Result<Self, NnError> {
+        let display = path.display().to_string();
+        let bytes = fs::read(path).map_err(|source| NnError::Io { path: display.clone(), source })?;
+        Self::from_bytes(display, bytes)
+    }
+
+    /// Parses bytes as safetensors; `origin` names them in errors.
+    pub fn from_bytes(origin: String, bytes: Vec<u8>) -> Result<Self, NnError> {
+        let format = |message: String| NnError::Format { path: origin.clone(), message };
+        let (header_len, metadata): (usize, Metadata) =
+            SafeTensors::read_metadata(&bytes).map_err(|e| format(e.to_string()))?;
+        // `read_metadata` already checks that the offsets cover the data exactly; deserialising
+        // checks each tensor's byte count against its shape and dtype.
+        SafeTensors::deserialize(&bytes).map_err(|e| format(e.to_string()))?;
+        let data_start = 8 + header_len;
+        let index = metadata
+            .tensors()
+            .into_iter()
+            .map(|(name, info)| (name, (info.dtype, info.shape.clone(), info.data_offsets.0..info.data_offsets.1)))
+            .collect();
+        let meta = metadata.metadata().clone().unwrap_or_default();
+        Ok(Self { path: origin, bytes, data_start, index, metadata: meta })
+    }
+
+    pub fn path(&self) -> &str {
+        &self.path
+    }
+
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.index.keys().map(String::as_str)
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.index.contains_key(name)
+    }
+
+    pub fn shape(&self, name: &str) -> Option<&[usize]> {
+        self.index.get(name).map(|(_, s, _)| s.as_slice())
+    }
+
+    pub fn meta(&self, key: &str) -> Option<&str> {
+        self.metadata.get(key).map(String::as_str)
+    }
+
+    /// The tensor `name` as `T` (f32 and f64 files convert into either), checked for shape
+    /// (`None` accepts any) and for NaN or infinite values.
+    pub fn get<T: Scalar>(&self, name: &str, shape: Option<&[usize]>) -> Result<Vec<T>, NnError> {
+        let (dtype, found, range) = self
+            .index
+            .get(name)
+            .ok_or_else(|| NnError::MissingTensor { path: self.path.clone(), name: name.to_string() })?;
+        if let Some(expected) = shape {
+            if expected != found.as_slice() {
+                return Err(NnError::ShapeMismatch {
+                    path: self.path.clone(),
+                    name: name.to_string(),
+                    expected: expected.to_vec(),
+                    found: found.clone(),
+                });
+            }
+        }
+        let bytes = &self.bytes[self.data_start + range.start..self.data_start + range.end];
+        let values: Vec<T> = match dtype {
+            Dtype::F32 => {
+                bytes.chunks_exact(4).map(|c| T::of(f32::from_le_bytes(c.try_into().unwrap()) as f64)).collect()
+            }
+            Dtype::F64 => bytes.chunks_exact(8).map(|c| T::of(f64::from_le_bytes(c.try_into().unwrap()))).collect(),
+            other => {
+                return Err(NnError::DtypeMismatch {
+                    path: self.path.clone(),
+                    name: name.to_string(),
+                    expected: "F32 or F64".into(),
+                    found: format!("{other:?}"),
+                })
+            }
+        };
+        if let Some(index) = values.iter().position(|v| !v.is_finite()) {
+            return Err(NnError::NonFinite { path: self.path.clone(), name: name.to_string(), index });
+        }
+        Ok(values)
+    }
+
+    /// Loads every parameter of `module` from `prefix.<name>`, checking names and shapes first so
+    /// that a failed load leaves the module unchanged.
+    pub fn load_module<T: Scalar>(&self, prefix: &str, module: &mut dyn Module<T>) -> Result<(), NnError> {
+        let mut loaded: Vec<Vec<T>> = Vec::new();
+        let mut error = None;
+        module.visit_params(&mut |p| {
+            if error.is_none() {
+                match self.get::<T>(&prefixed(prefix, &p.name), Some(&p.shape)) {
+                    Ok(v) => loaded.push(v),
+                    Err(e) => error = Some(e),
+                }
+            }
+        });
+        if let Some(e) = error {
+            return Err(e);
+        }
+        let mut it = loaded.into_iter();
+        module.visit_params_mut(&mut |p| p.value = it.next().expect("one tensor per parameter"));
+        Ok(())
+    }
+
+    /// Like [`TensorFile::load_module`], and also refuses tensors under `prefix` that the module
+    /// does not have (a file for another architecture).
+    pub fn load_module_strict<T: Scalar>(&self, prefix: &str, module: &mut dyn Module<T>) -> Result<(), NnError> {
+        let names: std::collections::HashSet<String> =
+            module.param_names().into_iter().map(|n| prefixed(prefix, &n)).collect();
+        let scope = if prefix.is_empty() { String::new() } else { format!("{prefix}.") };
+        let mut extra: Vec<&String> =
+            self.index.keys().filter(|k| k.starts_with(&scope) && !names.contains(*k)).collect();
+        extra.sort();
+        if let Some(name) = extra.first() {
+            return Err(NnError::UnexpectedTensor { path: self.path.clone(), name: (*name).clone() });
+        }
+        self.load_module(prefix, module)
+    }
+
+    /// Restores Adam's moments and step count written by [`TensorWriter::add_adam`].
+    pub fn load_adam<T: Scalar>(
+        &self,
+        prefix: &str,
+        adam: &mut Adam<T>,
+        module: &dyn Module<T>,
+    ) -> Result<(), NnError> {
+        let step_key = prefixed(prefix, "adam.step");
+        let step = self
+            .meta(&step_key)
+            .ok_or_else(|| NnError::MissingTensor { path: self.path.clone(), name: step_key.clone() })?
+            .parse::<u64>()
+            .map_err(|e| NnError::Format { path: self.path.clone(), message: format!("{step_key}: {e}") })?;
+        let mut exp_avg = Vec::new();
+        let mut exp_avg_sq = Vec::new();
+        let mut error = None;
+        module.visit_params(&mut |p| {
+            if error.is_some() {
+                return;
+            }
+            let m = self.get::<T>(&prefixed(prefix, &format!("{}.exp_avg", p.name)), Some(&p.shape));
+            let v = self.get::<T>(&prefixed(prefix, &format!("{}.exp_avg_sq", p.name)), Some(&p.shape));
+            match (m, v) {
+                (Ok(m), Ok(v)) => {
+                    exp_avg.push(m);
+                    exp_avg_sq.push(v);
+                }
+                (Err(e), _) | (_, Err(e)) => error = Some(e),
+            }
+        });
+        if let Some(e) = error {
+            return Err(e);
+        }
+        adam.step = step;
+        adam.exp_avg = exp_avg;
+        adam.exp_avg_sq = exp_avg_sq;
+        Ok(())
+    }
+}
+
+/// Saves a module's parameters alone, with PyTorch names (a `state_dict` file).
+pub fn save_module<T: Scalar>(path: &Path, module: &dyn Module<T>) -> Result<(), NnError> {
+    let mut w = TensorWriter::new();
+    w.add_module("", module);
+    w.write(path)
+}
+
+/// Loads a file written by [`save_module`] (or by `safetensors.torch.save_file(m.state_dict())`).
+pub fn load_module<T: Scalar>(path: &Path, module: &mut dyn Module<T>) -> Result<(), NnError> {
+    TensorFile::open(path)?.load_module_strict("", module)
+}

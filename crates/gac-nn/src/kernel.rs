@@ -1,0 +1,449 @@
+//! The one matrix-product entry point of gac-nn.
+//!
+//! Every product of every layer is `c (+)= a * b` on strided views ([`MatRef`], [`MatMut`]), so a
+//! transpose is a swap of strides and a column block of a weight is a narrower view of the same
+//! buffer. Behind [`matmul`] sit two f32 kernels by the same author, faer and the gemm crate with
+//! its AVX-512 path; which one runs is chosen per shape ([`Backend::Auto`]), and a later bf16 tile
+//! kernel slots in here without the layers changing.
+//!
+//! Threads: [`set_threads`] is the knob; products whose work `m * n * k` is below
+//! [`set_parallel_threshold`] run on the calling thread, since splitting small products across
+//! threads costs more than it saves (`../shared/PERFORMANCE-NOTES.md`; the default is measured in
+//! `BENCHMARKS.md`). Both kernels split the output into fixed blocks, so for a given thread count
+//! the result does not depend on scheduling.
+
+use std::sync::atomic::{AtomicU8, AtomicUsize, Ordering};
+
+use crate::scalar::Scalar;
+
+/// A read-only strided matrix view over a slice: element (i, j) is `data[i * rs + j * cs]`.
+#[derive(Clone, Copy, Debug)]
+pub struct MatRef<'a, T> {
+    data: &'a [T],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+/// A mutable strided matrix view; element (i, j) is `data[i * rs + j * cs]`.
+#[derive(Debug)]
+pub struct MatMut<'a, T> {
+    data: &'a mut [T],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+fn check_extent(len: usize, rows: usize, cols: usize, rs: usize, cs: usize, what: &str) {
+    if rows == 0 || cols == 0 {
+        return;
+    }
+    let last = (rows - 1) * rs + (cols - 1) * cs;
+    assert!(
+        last < len,
+        "{what}: a {rows}x{cols} view with strides ({rs}, {cs}) needs {} elements, the slice has {len}",
+        last + 1
+    );
+}
+
+impl<'a, T> MatRef<'a, T> {
+    /// A row-major `rows x cols` matrix stored contiguously.
+    #[track_caller]
+    pub fn row_major(data: &'a [T], rows: usize, cols: usize) -> Self {
+        Self::strided(data, rows, cols, cols, 1)
+    }
+    /// A general strided view (for example a column block of a row-major matrix: `rs` = full width).
+    #[track_caller]
+    pub fn strided(data: &'a [T], rows: usize, cols: usize, rs: usize, cs: usize) -> Self {
+        check_extent(data.len(), rows, cols, rs, cs, "MatRef");
+        Self { data, rows, cols, rs, cs }
+    }
+    /// The transposed view (no copy).
+    pub fn t(self) -> Self {
+        Self { data: self.data, rows: self.cols, cols: self.rows, rs: self.cs, cs: self.rs }
+    }
+    /// Columns `start..start + len` of this view.
+    #[track_caller]
+    pub fn cols_range(self, start: usize, len: usize) -> Self {
+        assert!(start + len <= self.cols, "cols_range {start}+{len} past {} columns", self.cols);
+        let offset = if len == 0 || self.rows == 0 { 0 } else { start * self.cs };
+        Self { data: &self.data[offset..], rows: self.rows, cols: len, rs: self.rs, cs: self.cs }
+    }
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+    pub fn row_stride(&self) -> usize {
+        self.rs
+    }
+    pub fn col_stride(&self) -> usize {
+        self.cs
+    }
+    pub fn data(&self) -> &'a [T] {
+        self.data
+    }
+    #[inline]
+    pub fn at(&self, i: usize, j: usize) -> &T {
+        &self.data[i * self.rs + j * self.cs]
+    }
+}
+
+impl<'a, T> MatMut<'a, T> {
+    /// A row-major `rows x cols` matrix stored contiguously.
+    #[track_caller]
+    pub fn row_major(data: &'a mut [T], rows: usize, cols: usize) -> Self {
+        Self::strided(data, rows, cols, cols, 1)
+    }
+    #[track_caller]
+    pub fn strided(data: &'a mut [T], rows: usize, cols: usize, rs: usize, cs: usize) -> Self {
+        check_extent(data.len(), rows, cols, rs, cs, "MatMut");
+        Self { data, rows, cols, rs, cs }
+    }
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+    pub fn rb(&self) -> MatRef<'_, T> {
+        MatRef { data: self.data, rows: self.rows, cols: self.cols, rs: self.rs, cs: self.cs }
+    }
+}
+
+/// Which f32 kernel runs a product.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Backend {
+    /// Per shape: gemm's AVX-512 path for large products, faer for small ones (measured).
+    Auto = 0,
+    /// faer 0.24 everywhere.
+    Faer = 1,
+    /// The gemm crate everywhere.
+    Gemm = 2,
+}
+
+static THREADS: AtomicUsize = AtomicUsize::new(0);
+/// Work (`m * n * k`) below which a product runs on the calling thread.
+static PARALLEL_THRESHOLD: AtomicUsize = AtomicUsize::new(DEFAULT_PARALLEL_THRESHOLD);
+/// Work above which [`Backend::Auto`] picks gemm rather than faer.
+static GEMM_THRESHOLD: AtomicUsize = AtomicUsize::new(DEFAULT_GEMM_THRESHOLD);
+static BACKEND: AtomicU8 = AtomicU8::new(Backend::Auto as u8);
+
+/// Default for [`set_parallel_threshold`]; see `BENCHMARKS.md` for the measurement behind it.
+pub const DEFAULT_PARALLEL_THRESHOLD: usize = 128 * 400 * 300;
+/// Default work above which `Auto` uses gemm; see `BENCHMARKS.md`.
+pub const DEFAULT_GEMM_THRESHOLD: usize = 1024 * 400 * 300;
+
+/// Sets the number of threads products may use (0: rayon's global pool size).
+pub fn set_threads(n: usize) {
+    THREADS.store(n, Ordering::Relaxed);
+}
+
+/// The thread count products use now.
+pub fn threads() -> usize {
+    match THREADS.load(Ordering::Relaxed) {
+        0 => rayon::current_num_threads().max(1),
+        n => n,
+    }
+}
+
+/// Products with `m * n * k` below this run single-threaded.
+pub fn set_parallel_threshold(work: usize) {
+    PARALLEL_THRESHOLD.store(work, Ordering::Relaxed);
+}
+
+pub fn parallel_threshold() -> usize {
+    PARALLEL_THRESHOLD.load(Ordering::Relaxed)
+}
+
+/// With [`Backend::Auto`], products with `m * n * k` at or above this use gemm, below it faer.
+pub fn set_gemm_threshold(work: usize) {
+    GEMM_THRESHOLD.store(work, Ordering::Relaxed);
+}
+
+pub fn set_backend(backend: Backend) {
+    BACKEND.store(backend as u8, Ordering::Relaxed);
+}
+
+pub fn backend() -> Backend {
+    match BACKEND.load(Ordering::Relaxed) {
+        1 => Backend::Faer,
+        2 => Backend::Gemm,
+        _ => Backend::Auto,
+    }
+}
+
+/// `c = a * b` (or `c += a * b` when `accumulate`), the one product of gemm-nn.
+///
+/// Shapes must agree (`a` is m x k, `b` is k x n, `c` is m x n); a mismatch is a programming
+/// error and panics with the shapes. An empty inner dimension leaves `c` zeroed (or unchanged).
+#[track_caller]
+pub fn matmul<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<'_, T>, accumulate: bool) {
+    assert!(
+        c.rows == a.rows && c.cols == b.cols && a.cols == b.rows,
+        "matmul shapes: c {}x{} = a {}x{} * b {}x{}",
+        c.rows,
+        c.cols,
+        a.rows,
+        a.cols,
+        b.rows,
+        b.cols
+    );
+    if c.rows == 0 || c.cols == 0 {
+        return;
+    }
+    if a.cols == 0 {
+        if !accumulate {
+            fill_view(c, T::zero());
+        }
+        return;
+    }
+    T::matmul_dispatch(c, a, b, accumulate)
+}
+
+fn fill_view<T: Copy>(c: MatMut<'_, T>, value: T) {
+    for i in 0..c.rows {
+        for j in 0..c.cols {
+            c.data[i * c.rs + j * c.cs] = value;
+        }
+    }
+}
+
+fn work(m: usize, n: usize, k: usize) -> usize {
+    m.saturating_mul(n).saturating_mul(k)
+}
+
+fn thread_count_for(m: usize, n: usize, k: usize) -> usize {
+    if work(m, n, k) < parallel_threshold() {
+        1
+    } else {
+        threads()
+    }
+}
+
+pub(crate) fn matmul_f32(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
+    let use_gemm = match backend() {
+        Backend::Faer => false,
+        Backend::Gemm => true,
+        Backend::Auto => work(c.rows, c.cols, a.cols) >= GEMM_THRESHOLD.load(Ordering::Relaxed),
+    };
+    if use_gemm {
+        matmul_gemm(c, a, b, accumulate)
+    } else {
+        matmul_faer(c, a, b, accumulate)
+    }
+}
+
+/// f64 products (gradient checks, references) go through faer; speed matters less there.
+pub(crate) fn matmul_generic<T: Scalar + faer::traits::ComplexField>(
+    c: MatMut<'_, T>,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    accumulate: bool,
+) {
+    matmul_faer(c, a, b, accumulate)
+}
+
+fn matmul_faer<T: Scalar + faer::traits::ComplexField>(
+    c: MatMut<'_, T>,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    accumulate: bool,
+) {
+    let (m, n, k) = (c.rows, c.cols, a.cols);
+    let threads = thread_count_for(m, n, k);
+    let par = if threads <= 1 {
+        faer::Par::Seq
+    } else {
+        faer::Par::Rayon(std::num::NonZeroUsize::new(threads).expect("threads > 1"))
+    };
+    // SAFETY: the extents were checked against the slices when the views were made, and `c`
+    // is borrowed mutably, so it aliases neither `a` nor `b`.
+    unsafe {
+        let a_f = faer::MatRef::from_raw_parts(a.data.as_ptr(), m, k, a.rs as isize, a.cs as isize);
+        let b_f = faer::MatRef::from_raw_parts(b.data.as_ptr(), k, n, b.rs as isize, b.cs as isize);
+        let c_f = faer::MatMut::from_raw_parts_mut(c.data.as_mut_ptr(), m, n, c.rs as isize, c.cs as isize);
+        let accum = if accumulate { faer::Accum::Add } else { faer::Accum::Replace };
+        faer::linalg::matmul::matmul(c_f, accum, a_f, b_f, T::one(), par);
+    }
+}
+
+fn matmul_gemm(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
+    let (m, n, k) = (c.rows, c.cols, a.cols);
+    let threads = thread_count_for(m, n, k);
+    let par = if threads <= 1 { gemm::Parallelism::None } else { gemm::Parallelism::Rayon(threads) };
+    // SAFETY: as in `matmul_faer`. gemm computes dst = alpha * dst + beta * lhs * rhs and reads
+    // dst only when `read_dst`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.data.as_mut_ptr(),
+            c.cs as isize,
+            c.rs as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Vec<f64> {
+        let mut out = vec![0.0; a.rows() * b.cols()];
+        for i in 0..a.rows() {
+            for j in 0..b.cols() {
+                out[i * b.cols() + j] = (0..a.cols()).map(|p| a.at(i, p) * b.at(p, j)).sum();
+            }
+        }
+        out
+    }
+
+    fn pseudo(n: usize, seed: u64) -> Vec<f64> {
+        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((s >> 33) as f64 / (1u64 << 31) as f64) - 0.5
+            })
+            .collect()
+    }
+
+    #[test]
+    fn all_transpose_combinations_and_backends_match_reference() {
+        let (m, n, k) = (37, 29, 53);
+        for backend in [Backend::Faer, Backend::Gemm, Backend::Auto] {
+            for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+                let a64 = pseudo(m * k, 1);
+                let b64 = pseudo(k * n, 2);
+                let a_view = if ta { MatRef::row_major(&a64, k, m).t() } else { MatRef::row_major(&a64, m, k) };
+                let b_view = if tb { MatRef::row_major(&b64, n, k).t() } else { MatRef::row_major(&b64, k, n) };
+                let want = reference(a_view, b_view);
+                let a32: Vec<f32> = a64.iter().map(|&x| x as f32).collect();
+                let b32: Vec<f32> = b64.iter().map(|&x| x as f32).collect();
+                let a_v = if ta { MatRef::row_major(&a32, k, m).t() } else { MatRef::row_major(&a32, m, k) };
+                let b_v = if tb { MatRef::row_major(&b32, n, k).t() } else { MatRef::row_major(&b32, k, n) };
+                let mut c = vec![1.0f32; m * n];
+                // Direct call of the backend so that the global setting is not raced by other tests.
+                match backend {
+                    Backend::Faer => matmul_faer(MatMut::row_major(&mut c, m, n), a_v, b_v, true),
+                    Backend::Gemm => matmul_gemm(MatMut::row_major(&mut c, m, n), a_v, b_v, true),
+                    Backend::Auto => matmul(MatMut::row_major(&mut c, m, n), a_v, b_v, true),
+                }
+                for (got, want) in c.iter().zip(&want) {
+                    assert!((*got as f64 - (want + 1.0)).abs() < 1e-4, "{backend:?} ta={ta} tb={tb}");
+                }
+                let mut c64 = vec![7.0f64; m * n];
+                matmul(
+                    MatMut::row_major(&mut c64, m, n),
+                    if ta { MatRef::row_major(&a64, k, m).t() } else { MatRef::row_major(&a64, m, k) },
+                    if tb { MatRef::row_major(&b64, n, k).t() } else { MatRef::row_major(&b64, k, n) },
+                    false,
+                );
+                for (got, want) in c64.iter().zip(&want) {
+                    assert!((got - want).abs() < 1e-12);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn column_block_of_a_weight_is_a_view() {
+        // W is 3 x 5; the product with its columns 1..4 equals the product with a copied block.
+        let w: Vec<f64> = (0..15).map(|x| x as f64).collect();
+        let x: Vec<f64> = vec![1.0, -2.0, 0.5, 3.0, 1.0, 1.0];
+        let block = MatRef::row_major(&w, 3, 5).cols_range(1, 3);
+        let mut got = vec![0.0; 2 * 3];
+        matmul(MatMut::row_major(&mut got, 2, 3), MatRef::row_major(&x, 2, 3), block.t(), false);
+        let copied: Vec<f64> = (0..3).flat_map(|i| (1..4).map(move |j| (i * 5 + j) as f64)).collect();
+        let mut want = vec![0.0; 6];
+        matmul(
+            MatMut::row_major(&mut want, 2, 3),
+            MatRef::row_major(&x, 2, 3),
+            MatRef::row_major(&copied, 3, 3).t(),
+            false,
+        );
+        assert_eq!(got, want);
+    }
+
+    #[test]
+    #[should_panic(expected = "matmul shapes")]
+    fn shape_mismatch_panics_with_shapes() {
+        let a = vec![0.0f32; 6];
+        let mut c = vec![0.0f32; 4];
+        matmul(MatMut::row_major(&mut c, 2, 2), MatRef::row_major(&a, 2, 3), MatRef::row_major(&a, 2, 3), false);
+    }
+
+    #[test]
+    fn parallel_and_serial_results_are_identical() {
+        let (m, n, k) = (300, 200, 150);
+        let a: Vec<f32> = pseudo(m * k, 3).iter().map(|&x| x as f32).collect();
+        let b: Vec<f32> = pseudo(k * n, 4).iter().map(|&x| x as f32).collect();
+        let mut serial = vec![0.0f32; m * n];
+        let mut parallel = vec![0.0f32; m * n];
+        // Call the kernels with explicit parallelism rather than through the global knob.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                serial.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                a.as_ptr(),
+                1,
+                k as isize,
+                b.as_ptr(),
+                1,
+                n as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+            gemm::gemm(
+                m,
+                n,
+                k,
+                parallel.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                a.as_ptr(),
+                1,
+                k as isize,
+                b.as_ptr(),
+                1,
+                n as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::Rayon(2),
+            );
+        }
+        assert_eq!(serial, parallel);
+    }
+}

@@ -1,0 +1,126 @@
+//! A fully connected layer, `y = x W^T + b`, in PyTorch's layout and initialisation.
+
+use rand::Rng;
+
+use crate::kernel::{matmul, MatMut, MatRef};
+use crate::param::{prefixed, Module, Param};
+use crate::scalar::Scalar;
+use crate::{ensure_len, Mode};
+
+/// `nn.Linear(in_features, out_features)`: weight `[out, in]`, bias `[out]`, both initialised
+/// U(-1/sqrt(in), 1/sqrt(in)) as PyTorch does by default.
+///
+/// Two ways to use it: [`Linear::forward`]/[`Linear::backward`] keep a copy of the input as
+/// their cache; networks that already hold the input (an [`crate::Mlp`] holds every activation)
+/// call [`Linear::forward_into`]/[`Linear::backward_from`] and pass it back in, saving the copy.
+#[derive(Clone, Debug)]
+pub struct Linear<T> {
+    pub in_features: usize,
+    pub out_features: usize,
+    pub weight: Param<T>,
+    pub bias: Param<T>,
+    input: Vec<T>,
+    output: Vec<T>,
+    rows: usize,
+    cached: bool,
+}
+
+impl<T: Scalar> Linear<T> {
+    /// `name` is the state_dict prefix (`"fc1"` gives `fc1.weight`, `fc1.bias`).
+    pub fn new<R: Rng + ?Sized>(name: &str, in_features: usize, out_features: usize, rng: &mut R) -> Self {
+        assert!(in_features > 0 && out_features > 0, "Linear {name}: sizes must be positive");
+        let bound = 1.0 / (in_features as f64).sqrt();
+        let weight = Param::uniform(prefixed(name, "weight"), &[out_features, in_features], bound, rng);
+        let bias = Param::uniform(prefixed(name, "bias"), &[out_features], bound, rng);
+        Self { in_features, out_features, weight, bias, input: Vec::new(), output: Vec::new(), rows: 0, cached: false }
+    }
+
+    /// `y = x W^T + b` for `rows` rows of `x` (`[rows, in]`); in `Mode::Train` the input is copied
+    /// into the layer's cache for [`Linear::backward`].
+    #[track_caller]
+    pub fn forward(&mut self, x: &[T], rows: usize, mode: Mode) -> &[T] {
+        ensure_len(&mut self.output, rows * self.out_features);
+        let mut out = std::mem::take(&mut self.output);
+        self.forward_into(x, rows, &mut out[..rows * self.out_features]);
+        self.output = out;
+        self.rows = rows;
+        self.cached = mode == Mode::Train;
+        if self.cached {
+            ensure_len(&mut self.input, rows * self.in_features);
+            self.input[..rows * self.in_features].copy_from_slice(&x[..rows * self.in_features]);
+        }
+        &self.output[..rows * self.out_features]
+    }
+
+    /// Backward of the last training-mode [`Linear::forward`]: accumulates the parameter
+    /// gradients and, when `dx` is given, writes `d loss / d x` into it (`[rows, in]`).
+    #[track_caller]
+    pub fn backward(&mut self, dy: &[T], dx: Option<&mut [T]>) {
+        assert!(self.cached, "Linear::backward without a training-mode forward");
+        let input = std::mem::take(&mut self.input);
+        self.backward_from(&input[..self.rows * self.in_features], dy, self.rows, dx, false);
+        self.input = input;
+    }
+
+    /// `y = x W^T + b` into a caller's buffer, caching nothing.
+    #[track_caller]
+    pub fn forward_into(&self, x: &[T], rows: usize, y: &mut [T]) {
+        let (i, o) = (self.in_features, self.out_features);
+        assert!(x.len() >= rows * i, "Linear {}: input holds {} values, need {rows}x{i}", self.weight.name, x.len());
+        assert!(y.len() >= rows * o, "Linear {}: output buffer too small", self.weight.name);
+        for row in y[..rows * o].chunks_exact_mut(o) {
+            row.copy_from_slice(&self.bias.value);
+        }
+        matmul(
+            MatMut::row_major(&mut y[..rows * o], rows, o),
+            MatRef::row_major(&x[..rows * i], rows, i),
+            MatRef::row_major(&self.weight.value, o, i).t(),
+            true,
+        );
+    }
+
+    /// Backward given the input the forward saw: `dW += dy^T x`, `db += sum_rows dy`, and
+    /// `dx (+)= dy W` when asked (`accumulate_dx` adds into `dx` instead of overwriting it).
+    #[track_caller]
+    pub fn backward_from(&mut self, x: &[T], dy: &[T], rows: usize, dx: Option<&mut [T]>, accumulate_dx: bool) {
+        let (i, o) = (self.in_features, self.out_features);
+        assert!(dy.len() >= rows * o && x.len() >= rows * i, "Linear {}: backward buffers too small", self.weight.name);
+        let dy = &dy[..rows * o];
+        matmul(
+            MatMut::row_major(&mut self.weight.grad, o, i),
+            MatRef::row_major(dy, rows, o).t(),
+            MatRef::row_major(&x[..rows * i], rows, i),
+            true,
+        );
+        for row in dy.chunks_exact(o) {
+            for (g, &d) in self.bias.grad.iter_mut().zip(row) {
+                *g += d;
+            }
+        }
+        if let Some(dx) = dx {
+            assert!(dx.len() >= rows * i, "Linear {}: dx buffer too small", self.weight.name);
+            matmul(
+                MatMut::row_major(&mut dx[..rows * i], rows, i),
+                MatRef::row_major(dy, rows, o),
+                MatRef::row_major(&self.weight.value, o, i),
+                accumulate_dx,
+            );
+        }
+    }
+
+    /// The output of the last [`Linear::forward`].
+    pub fn output(&self) -> &[T] {
+        &self.output[..self.rows * self.out_features]
+    }
+}
+
+impl<T: Scalar> Module<T> for Linear<T> {
+    fn visit_params<'a>(&'a self, f: &mut dyn FnMut(&'a Param<T>)) {
+        f(&self.weight);
+        f(&self.bias);
+    }
+    fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut Param<T>)) {
+        f(&mut self.weight);
+        f(&mut self.bias);
+    }
+}

@@ -1,0 +1,139 @@
+//! A multi-layer perceptron built from [`Linear`] layers and one hidden activation.
+
+use rand::Rng;
+
+use crate::activation::Activation;
+use crate::linear::Linear;
+use crate::param::{prefixed, Module, Param};
+use crate::scalar::Scalar;
+use crate::{ensure_len, Mode};
+
+/// `sizes = [in, h1, ..., out]`: Linear layers with `hidden` after each but the last and `output`
+/// after the last. Parameter names follow `nn.Sequential`, where activations take indices too:
+/// `[14, 400, 300, 1]` with LeakyReLU gives `0.weight`, `2.weight`, `4.weight`.
+///
+/// The MLP owns every layer's output; they are the next layer's cached input, so nothing is
+/// copied twice.
+#[derive(Clone, Debug)]
+pub struct Mlp<T> {
+    pub layers: Vec<Linear<T>>,
+    pub hidden: Activation,
+    pub output: Activation,
+    input: Vec<T>,
+    acts: Vec<Vec<T>>,
+    grad_a: Vec<T>,
+    grad_b: Vec<T>,
+    rows: usize,
+    cached: bool,
+}
+
+impl<T: Scalar> Mlp<T> {
+    pub fn new<R: Rng + ?Sized>(
+        name: &str,
+        sizes: &[usize],
+        hidden: Activation,
+        output: Activation,
+        rng: &mut R,
+    ) -> Self {
+        assert!(sizes.len() >= 2, "Mlp {name}: needs at least input and output sizes, got {sizes:?}");
+        assert!(sizes.iter().all(|&s| s > 0), "Mlp {name}: sizes must be positive, got {sizes:?}");
+        let layers: Vec<Linear<T>> = sizes
+            .windows(2)
+            .enumerate()
+            .map(|(l, w)| Linear::new(&prefixed(name, &(2 * l).to_string()), w[0], w[1], rng))
+            .collect();
+        let acts = vec![Vec::new(); layers.len()];
+        Self {
+            layers,
+            hidden,
+            output,
+            input: Vec::new(),
+            acts,
+            grad_a: Vec::new(),
+            grad_b: Vec::new(),
+            rows: 0,
+            cached: false,
+        }
+    }
+
+    pub fn in_features(&self) -> usize {
+        self.layers[0].in_features
+    }
+
+    pub fn out_features(&self) -> usize {
+        self.layers.last().expect("an Mlp has layers").out_features
+    }
+
+    fn activation(&self, l: usize) -> Activation {
+        if l + 1 == self.layers.len() {
+            self.output
+        } else {
+            self.hidden
+        }
+    }
+
+    /// Forward over `rows` rows of `x` (`[rows, in]`); returns `[rows, out]`.
+    #[track_caller]
+    pub fn forward(&mut self, x: &[T], rows: usize, mode: Mode) -> &[T] {
+        let n_in = self.in_features();
+        assert!(x.len() >= rows * n_in, "Mlp: input holds {} values, need {rows}x{n_in}", x.len());
+        self.rows = rows;
+        self.cached = mode == Mode::Train;
+        if self.cached {
+            ensure_len(&mut self.input, rows * n_in);
+            self.input[..rows * n_in].copy_from_slice(&x[..rows * n_in]);
+        }
+        for l in 0..self.layers.len() {
+            let out_len = rows * self.layers[l].out_features;
+            let act = self.activation(l);
+            let (before, rest) = self.acts.split_at_mut(l);
+            let out = &mut rest[0];
+            ensure_len(out, out_len);
+            let input = if l == 0 { x } else { &before[l - 1][..] };
+            self.layers[l].forward_into(input, rows, &mut out[..out_len]);
+            act.apply(&mut out[..out_len]);
+        }
+        let last = self.acts.last().expect("an Mlp has layers");
+        &last[..rows * self.out_features()]
+    }
+
+    /// Backward of the last training-mode forward: accumulates gradients and writes
+    /// `d loss / d x` into `dx` when given.
+    #[track_caller]
+    pub fn backward(&mut self, dy: &[T], dx: Option<&mut [T]>) {
+        assert!(self.cached, "Mlp::backward without a training-mode forward");
+        let rows = self.rows;
+        let n_out = self.out_features();
+        assert!(dy.len() >= rows * n_out, "Mlp backward: dy holds {} values, need {rows}x{n_out}", dy.len());
+        let widest = self.layers.iter().map(|l| l.in_features.max(l.out_features)).max().unwrap_or(0);
+        ensure_len(&mut self.grad_a, rows * widest);
+        ensure_len(&mut self.grad_b, rows * widest);
+        self.grad_a[..rows * n_out].copy_from_slice(&dy[..rows * n_out]);
+        let mut dx = dx;
+        for l in (0..self.layers.len()).rev() {
+            let (o, i) = (self.layers[l].out_features, self.layers[l].in_features);
+            let act = self.activation(l);
+            act.backward_in_place(&self.acts[l][..rows * o], &mut self.grad_a[..rows * o]);
+            let input = if l == 0 { &self.input[..rows * i] } else { &self.acts[l - 1][..rows * i] };
+            let target = if l == 0 { dx.as_deref_mut() } else { Some(&mut self.grad_b[..rows * i]) };
+            self.layers[l].backward_from(input, &self.grad_a[..rows * o], rows, target, false);
+            if l > 0 {
+                std::mem::swap(&mut self.grad_a, &mut self.grad_b);
+            }
+        }
+    }
+
+    /// The output of the last forward.
+    pub fn output_values(&self) -> &[T] {
+        &self.acts.last().expect("an Mlp has layers")[..self.rows * self.out_features()]
+    }
+}
+
+impl<T: Scalar> Module<T> for Mlp<T> {
+    fn visit_params<'a>(&'a self, f: &mut dyn FnMut(&'a Param<T>)) {
+        self.layers.iter().for_each(|l| l.visit_params(f));
+    }
+    fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut Param<T>)) {
+        self.layers.iter_mut().for_each(|l| l.visit_params_mut(f));
+    }
+}

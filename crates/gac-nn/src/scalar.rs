@@ -1,0 +1,58 @@
+//! The floating-point types the layers are generic over: f32 for training, f64 for gradient checks.
+
+use std::fmt::{Debug, Display};
+use std::iter::Sum;
+use std::ops::{AddAssign, DivAssign, MulAssign, SubAssign};
+
+use num_traits::Float;
+
+use crate::kernel::{MatMut, MatRef};
+
+/// A real scalar: f32 or f64. The product dispatch lives here so that the kernel can call the
+/// concrete faer or gemm instantiation without the layers knowing which.
+pub trait Scalar:
+    Float + Default + Debug + Display + Send + Sync + 'static + AddAssign + SubAssign + MulAssign + DivAssign + Sum
+{
+    /// The safetensors dtype of this scalar.
+    const DTYPE: safetensors::Dtype;
+    /// A short name for messages ("f32", "f64").
+    const NAME: &'static str;
+
+    fn of(x: f64) -> Self;
+    fn as_f64(self) -> f64;
+
+    /// `c (+)= a * b` through the kernel selected for this type; see [`crate::kernel::matmul`].
+    fn matmul_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, accumulate: bool);
+}
+
+impl Scalar for f32 {
+    const DTYPE: safetensors::Dtype = safetensors::Dtype::F32;
+    const NAME: &'static str = "f32";
+    #[inline]
+    fn of(x: f64) -> Self {
+        x as f32
+    }
+    #[inline]
+    fn as_f64(self) -> f64 {
+        self as f64
+    }
+    fn matmul_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, accumulate: bool) {
+        crate::kernel::matmul_f32(c, a, b, accumulate)
+    }
+}
+
+impl Scalar for f64 {
+    const DTYPE: safetensors::Dtype = safetensors::Dtype::F64;
+    const NAME: &'static str = "f64";
+    #[inline]
+    fn of(x: f64) -> Self {
+        x
+    }
+    #[inline]
+    fn as_f64(self) -> f64 {
+        self
+    }
+    fn matmul_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, accumulate: bool) {
+        crate::kernel::matmul_generic(c, a, b, accumulate)
+    }
+}

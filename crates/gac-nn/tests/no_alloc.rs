@@ -1,0 +1,60 @@
+//! A warm forward + backward allocates nothing: buffers grow to the largest batch seen and are
+//! reused. A counting global allocator around the second call proves it.
+
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use gac_nn::gradcheck::test_values;
+use gac_nn::{Activation, Gru, Mlp, Mode};
+use rand::SeedableRng;
+
+struct Counting;
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn warm_forward_backward_does_not_allocate() {
+    // One thread: the product kernels keep per-thread packing buffers, allocated once.
+    gac_nn::kernel::set_threads(1);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let (rows, steps, hidden) = (64, 3, 32);
+    let mut critic = Mlp::<f32>::new("q", &[14, 64, 48, 1], Activation::LEAKY, Activation::Identity, &mut rng);
+    let mut gru = Gru::<f32>::new("gru", 2 * hidden, hidden, &mut rng);
+    let x: Vec<f32> = test_values(rows * 14, 1, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    let seq: Vec<f32> = test_values(steps * rows * 2 * hidden, 2, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    let dy = vec![0.1f32; rows];
+    let dh = vec![0.1f32; steps * rows * hidden];
+    let mut dx = vec![0.0f32; rows * 14];
+    let mut dseq = vec![0.0f32; seq.len()];
+    let mut run = |smaller: bool| {
+        let r = if smaller { rows / 2 } else { rows };
+        critic.forward(&x[..r * 14], r, Mode::Train);
+        critic.backward(&dy[..r], Some(&mut dx[..r * 14]));
+        gru.forward(&seq[..steps * r * 2 * hidden], steps, r, None, Mode::Train);
+        gru.backward(&dh[..steps * r * hidden], Some(&mut dseq[..steps * r * 2 * hidden]), None);
+    };
+    run(false);
+    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    run(false);
+    run(true);
+    let after = ALLOCATIONS.load(Ordering::SeqCst);
+    assert_eq!(after - before, 0, "warm forward+backward allocated {} times", after - before);
+}

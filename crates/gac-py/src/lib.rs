@@ -1,0 +1,1 @@
+//! The Python bridge (issue 4): gymnasium environments as `Env`, and the `gac` Python module.
