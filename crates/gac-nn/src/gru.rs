@@ -21,6 +21,11 @@ use crate::scalar::Scalar;
 use crate::{ensure_len, Mode};
 
 /// `nn.GRU(input_size, hidden_size)` with one layer; sequences are laid out `[steps, rows, features]`.
+///
+/// The parameters live here; what a forward pass keeps for its backward pass lives in a
+/// [`GruCache`]. The plain API uses the GRU's own cache; callers that run the same weights over
+/// two sequences in one training step (the actor runs its first step once per state and the rest
+/// once per sample) keep a cache per run and use the `*_with` methods.
 #[derive(Clone, Debug)]
 pub struct Gru<T> {
     pub input_size: usize,
@@ -29,6 +34,12 @@ pub struct Gru<T> {
     pub weight_hh: Param<T>,
     pub bias_ih: Param<T>,
     pub bias_hh: Param<T>,
+    cache: GruCache<T>,
+}
+
+/// The forward caches and backward scratch of one GRU run. Buffers only grow.
+#[derive(Clone, Debug, Default)]
+pub struct GruCache<T> {
     input: Vec<T>,
     gi: Vec<T>,
     /// Hidden states `[steps + 1, rows, H]`, the first block being h0.
@@ -43,9 +54,35 @@ pub struct Gru<T> {
     dh: Vec<T>,
     steps: usize,
     rows: usize,
+    hidden: usize,
     h0_zero: bool,
     cached: bool,
     input_cached: bool,
+}
+
+impl<T: Scalar> GruCache<T> {
+    pub fn new() -> Self {
+        Self { h0_zero: true, ..Default::default() }
+    }
+
+    /// The buffer for input projections `[steps, rows, 3H]` (bias `b_ih` included), to fill
+    /// before [`Gru::forward_projected_with`].
+    pub fn projection_mut(&mut self, steps: usize, rows: usize, hidden: usize) -> &mut [T] {
+        let len = steps * rows * 3 * hidden;
+        ensure_len(&mut self.gi, len);
+        &mut self.gi[..len]
+    }
+
+    /// Hidden states h_1..h_steps of the last forward, `[steps, rows, H]`.
+    pub fn outputs(&self) -> &[T] {
+        let bh = self.rows * self.hidden;
+        &self.h[bh..bh * (self.steps + 1)]
+    }
+
+    /// `d loss / d gi` of the last backward pass, `[steps, rows, 3H]`.
+    pub fn projection_grad(&self) -> &[T] {
+        &self.dgi[..self.steps * self.rows * 3 * self.hidden]
+    }
 }
 
 #[inline]
@@ -67,22 +104,7 @@ impl<T: Scalar> Gru<T> {
             weight_hh: Param::uniform(prefixed(name, "weight_hh_l0"), &[g, hidden], bound, rng),
             bias_ih: Param::uniform(prefixed(name, "bias_ih_l0"), &[g], bound, rng),
             bias_hh: Param::uniform(prefixed(name, "bias_hh_l0"), &[g], bound, rng),
-            input: Vec::new(),
-            gi: Vec::new(),
-            h: Vec::new(),
-            r: Vec::new(),
-            z: Vec::new(),
-            n: Vec::new(),
-            ghn: Vec::new(),
-            gh: Vec::new(),
-            dgi: Vec::new(),
-            dgh: Vec::new(),
-            dh: Vec::new(),
-            steps: 0,
-            rows: 0,
-            h0_zero: true,
-            cached: false,
-            input_cached: false,
+            cache: GruCache::new(),
         }
     }
 
@@ -109,84 +131,95 @@ impl<T: Scalar> Gru<T> {
     /// Runs the GRU over `steps` steps of `rows` sequences; `x` is `[steps, rows, input]`, `h0`
     /// is `[rows, H]` or `None` for zeros. Returns the hidden states h_1..h_steps, `[steps, rows, H]`.
     pub fn forward(&mut self, x: &[T], steps: usize, rows: usize, h0: Option<&[T]>, mode: Mode) -> &[T] {
+        let mut cache = std::mem::take(&mut self.cache);
         let len = steps * rows;
-        let mut gi = std::mem::take(&mut self.gi);
-        ensure_len(&mut gi, len * 3 * self.hidden);
-        self.input_projection_into(x, len, &mut gi);
-        self.gi = gi;
-        self.input_cached = mode == Mode::Train;
-        if self.input_cached {
-            ensure_len(&mut self.input, len * self.input_size);
-            self.input[..len * self.input_size].copy_from_slice(&x[..len * self.input_size]);
+        let gi = cache.projection_mut(steps, rows, self.hidden);
+        self.input_projection_into(x, len, gi);
+        self.forward_projected_with(&mut cache, steps, rows, h0, mode);
+        cache.input_cached = mode == Mode::Train;
+        if cache.input_cached {
+            ensure_len(&mut cache.input, len * self.input_size);
+            cache.input[..len * self.input_size].copy_from_slice(&x[..len * self.input_size]);
         }
-        self.run_recurrence(steps, rows, h0, mode);
-        self.outputs()
+        self.cache = cache;
+        self.cache.outputs()
     }
 
-    /// The buffer for input projections `[steps, rows, 3H]` (bias `b_ih` included), for callers
-    /// that compute the projection themselves before [`Gru::forward_projected`].
+    /// The GRU's own projection buffer (see [`GruCache::projection_mut`]), for
+    /// [`Gru::forward_projected`].
     pub fn projection_mut(&mut self, steps: usize, rows: usize) -> &mut [T] {
-        let len = steps * rows * 3 * self.hidden;
-        ensure_len(&mut self.gi, len);
-        &mut self.gi[..len]
+        self.cache.projection_mut(steps, rows, self.hidden)
     }
 
     /// Runs the recurrence on the projections already in [`Gru::projection_mut`].
     pub fn forward_projected(&mut self, steps: usize, rows: usize, h0: Option<&[T]>, mode: Mode) -> &[T] {
-        self.input_cached = false;
-        self.run_recurrence(steps, rows, h0, mode);
-        self.outputs()
+        let mut cache = std::mem::take(&mut self.cache);
+        self.forward_projected_with(&mut cache, steps, rows, h0, mode);
+        self.cache = cache;
+        self.cache.outputs()
     }
 
-    /// Hidden states h_1..h_steps of the last forward, `[steps, rows, H]`.
+    /// Hidden states h_1..h_steps of the last forward on the GRU's own cache, `[steps, rows, H]`.
     pub fn outputs(&self) -> &[T] {
-        let bh = self.rows * self.hidden;
-        &self.h[bh..bh * (self.steps + 1)]
+        self.cache.outputs()
     }
 
-    fn run_recurrence(&mut self, steps: usize, rows: usize, h0: Option<&[T]>, mode: Mode) {
+    /// The recurrence on the projections in `cache` (filled through
+    /// [`GruCache::projection_mut`]); the weights are only read, so several threads may run it
+    /// on their own caches at once.
+    pub fn forward_projected_with(
+        &self,
+        cache: &mut GruCache<T>,
+        steps: usize,
+        rows: usize,
+        h0: Option<&[T]>,
+        mode: Mode,
+    ) {
         let hd = self.hidden;
         let (bh, g) = (rows * hd, 3 * hd);
-        assert!(self.gi.len() >= steps * rows * g, "GRU: projections for {steps}x{rows} rows missing");
-        self.steps = steps;
-        self.rows = rows;
-        self.cached = mode == Mode::Train;
-        self.h0_zero = h0.is_none();
-        ensure_len(&mut self.h, (steps + 1) * bh);
-        ensure_len(&mut self.gh, rows * g);
+        let c = cache;
+        assert!(c.gi.len() >= steps * rows * g, "GRU: projections for {steps}x{rows} rows missing");
+        c.steps = steps;
+        c.rows = rows;
+        c.hidden = hd;
+        c.cached = mode == Mode::Train;
+        c.input_cached = false;
+        c.h0_zero = h0.is_none();
+        ensure_len(&mut c.h, (steps + 1) * bh);
+        ensure_len(&mut c.gh, rows * g);
         // In inference only one step of gate values is kept; training keeps all of them.
-        let gate_len = if self.cached { steps * bh } else { bh };
-        for buf in [&mut self.r, &mut self.z, &mut self.n, &mut self.ghn] {
+        let gate_len = if c.cached { steps * bh } else { bh };
+        for buf in [&mut c.r, &mut c.z, &mut c.n, &mut c.ghn] {
             ensure_len(buf, gate_len);
         }
         match h0 {
             Some(h0) => {
                 assert!(h0.len() >= bh, "GRU: h0 holds {} values, need {rows}x{hd}", h0.len());
-                self.h[..bh].copy_from_slice(&h0[..bh]);
+                c.h[..bh].copy_from_slice(&h0[..bh]);
             }
-            None => self.h[..bh].fill(T::zero()),
+            None => c.h[..bh].fill(T::zero()),
         }
         for t in 0..steps {
             // gh = h W_hh^T + b_hh; with h = 0 the product is skipped: gh is the bias.
-            for row in self.gh[..rows * g].chunks_exact_mut(g) {
+            for row in c.gh[..rows * g].chunks_exact_mut(g) {
                 row.copy_from_slice(&self.bias_hh.value);
             }
-            let (h_prev, h_next) = self.h.split_at_mut((t + 1) * bh);
+            let (h_prev, h_next) = c.h.split_at_mut((t + 1) * bh);
             let h_prev = &h_prev[t * bh..];
-            if !(t == 0 && self.h0_zero) {
+            if !(t == 0 && c.h0_zero) {
                 matmul(
-                    MatMut::row_major(&mut self.gh[..rows * g], rows, g),
+                    MatMut::row_major(&mut c.gh[..rows * g], rows, g),
                     MatRef::row_major(h_prev, rows, hd),
                     MatRef::row_major(&self.weight_hh.value, g, hd).t(),
                     true,
                 );
             }
-            let gate_off = if self.cached { t * bh } else { 0 };
-            let gi_t = &self.gi[t * rows * g..(t + 1) * rows * g];
+            let gate_off = if c.cached { t * bh } else { 0 };
+            let gi_t = &c.gi[t * rows * g..(t + 1) * rows * g];
             let h_next = &mut h_next[..bh];
             for b in 0..rows {
                 let gi_row = &gi_t[b * g..(b + 1) * g];
-                let gh_row = &self.gh[b * g..(b + 1) * g];
+                let gh_row = &c.gh[b * g..(b + 1) * g];
                 let o = gate_off + b * hd;
                 for j in 0..hd {
                     let r = sigmoid(gi_row[j] + gh_row[j]);
@@ -195,28 +228,29 @@ impl<T: Scalar> Gru<T> {
                     let n = (gi_row[2 * hd + j] + r * ghn).tanh();
                     let hp = h_prev[b * hd + j];
                     h_next[b * hd + j] = (T::one() - z) * n + z * hp;
-                    self.r[o + j] = r;
-                    self.z[o + j] = z;
-                    self.n[o + j] = n;
-                    self.ghn[o + j] = ghn;
+                    c.r[o + j] = r;
+                    c.z[o + j] = z;
+                    c.n[o + j] = n;
+                    c.ghn[o + j] = ghn;
                 }
             }
         }
     }
 
-    /// Backpropagation through time for the last training-mode forward.
+    /// Backpropagation through time for the last training-mode [`Gru::forward`].
     ///
     /// `dout` is `d loss / d h_t` for t = 1..steps (`[steps, rows, H]`). Accumulates all four
     /// parameter gradients; writes `d loss / d x` (`[steps, rows, input]`) and `d loss / d h0`
     /// (`[rows, H]`) when asked. After [`Gru::forward_projected`] the input part is the caller's:
     /// use [`Gru::backward_projected`] instead.
     pub fn backward(&mut self, dout: &[T], dx: Option<&mut [T]>, dh0: Option<&mut [T]>) {
-        assert!(self.input_cached, "Gru::backward needs a training-mode Gru::forward");
-        self.backward_projected(dout, dh0);
-        let len = self.steps * self.rows;
+        assert!(self.cache.input_cached, "Gru::backward needs a training-mode Gru::forward");
+        let mut cache = std::mem::take(&mut self.cache);
+        self.backward_projected_with(&mut cache, dout, dh0);
+        let len = cache.steps * cache.rows;
         let (i, g) = (self.input_size, 3 * self.hidden);
-        let dgi = &self.dgi[..len * g];
-        let x = &self.input[..len * i];
+        let dgi = &cache.dgi[..len * g];
+        let x = &cache.input[..len * i];
         matmul(
             MatMut::row_major(&mut self.weight_ih.grad, g, i),
             MatRef::row_major(dgi, len, g).t(),
@@ -232,90 +266,94 @@ impl<T: Scalar> Gru<T> {
                 false,
             );
         }
+        self.cache = cache;
     }
 
-    /// The recurrent part of the backward pass: accumulates the gradients of `weight_hh` and
-    /// `bias_hh` and returns `d loss / d gi` (`[steps, rows, 3H]`), the gradient with respect to
-    /// the input projections, from which the caller forms the `weight_ih`/`bias_ih` gradients.
+    /// The recurrent part of the backward pass on the GRU's own cache; see
+    /// [`Gru::backward_projected_with`].
     pub fn backward_projected(&mut self, dout: &[T], dh0: Option<&mut [T]>) -> &[T] {
-        assert!(self.cached, "Gru backward without a training-mode forward");
-        let (steps, rows, hd) = (self.steps, self.rows, self.hidden);
+        let mut cache = std::mem::take(&mut self.cache);
+        self.backward_projected_with(&mut cache, dout, dh0);
+        self.cache = cache;
+        self.cache.projection_grad()
+    }
+
+    /// `d loss / d gi` of the last backward pass on the GRU's own cache, `[steps, rows, 3H]`.
+    pub fn projection_grad(&self) -> &[T] {
+        self.cache.projection_grad()
+    }
+
+    /// The recurrent part of the backward pass of the run in `cache`: accumulates the gradients
+    /// of `weight_hh` and `bias_hh` and leaves `d loss / d gi` (`[steps, rows, 3H]`, the
+    /// gradient with respect to the input projections) in [`GruCache::projection_grad`], from
+    /// which the caller forms the `weight_ih`/`bias_ih` gradients.
+    pub fn backward_projected_with(&mut self, cache: &mut GruCache<T>, dout: &[T], dh0: Option<&mut [T]>) {
+        let c = cache;
+        assert!(c.cached, "Gru backward without a training-mode forward");
+        let (steps, rows, hd) = (c.steps, c.rows, self.hidden);
         let (bh, g) = (rows * hd, 3 * hd);
         assert!(dout.len() >= steps * bh, "GRU backward: dout holds {} values, need {}", dout.len(), steps * bh);
-        ensure_len(&mut self.dgi, steps * rows * g);
-        ensure_len(&mut self.dgh, steps * rows * g);
-        ensure_len(&mut self.dh, bh);
-        self.dh[..bh].fill(T::zero());
+        ensure_len(&mut c.dgi, steps * rows * g);
+        ensure_len(&mut c.dgh, steps * rows * g);
+        ensure_len(&mut c.dh, bh);
+        c.dh[..bh].fill(T::zero());
         for t in (0..steps).rev() {
-            let h_prev = &self.h[t * bh..(t + 1) * bh];
+            let h_prev = &c.h[t * bh..(t + 1) * bh];
             let dout_t = &dout[t * bh..(t + 1) * bh];
             let (o, go) = (t * bh, t * rows * g);
             for b in 0..rows {
                 for j in 0..hd {
                     let k = b * hd + j;
-                    let dh = self.dh[k] + dout_t[k];
-                    let (r, z, n, ghn) = (self.r[o + k], self.z[o + k], self.n[o + k], self.ghn[o + k]);
+                    let dh = c.dh[k] + dout_t[k];
+                    let (r, z, n, ghn) = (c.r[o + k], c.z[o + k], c.n[o + k], c.ghn[o + k]);
                     let dn_pre = dh * (T::one() - z) * (T::one() - n * n);
                     let dz_pre = dh * (h_prev[k] - n) * z * (T::one() - z);
                     let dr_pre = dn_pre * ghn * r * (T::one() - r);
                     let row = go + b * g;
-                    self.dgi[row + j] = dr_pre;
-                    self.dgi[row + hd + j] = dz_pre;
-                    self.dgi[row + 2 * hd + j] = dn_pre;
-                    self.dgh[row + j] = dr_pre;
-                    self.dgh[row + hd + j] = dz_pre;
-                    self.dgh[row + 2 * hd + j] = dn_pre * r;
+                    c.dgi[row + j] = dr_pre;
+                    c.dgi[row + hd + j] = dz_pre;
+                    c.dgi[row + 2 * hd + j] = dn_pre;
+                    c.dgh[row + j] = dr_pre;
+                    c.dgh[row + hd + j] = dz_pre;
+                    c.dgh[row + 2 * hd + j] = dn_pre * r;
                     // The direct path through h' = ... + z * h; the path through W_hh is added below.
-                    self.dh[k] = dh * z;
+                    c.dh[k] = dh * z;
                 }
             }
-            let needs_carry = t > 0 || (dh0.is_some() && !self.h0_zero);
+            let needs_carry = t > 0 || (dh0.is_some() && !c.h0_zero);
             if needs_carry {
                 matmul(
-                    MatMut::row_major(&mut self.dh[..bh], rows, hd),
-                    MatRef::row_major(&self.dgh[go..go + rows * g], rows, g),
+                    MatMut::row_major(&mut c.dh[..bh], rows, hd),
+                    MatRef::row_major(&c.dgh[go..go + rows * g], rows, g),
                     MatRef::row_major(&self.weight_hh.value, g, hd),
                     true,
                 );
             }
         }
         if let Some(dh0) = dh0 {
-            if self.h0_zero {
+            if c.h0_zero {
                 // h0 = 0 is not an input then, but its gradient is still well defined.
                 matmul(
-                    MatMut::row_major(&mut self.dh[..bh], rows, hd),
-                    MatRef::row_major(&self.dgh[..rows * g], rows, g),
+                    MatMut::row_major(&mut c.dh[..bh], rows, hd),
+                    MatRef::row_major(&c.dgh[..rows * g], rows, g),
                     MatRef::row_major(&self.weight_hh.value, g, hd),
                     true,
                 );
             }
-            dh0[..bh].copy_from_slice(&self.dh[..bh]);
+            dh0[..bh].copy_from_slice(&c.dh[..bh]);
         }
         // dW_hh += sum_t dgh_t^T h_{t-1}, one product; the h0 = 0 block contributes nothing.
-        let first = if self.h0_zero { 1 } else { 0 };
+        let first = if c.h0_zero { 1 } else { 0 };
         if steps > first {
             let n_rows = (steps - first) * rows;
             matmul(
                 MatMut::row_major(&mut self.weight_hh.grad, g, hd),
-                MatRef::row_major(&self.dgh[first * rows * g..steps * rows * g], n_rows, g).t(),
-                MatRef::row_major(&self.h[first * bh..steps * bh], n_rows, hd),
+                MatRef::row_major(&c.dgh[first * rows * g..steps * rows * g], n_rows, g).t(),
+                MatRef::row_major(&c.h[first * bh..steps * bh], n_rows, hd),
                 true,
             );
         }
-        add_column_sums(&mut self.bias_hh.grad, &self.dgh[..steps * rows * g]);
-        &self.dgi[..steps * rows * g]
-    }
-
-    /// `d loss / d gi` of the last backward pass, `[steps, rows, 3H]`.
-    pub fn projection_grad(&self) -> &[T] {
-        &self.dgi[..self.steps * self.rows * 3 * self.hidden]
-    }
-
-    /// The pieces a caller needs to finish the input part of the backward pass after
-    /// [`Gru::backward_projected`]: `d loss / d gi` and the `weight_ih`, `bias_ih` parameters.
-    pub fn input_grad_parts(&mut self) -> (&[T], &mut Param<T>, &mut Param<T>) {
-        let len = self.steps * self.rows * 3 * self.hidden;
-        (&self.dgi[..len], &mut self.weight_ih, &mut self.bias_ih)
+        add_column_sums(&mut self.bias_hh.grad, &c.dgh[..steps * rows * g]);
     }
 }
 

@@ -143,8 +143,25 @@ pub fn set_threads(n: usize) {
     THREADS.store(n, Ordering::Relaxed);
 }
 
+thread_local! {
+    static THREAD_OVERRIDE: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+/// Runs `f` with products on this thread limited to `n` threads (1: single-threaded), whatever
+/// the global setting; for tasks that are themselves spread over a thread pool.
+pub fn with_threads<R>(n: usize, f: impl FnOnce() -> R) -> R {
+    let previous = THREAD_OVERRIDE.with(|c| c.replace(n));
+    let result = f();
+    THREAD_OVERRIDE.with(|c| c.set(previous));
+    result
+}
+
 /// The thread count products use now.
 pub fn threads() -> usize {
+    let local = THREAD_OVERRIDE.with(|c| c.get());
+    if local > 0 {
+        return local;
+    }
     match THREADS.load(Ordering::Relaxed) {
         0 => rayon::current_num_threads().max(1),
         n => n,

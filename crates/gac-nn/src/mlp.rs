@@ -123,10 +123,40 @@ impl<T: Scalar> Mlp<T> {
         }
     }
 
+    /// An inference forward that only reads the weights, with buffers from `scratch`: several
+    /// threads may evaluate one network at once, each with its own scratch.
+    pub fn infer<'s>(&self, x: &[T], rows: usize, scratch: &'s mut MlpScratch<T>) -> &'s [T] {
+        let n_in = self.in_features();
+        assert!(x.len() >= rows * n_in, "Mlp: input holds {} values, need {rows}x{n_in}", x.len());
+        let widest = self.layers.iter().map(|l| l.out_features).max().unwrap_or(0);
+        ensure_len(&mut scratch.a, rows * widest);
+        ensure_len(&mut scratch.b, rows * widest);
+        for (l, layer) in self.layers.iter().enumerate() {
+            let out_len = rows * layer.out_features;
+            let (src, dst) = if l % 2 == 0 { (&scratch.b, &mut scratch.a) } else { (&scratch.a, &mut scratch.b) };
+            let input = if l == 0 { x } else { &src[..rows * layer.in_features] };
+            layer.forward_into(input, rows, &mut dst[..out_len]);
+            self.activation(l).apply(&mut dst[..out_len]);
+        }
+        let out = rows * self.out_features();
+        if self.layers.len() % 2 == 1 {
+            &scratch.a[..out]
+        } else {
+            &scratch.b[..out]
+        }
+    }
+
     /// The output of the last forward.
     pub fn output_values(&self) -> &[T] {
         &self.acts.last().expect("an Mlp has layers")[..self.rows * self.out_features()]
     }
+}
+
+/// Buffers for [`Mlp::infer`]; they grow to the largest batch seen.
+#[derive(Clone, Debug, Default)]
+pub struct MlpScratch<T> {
+    a: Vec<T>,
+    b: Vec<T>,
 }
 
 impl<T: Scalar> Module<T> for Mlp<T> {

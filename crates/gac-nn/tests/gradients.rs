@@ -214,3 +214,14 @@ fn f32_and_f64_forwards_agree() {
         assert!((*a as f64 - b).abs() <= 1e-5 * scale, "mlp f32 {a} vs f64 {b}");
     }
 }
+
+#[test]
+fn mlp_infer_with_scratch_equals_forward() {
+    for sizes in [&[5usize, 7, 3][..], &[5, 7, 4, 3], &[5, 3]] {
+        let mut mlp = Mlp::<f64>::new("q", sizes, Activation::LEAKY, Activation::Tanh, &mut rng(8));
+        let x = test_values(4 * 5, 80, -1.0, 1.0);
+        let mut scratch = gac_nn::MlpScratch::default();
+        let a = mlp.infer(&x, 4, &mut scratch).to_vec();
+        assert_eq!(a, mlp.forward(&x, 4, Mode::Infer));
+    }
+}

@@ -1,0 +1,791 @@
+//! The generative actors: AIQN (autoregressive, the paper's GAC actor) and IQN.
+//!
+//! Both map a state and a vector of quantile levels tau ~ U([0,1]^D) to an action in [-1, 1]^D.
+//! Two passes matter:
+//! * **sampling** (inference, the delayed actor): feeds back its own outputs dimension by
+//!   dimension; it only reads the weights, so threads share one actor and bring their own
+//!   [`SampleScratch`];
+//! * **training** (teacher forcing): the previous coordinates are the *target* action's, and the
+//!   backward pass gives the gradient of a loss on the predicted coordinates.
+//!
+//! Exact savings that change no number: the state's share of the GRU input projection
+//! (`s W_ih[:, :H]^T + b_ih`) and the whole first GRU step (h0 = 0 and previous action 0, so it
+//! depends on the state alone) are computed once per state and broadcast to that state's rows,
+//! instead of once per sample. `tests/actor_savings.rs` shows equality with the plain computation.
+
+use gac_nn::kernel::{matmul, MatMut, MatRef};
+use gac_nn::param::{Module, Param};
+use gac_nn::{Activation, CosineEmbedding, Gru, GruCache, Linear, Mlp, MlpScratch, Mode, Scalar};
+use rand::Rng;
+
+use crate::config::{ActorKind, GacConfig};
+
+const LEAKY: Activation = Activation::LEAKY;
+
+/// Grows `v` to at least `len` (never shrinks), then returns its first `len` elements.
+fn buf<T: Copy + Default>(v: &mut Vec<T>, len: usize) -> &mut [T] {
+    if v.len() < len {
+        v.resize(len, T::default());
+    }
+    &mut v[..len]
+}
+
+/// `dst[r] = src[row_state[r]]` for rows of width `w`.
+fn gather_rows<T: Copy>(src: &[T], w: usize, row_state: impl Iterator<Item = usize>, dst: &mut [T]) {
+    for (d, s) in dst.chunks_exact_mut(w).zip(row_state) {
+        d.copy_from_slice(&src[s * w..(s + 1) * w]);
+    }
+}
+
+/// `dst[row_state[r]] += src[r]` for rows of width `w`.
+fn scatter_add_rows<T: Scalar>(src: &[T], w: usize, row_state: impl Iterator<Item = usize>, dst: &mut [T]) {
+    for (s_row, st) in src.chunks_exact(w).zip(row_state) {
+        for (d, &v) in dst[st * w..(st + 1) * w].iter_mut().zip(s_row) {
+            *d += v;
+        }
+    }
+}
+
+/// `acc[j] += sum_rows m[row, j]` for a row-major `m` whose width is `acc.len()`.
+fn add_column_sums<T: Scalar>(acc: &mut [T], m: &[T]) {
+    for row in m.chunks_exact(acc.len()) {
+        for (a, &v) in acc.iter_mut().zip(row) {
+            *a += v;
+        }
+    }
+}
+
+/// Per-thread buffers of a sampling pass; they grow to the largest batch seen.
+#[derive(Clone, Debug, Default)]
+pub struct SampleScratch<T> {
+    s: Vec<T>,
+    state_proj: Vec<T>,
+    c0: Vec<T>,
+    p0: Vec<T>,
+    gru_first: GruCache<T>,
+    gru: GruCache<T>,
+    h: Vec<T>,
+    tau_col: Vec<T>,
+    cos: Vec<T>,
+    t: Vec<T>,
+    p: Vec<T>,
+    u: Vec<T>,
+    head: MlpScratch<T>,
+    iqn_hidden: Vec<T>,
+    iqn_out: Vec<T>,
+}
+
+/// The autoregressive implicit quantile network of `../shared/REFERENCE.md`.
+#[derive(Clone, Debug)]
+pub struct AiqnActor<T> {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub hidden: usize,
+    pub n_cos: usize,
+    pub state_emb: Linear<T>,
+    pub tau_emb: Linear<T>,
+    pub prev_emb: Linear<T>,
+    pub gru: Gru<T>,
+    pub head: Mlp<T>,
+    cos: CosineEmbedding<T>,
+    train: AiqnTrain<T>,
+}
+
+/// What a training forward keeps for its backward pass. Rows of per-sample tensors are
+/// step-major: row `d * R + r` is dimension `d` of candidate `r`.
+#[derive(Clone, Debug, Default)]
+struct AiqnTrain<T> {
+    n_states: usize,
+    rows: usize,
+    row_state: Vec<usize>,
+    states: Vec<T>,
+    s: Vec<T>,
+    state_proj: Vec<T>,
+    ones: Vec<T>,
+    p0: Vec<T>,
+    c0: Vec<T>,
+    gru_first: GruCache<T>,
+    gru_rest: GruCache<T>,
+    h1_rows: Vec<T>,
+    prev: Vec<T>,
+    cos_prev: Vec<T>,
+    p: Vec<T>,
+    tau_sm: Vec<T>,
+    cos_tau: Vec<T>,
+    t: Vec<T>,
+    g: Vec<T>,
+    u: Vec<T>,
+    pred: Vec<T>,
+    // backward scratch
+    da: Vec<T>,
+    du: Vec<T>,
+    dg: Vec<T>,
+    dt: Vec<T>,
+    dh0: Vec<T>,
+    dh1: Vec<T>,
+    dstate_proj: Vec<T>,
+    ds: Vec<T>,
+    dp: Vec<T>,
+    dgi0_sum: Vec<T>,
+    dp0: Vec<T>,
+}
+
+impl<T: Scalar> AiqnActor<T> {
+    pub fn new<R: Rng + ?Sized>(obs_dim: usize, act_dim: usize, hidden: usize, n_cos: usize, rng: &mut R) -> Self {
+        assert!(obs_dim > 0 && act_dim > 0 && hidden > 0 && n_cos > 0, "AIQN actor: sizes must be positive");
+        Self {
+            obs_dim,
+            act_dim,
+            hidden,
+            n_cos,
+            state_emb: Linear::new("state_emb", obs_dim, hidden, rng),
+            tau_emb: Linear::new("tau_emb", n_cos, hidden, rng),
+            prev_emb: Linear::new("prev_emb", n_cos, hidden, rng),
+            gru: Gru::new("gru", 2 * hidden, hidden, rng),
+            head: Mlp::new("head", &[hidden, hidden, 1], LEAKY, Activation::Tanh, rng),
+            cos: CosineEmbedding::new(n_cos),
+            train: AiqnTrain::default(),
+        }
+    }
+
+    /// `W_ih[:, :H]`, the state's block of the GRU input weight, as a `[3H, H]` view.
+    fn w_state(&self) -> MatRef<'_, T> {
+        MatRef::row_major(&self.gru.weight_ih.value, 3 * self.hidden, 2 * self.hidden).cols_range(0, self.hidden)
+    }
+
+    /// `W_ih[:, H:]`, the previous action's block.
+    fn w_prev(&self) -> MatRef<'_, T> {
+        MatRef::row_major(&self.gru.weight_ih.value, 3 * self.hidden, 2 * self.hidden)
+            .cols_range(self.hidden, self.hidden)
+    }
+
+    /// Per-state work shared by all of a state's samples: the state embedding `s`, its share of
+    /// the GRU input projection plus `b_ih`, and the previous-action term of step 0 (`c0`).
+    fn per_state(&self, states: &[T], n: usize, s: &mut Vec<T>, proj: &mut Vec<T>, p0: &mut Vec<T>, c0: &mut Vec<T>) {
+        let (h, g) = (self.hidden, 3 * self.hidden);
+        let s = buf(s, n * h);
+        self.state_emb.forward_into(states, n, s);
+        LEAKY.apply(s);
+        let proj = buf(proj, n * g);
+        for row in proj.chunks_exact_mut(g) {
+            row.copy_from_slice(&self.gru.bias_ih.value);
+        }
+        matmul(MatMut::row_major(proj, n, g), MatRef::row_major(s, n, h), self.w_state().t(), true);
+        // The first coordinate's previous action is 0, whose cosine features are all 1.
+        let p0 = buf(p0, h);
+        for (v, (w_row, &b)) in
+            p0.iter_mut().zip(self.prev_emb.weight.value.chunks_exact(self.n_cos).zip(&self.prev_emb.bias.value))
+        {
+            *v = b + w_row.iter().copied().sum::<T>();
+        }
+        LEAKY.apply(p0);
+        let c0 = buf(c0, g);
+        c0.fill(T::zero());
+        matmul(MatMut::row_major(c0, 1, g), MatRef::row_major(p0, 1, h), self.w_prev().t(), false);
+    }
+
+    /// Samples `per_state` actions for each of `n_states` states (`[n_states, obs]`), with taus
+    /// `[n_states * per_state, D]` (row `b * per_state + j`), into `out` (same shape).
+    pub fn sample(
+        &self,
+        scratch: &mut SampleScratch<T>,
+        states: &[T],
+        n_states: usize,
+        per_state: usize,
+        taus: &[T],
+        out: &mut [T],
+    ) {
+        let (h, g, dims, nc) = (self.hidden, 3 * self.hidden, self.act_dim, self.n_cos);
+        let rows = n_states * per_state;
+        assert!(taus.len() >= rows * dims && out.len() >= rows * dims, "AIQN sample: buffers too small");
+        let sc = scratch;
+        self.per_state(states, n_states, &mut sc.s, &mut sc.state_proj, &mut sc.p0, &mut sc.c0);
+        // Step 0 once per state.
+        let first = sc.gru_first.projection_mut(1, n_states, h);
+        for (row, proj) in first.chunks_exact_mut(g).zip(sc.state_proj.chunks_exact(g)) {
+            for ((x, &p), &c) in row.iter_mut().zip(proj).zip(&sc.c0[..g]) {
+                *x = p + c;
+            }
+        }
+        self.gru.forward_projected_with(&mut sc.gru_first, 1, n_states, None, Mode::Infer);
+        let hbuf = buf(&mut sc.h, rows * h);
+        gather_rows(sc.gru_first.outputs(), h, (0..rows).map(|r| r / per_state), hbuf);
+        for d in 0..dims {
+            let tau_col = buf(&mut sc.tau_col, rows);
+            for (t, r) in tau_col.iter_mut().zip(0..rows) {
+                *t = taus[r * dims + d];
+            }
+            let cos = buf(&mut sc.cos, rows * nc);
+            self.cos.forward_into(tau_col, cos);
+            let t = buf(&mut sc.t, rows * h);
+            self.tau_emb.forward_into(cos, rows, t);
+            let u = buf(&mut sc.u, rows * h);
+            for ((u, &hv), &tv) in u.iter_mut().zip(&sc.h[..rows * h]).zip(t.iter()) {
+                *u = hv * tv;
+            }
+            let a = self.head.infer(u, rows, &mut sc.head);
+            for (r, &v) in a.iter().enumerate() {
+                out[r * dims + d] = v;
+            }
+            if d + 1 == dims {
+                break;
+            }
+            // Feed the sampled coordinate back: its embedding and the state's projection.
+            let prev = buf(&mut sc.tau_col, rows);
+            for (p, r) in prev.iter_mut().zip(0..rows) {
+                *p = out[r * dims + d];
+            }
+            let cos = buf(&mut sc.cos, rows * nc);
+            self.cos.forward_into(prev, cos);
+            let p = buf(&mut sc.p, rows * h);
+            self.prev_emb.forward_into(cos, rows, p);
+            LEAKY.apply(p);
+            let gi = sc.gru.projection_mut(1, rows, h);
+            gather_rows(&sc.state_proj, g, (0..rows).map(|r| r / per_state), gi);
+            matmul(MatMut::row_major(gi, rows, g), MatRef::row_major(p, rows, h), self.w_prev().t(), true);
+            self.gru.forward_projected_with(&mut sc.gru, 1, rows, Some(&sc.h[..rows * h]), Mode::Infer);
+            sc.h[..rows * h].copy_from_slice(sc.gru.outputs());
+        }
+    }
+
+    /// Teacher-forced training forward: for candidate `r` (state `row_state[r]`), predicts each
+    /// coordinate `d` from tau `[r, d]` and the target's previous coordinates. `states` is
+    /// `[n_states, obs]`, `targets` and `taus` `[R, D]`. Returns predictions `[R, D]`.
+    pub fn train_forward(
+        &mut self,
+        states: &[T],
+        n_states: usize,
+        row_state: &[usize],
+        targets: &[T],
+        taus: &[T],
+    ) -> &[T] {
+        let mut tr = std::mem::take(&mut self.train);
+        self.train_forward_into(&mut tr, states, n_states, row_state, targets, taus);
+        self.train = tr;
+        &self.train.pred[..self.train.rows * self.act_dim]
+    }
+
+    fn train_forward_into(
+        &mut self,
+        tr: &mut AiqnTrain<T>,
+        states: &[T],
+        n_states: usize,
+        row_state: &[usize],
+        targets: &[T],
+        taus: &[T],
+    ) {
+        let (h, g, dims, nc) = (self.hidden, 3 * self.hidden, self.act_dim, self.n_cos);
+        let rows = row_state.len();
+        assert!(targets.len() >= rows * dims && taus.len() >= rows * dims, "AIQN train: buffers too small");
+        assert!(row_state.iter().all(|&s| s < n_states), "AIQN train: row_state out of range");
+        tr.n_states = n_states;
+        tr.rows = rows;
+        tr.row_state.clear();
+        tr.row_state.extend_from_slice(row_state);
+        buf(&mut tr.states, n_states * self.obs_dim).copy_from_slice(&states[..n_states * self.obs_dim]);
+        self.per_state(states, n_states, &mut tr.s, &mut tr.state_proj, &mut tr.p0, &mut tr.c0);
+        buf(&mut tr.ones, nc).fill(T::one());
+        // Step 0 once per state.
+        let first = tr.gru_first.projection_mut(1, n_states, h);
+        for (row, proj) in first.chunks_exact_mut(g).zip(tr.state_proj.chunks_exact(g)) {
+            for ((x, &p), &c) in row.iter_mut().zip(proj).zip(&tr.c0[..g]) {
+                *x = p + c;
+            }
+        }
+        self.gru.forward_projected_with(&mut tr.gru_first, 1, n_states, None, Mode::Train);
+        let h1 = buf(&mut tr.h1_rows, rows * h);
+        gather_rows(tr.gru_first.outputs(), h, row_state.iter().copied(), h1);
+        // Steps 1..D on every candidate, teacher-forced on the target's previous coordinate.
+        let rest = dims - 1;
+        if rest > 0 {
+            let prev = buf(&mut tr.prev, rest * rows);
+            for d in 1..dims {
+                for r in 0..rows {
+                    prev[(d - 1) * rows + r] = targets[r * dims + d - 1];
+                }
+            }
+            let cos_prev = buf(&mut tr.cos_prev, rest * rows * nc);
+            self.cos.forward_into(prev, cos_prev);
+            let p = buf(&mut tr.p, rest * rows * h);
+            self.prev_emb.forward_into(cos_prev, rest * rows, p);
+            LEAKY.apply(p);
+            let gi = tr.gru_rest.projection_mut(rest, rows, h);
+            for step in gi.chunks_exact_mut(rows * g) {
+                gather_rows(&tr.state_proj, g, row_state.iter().copied(), step);
+            }
+            matmul(
+                MatMut::row_major(gi, rest * rows, g),
+                MatRef::row_major(p, rest * rows, h),
+                self.w_prev().t(),
+                true,
+            );
+            self.gru.forward_projected_with(&mut tr.gru_rest, rest, rows, Some(&tr.h1_rows[..rows * h]), Mode::Train);
+        }
+        // Hidden state of every (dimension, candidate), its tau embedding, and the head.
+        let gbuf = buf(&mut tr.g, dims * rows * h);
+        gbuf[..rows * h].copy_from_slice(&tr.h1_rows[..rows * h]);
+        if rest > 0 {
+            gbuf[rows * h..].copy_from_slice(tr.gru_rest.outputs());
+        }
+        let tau_sm = buf(&mut tr.tau_sm, dims * rows);
+        for d in 0..dims {
+            for r in 0..rows {
+                tau_sm[d * rows + r] = taus[r * dims + d];
+            }
+        }
+        let cos_tau = buf(&mut tr.cos_tau, dims * rows * nc);
+        self.cos.forward_into(tau_sm, cos_tau);
+        let t = buf(&mut tr.t, dims * rows * h);
+        self.tau_emb.forward_into(cos_tau, dims * rows, t);
+        let u = buf(&mut tr.u, dims * rows * h);
+        for ((u, &gv), &tv) in u.iter_mut().zip(gbuf.iter()).zip(t.iter()) {
+            *u = gv * tv;
+        }
+        // The head caches its own activations (it is the one sub-network run in Train mode).
+        let a = self.head.forward(u, dims * rows, Mode::Train);
+        let pred = buf(&mut tr.pred, rows * dims);
+        for d in 0..dims {
+            for r in 0..rows {
+                pred[r * dims + d] = a[d * rows + r];
+            }
+        }
+    }
+
+    /// Backward of the last [`AiqnActor::train_forward`] for `d loss / d prediction` (`[R, D]`):
+    /// accumulates every parameter's gradient.
+    pub fn train_backward(&mut self, dpred: &[T]) {
+        let mut tr = std::mem::take(&mut self.train);
+        self.train_backward_from(&mut tr, dpred);
+        self.train = tr;
+    }
+
+    fn train_backward_from(&mut self, tr: &mut AiqnTrain<T>, dpred: &[T]) {
+        let (h, g, dims, nc) = (self.hidden, 3 * self.hidden, self.act_dim, self.n_cos);
+        let (rows, n_states) = (tr.rows, tr.n_states);
+        let m = dims * rows;
+        assert!(dpred.len() >= rows * dims, "AIQN backward: dpred too small");
+        // Head.
+        let da = buf(&mut tr.da, m);
+        for d in 0..dims {
+            for r in 0..rows {
+                da[d * rows + r] = dpred[r * dims + d];
+            }
+        }
+        let du = buf(&mut tr.du, m * h);
+        self.head.backward(da, Some(du));
+        // u = g * t.
+        let dg = buf(&mut tr.dg, m * h);
+        let dt = buf(&mut tr.dt, m * h);
+        for i in 0..m * h {
+            dg[i] = du[i] * tr.t[i];
+            dt[i] = du[i] * tr.g[i];
+        }
+        self.tau_emb.backward_from(&tr.cos_tau[..m * nc], dt, m, None, false);
+        // The recurrent steps 1..D, then the per-state first step.
+        let rest = dims - 1;
+        let dh1 = buf(&mut tr.dh1, n_states * h);
+        dh1.fill(T::zero());
+        scatter_add_rows(&dg[..rows * h], h, tr.row_state.iter().copied(), dh1);
+        let dstate_proj = buf(&mut tr.dstate_proj, n_states * g);
+        dstate_proj.fill(T::zero());
+        if rest > 0 {
+            let dh0 = buf(&mut tr.dh0, rows * h);
+            self.gru.backward_projected_with(&mut tr.gru_rest, &dg[rows * h..m * h], Some(dh0));
+            scatter_add_rows(dh0, h, tr.row_state.iter().copied(), dh1);
+            let dgi = tr.gru_rest.projection_grad();
+            for step in dgi.chunks_exact(rows * g) {
+                scatter_add_rows(step, g, tr.row_state.iter().copied(), dstate_proj);
+            }
+            // Previous-action block of W_ih, b_ih, and the previous-action embedding.
+            let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);
+            matmul(
+                w_prev_grad,
+                MatRef::row_major(dgi, rest * rows, g).t(),
+                MatRef::row_major(&tr.p[..rest * rows * h], rest * rows, h),
+                true,
+            );
+            add_column_sums(&mut self.gru.bias_ih.grad, dgi);
+            let dp = buf(&mut tr.dp, rest * rows * h);
+            let w_prev = MatRef::row_major(&self.gru.weight_ih.value, g, 2 * h).cols_range(h, h);
+            matmul(MatMut::row_major(dp, rest * rows, h), MatRef::row_major(dgi, rest * rows, g), w_prev, false);
+            LEAKY.backward_in_place(&tr.p[..rest * rows * h], dp);
+            self.prev_emb.backward_from(&tr.cos_prev[..rest * rows * nc], dp, rest * rows, None, false);
+        }
+        self.gru.backward_projected_with(&mut tr.gru_first, dh1, None);
+        let dgi0 = tr.gru_first.projection_grad();
+        for (acc, row) in dstate_proj.chunks_exact_mut(g).zip(dgi0.chunks_exact(g)) {
+            for (a, &v) in acc.iter_mut().zip(row) {
+                *a += v;
+            }
+        }
+        // Step 0's constant previous-action term c0 = p0 W_prev^T: its gradient is the sum of dgi0.
+        let dgi0_sum = buf(&mut tr.dgi0_sum, g);
+        dgi0_sum.fill(T::zero());
+        add_column_sums(dgi0_sum, dgi0);
+        add_column_sums(&mut self.gru.bias_ih.grad, dgi0);
+        {
+            let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);
+            matmul(w_prev_grad, MatRef::row_major(dgi0_sum, 1, g).t(), MatRef::row_major(&tr.p0[..h], 1, h), true);
+        }
+        let dp0 = buf(&mut tr.dp0, h);
+        let w_prev = MatRef::row_major(&self.gru.weight_ih.value, g, 2 * h).cols_range(h, h);
+        matmul(MatMut::row_major(dp0, 1, h), MatRef::row_major(dgi0_sum, 1, g), w_prev, false);
+        LEAKY.backward_in_place(&tr.p0[..h], dp0);
+        self.prev_emb.backward_from(&tr.ones[..nc], dp0, 1, None, false);
+        // The state's block of W_ih (b_ih is already counted) and the state embedding.
+        {
+            let w_state_grad = MatMut::strided(&mut self.gru.weight_ih.grad, g, h, 2 * h, 1);
+            matmul(
+                w_state_grad,
+                MatRef::row_major(dstate_proj, n_states, g).t(),
+                MatRef::row_major(&tr.s[..n_states * h], n_states, h),
+                true,
+            );
+        }
+        let ds = buf(&mut tr.ds, n_states * h);
+        let w_state = MatRef::row_major(&self.gru.weight_ih.value, g, 2 * h).cols_range(0, h);
+        matmul(MatMut::row_major(ds, n_states, h), MatRef::row_major(dstate_proj, n_states, g), w_state, false);
+        LEAKY.backward_in_place(&tr.s[..n_states * h], ds);
+        self.state_emb.backward_from(&tr.states[..n_states * self.obs_dim], ds, n_states, None, false);
+    }
+}
+
+impl<T: Scalar> Module<T> for AiqnActor<T> {
+    fn visit_params<'a>(&'a self, f: &mut dyn FnMut(&'a Param<T>)) {
+        self.state_emb.visit_params(f);
+        self.tau_emb.visit_params(f);
+        self.prev_emb.visit_params(f);
+        self.gru.visit_params(f);
+        self.head.visit_params(f);
+    }
+    fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut Param<T>)) {
+        self.state_emb.visit_params_mut(f);
+        self.tau_emb.visit_params_mut(f);
+        self.prev_emb.visit_params_mut(f);
+        self.gru.visit_params_mut(f);
+        self.head.visit_params_mut(f);
+    }
+}
+
+/// The non-autoregressive IQN actor:
+/// `a_d = tanh(W_o leaky(W_h (leaky(W_s s) * leaky(W_t cos(tau_d)))))_d`, one tau per dimension.
+///
+/// Each coordinate sees only its own tau, so given the state the coordinates are independent:
+/// the policy is a product of marginals (the reference draws one tau for all coordinates, which
+/// puts each state's actions on a curve instead).
+#[derive(Clone, Debug)]
+pub struct IqnActor<T> {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub hidden: usize,
+    pub n_cos: usize,
+    pub state_emb: Linear<T>,
+    pub tau_emb: Linear<T>,
+    pub fc: Linear<T>,
+    pub out: Linear<T>,
+    cos: CosineEmbedding<T>,
+    train: IqnTrain<T>,
+}
+
+#[derive(Clone, Debug, Default)]
+struct IqnTrain<T> {
+    n_states: usize,
+    rows: usize,
+    row_state: Vec<usize>,
+    states: Vec<T>,
+    s: Vec<T>,
+    s_rows: Vec<T>,
+    tau_sm: Vec<T>,
+    cos_tau: Vec<T>,
+    t: Vec<T>,
+    u: Vec<T>,
+    hid: Vec<T>,
+    o: Vec<T>,
+    pred: Vec<T>,
+    d_o: Vec<T>,
+    dhid: Vec<T>,
+    du: Vec<T>,
+    dt: Vec<T>,
+    ds_rows: Vec<T>,
+    ds: Vec<T>,
+}
+
+impl<T: Scalar> IqnActor<T> {
+    pub fn new<R: Rng + ?Sized>(
+        obs_dim: usize,
+        act_dim: usize,
+        hidden: usize,
+        fc_hidden: usize,
+        n_cos: usize,
+        rng: &mut R,
+    ) -> Self {
+        assert!(
+            obs_dim > 0 && act_dim > 0 && hidden > 0 && fc_hidden > 0 && n_cos > 0,
+            "IQN actor: sizes must be positive"
+        );
+        Self {
+            obs_dim,
+            act_dim,
+            hidden,
+            n_cos,
+            state_emb: Linear::new("state_emb", obs_dim, hidden, rng),
+            tau_emb: Linear::new("tau_emb", n_cos, hidden, rng),
+            fc: Linear::new("fc", hidden, fc_hidden, rng),
+            out: Linear::new("out", fc_hidden, act_dim, rng),
+            cos: CosineEmbedding::new(n_cos),
+            train: IqnTrain::default(),
+        }
+    }
+
+    /// Rows are step-major (`d * R + r`): dimension `d` of candidate `r` is one network
+    /// evaluation with tau `[r, d]`, of which output `d` is kept.
+    #[allow(clippy::too_many_arguments)]
+    fn eval(
+        &self,
+        s_rows: &[T],
+        tau_sm: &[T],
+        m: usize,
+        cos: &mut Vec<T>,
+        t: &mut Vec<T>,
+        u: &mut Vec<T>,
+        hid: &mut Vec<T>,
+        o: &mut Vec<T>,
+    ) {
+        let (h, nc) = (self.hidden, self.n_cos);
+        let cos = buf(cos, m * nc);
+        self.cos.forward_into(tau_sm, cos);
+        let t = buf(t, m * h);
+        self.tau_emb.forward_into(cos, m, t);
+        LEAKY.apply(t);
+        let u = buf(u, m * h);
+        for ((u, &sv), &tv) in u.iter_mut().zip(s_rows).zip(t.iter()) {
+            *u = sv * tv;
+        }
+        let hid = buf(hid, m * self.fc.out_features);
+        self.fc.forward_into(u, m, hid);
+        LEAKY.apply(hid);
+        let o = buf(o, m * self.act_dim);
+        self.out.forward_into(hid, m, o);
+        Activation::Tanh.apply(o);
+    }
+
+    pub fn sample(
+        &self,
+        scratch: &mut SampleScratch<T>,
+        states: &[T],
+        n_states: usize,
+        per_state: usize,
+        taus: &[T],
+        out: &mut [T],
+    ) {
+        let (h, dims) = (self.hidden, self.act_dim);
+        let rows = n_states * per_state;
+        let m = dims * rows;
+        let sc = scratch;
+        let s = buf(&mut sc.s, n_states * h);
+        self.state_emb.forward_into(states, n_states, s);
+        LEAKY.apply(s);
+        let hrows = buf(&mut sc.h, m * h);
+        gather_rows(s, h, (0..m).map(|i| (i % rows) / per_state), hrows);
+        let tau_sm = buf(&mut sc.tau_col, m);
+        for d in 0..dims {
+            for r in 0..rows {
+                tau_sm[d * rows + r] = taus[r * dims + d];
+            }
+        }
+        self.eval(
+            &sc.h[..m * h],
+            &sc.tau_col[..m],
+            m,
+            &mut sc.cos,
+            &mut sc.t,
+            &mut sc.u,
+            &mut sc.iqn_hidden,
+            &mut sc.iqn_out,
+        );
+        for d in 0..dims {
+            for r in 0..rows {
+                out[r * dims + d] = sc.iqn_out[(d * rows + r) * dims + d];
+            }
+        }
+    }
+
+    pub fn train_forward(&mut self, states: &[T], n_states: usize, row_state: &[usize], taus: &[T]) -> &[T] {
+        let (h, dims) = (self.hidden, self.act_dim);
+        let rows = row_state.len();
+        let m = dims * rows;
+        let mut tr = std::mem::take(&mut self.train);
+        tr.n_states = n_states;
+        tr.rows = rows;
+        tr.row_state.clear();
+        tr.row_state.extend_from_slice(row_state);
+        buf(&mut tr.states, n_states * self.obs_dim).copy_from_slice(&states[..n_states * self.obs_dim]);
+        let s = buf(&mut tr.s, n_states * h);
+        self.state_emb.forward_into(states, n_states, s);
+        LEAKY.apply(s);
+        let s_rows = buf(&mut tr.s_rows, m * h);
+        gather_rows(s, h, (0..m).map(|i| row_state[i % rows]), s_rows);
+        let tau_sm = buf(&mut tr.tau_sm, m);
+        for d in 0..dims {
+            for r in 0..rows {
+                tau_sm[d * rows + r] = taus[r * dims + d];
+            }
+        }
+        self.eval(
+            &tr.s_rows[..m * h],
+            &tr.tau_sm[..m],
+            m,
+            &mut tr.cos_tau,
+            &mut tr.t,
+            &mut tr.u,
+            &mut tr.hid,
+            &mut tr.o,
+        );
+        let pred = buf(&mut tr.pred, rows * dims);
+        for d in 0..dims {
+            for r in 0..rows {
+                pred[r * dims + d] = tr.o[(d * rows + r) * dims + d];
+            }
+        }
+        self.train = tr;
+        &self.train.pred[..rows * dims]
+    }
+
+    pub fn train_backward(&mut self, dpred: &[T]) {
+        let (h, dims, nc) = (self.hidden, self.act_dim, self.n_cos);
+        let mut tr = std::mem::take(&mut self.train);
+        let (rows, n_states) = (tr.rows, tr.n_states);
+        let m = dims * rows;
+        let fch = self.fc.out_features;
+        let d_o = buf(&mut tr.d_o, m * dims);
+        d_o.fill(T::zero());
+        for d in 0..dims {
+            for r in 0..rows {
+                d_o[(d * rows + r) * dims + d] = dpred[r * dims + d];
+            }
+        }
+        Activation::Tanh.backward_in_place(&tr.o[..m * dims], d_o);
+        let dhid = buf(&mut tr.dhid, m * fch);
+        self.out.backward_from(&tr.hid[..m * fch], d_o, m, Some(dhid), false);
+        LEAKY.backward_in_place(&tr.hid[..m * fch], dhid);
+        let du = buf(&mut tr.du, m * h);
+        self.fc.backward_from(&tr.u[..m * h], dhid, m, Some(du), false);
+        let dt = buf(&mut tr.dt, m * h);
+        let ds_rows = buf(&mut tr.ds_rows, m * h);
+        for i in 0..m * h {
+            dt[i] = du[i] * tr.s_rows[i];
+            ds_rows[i] = du[i] * tr.t[i];
+        }
+        LEAKY.backward_in_place(&tr.t[..m * h], dt);
+        self.tau_emb.backward_from(&tr.cos_tau[..m * nc], dt, m, None, false);
+        let ds = buf(&mut tr.ds, n_states * h);
+        ds.fill(T::zero());
+        let row_state = &tr.row_state;
+        scatter_add_rows(ds_rows, h, (0..m).map(|i| row_state[i % rows]), ds);
+        LEAKY.backward_in_place(&tr.s[..n_states * h], ds);
+        self.state_emb.backward_from(&tr.states[..n_states * self.obs_dim], ds, n_states, None, false);
+        self.train = tr;
+    }
+}
+
+impl<T: Scalar> Module<T> for IqnActor<T> {
+    fn visit_params<'a>(&'a self, f: &mut dyn FnMut(&'a Param<T>)) {
+        self.state_emb.visit_params(f);
+        self.tau_emb.visit_params(f);
+        self.fc.visit_params(f);
+        self.out.visit_params(f);
+    }
+    fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut Param<T>)) {
+        self.state_emb.visit_params_mut(f);
+        self.tau_emb.visit_params_mut(f);
+        self.fc.visit_params_mut(f);
+        self.out.visit_params_mut(f);
+    }
+}
+
+/// Either generative actor, behind one interface.
+#[derive(Clone, Debug)]
+pub enum Actor<T> {
+    Aiqn(AiqnActor<T>),
+    Iqn(IqnActor<T>),
+}
+
+impl<T: Scalar> Actor<T> {
+    pub fn new<R: Rng + ?Sized>(obs_dim: usize, act_dim: usize, cfg: &GacConfig, rng: &mut R) -> Self {
+        match cfg.actor {
+            ActorKind::Aiqn => {
+                Actor::Aiqn(AiqnActor::new(obs_dim, act_dim, cfg.actor_hidden, cfg.cosine_features, rng))
+            }
+            ActorKind::Iqn => {
+                Actor::Iqn(IqnActor::new(obs_dim, act_dim, cfg.actor_hidden, cfg.iqn_hidden, cfg.cosine_features, rng))
+            }
+        }
+    }
+
+    pub fn act_dim(&self) -> usize {
+        match self {
+            Actor::Aiqn(a) => a.act_dim,
+            Actor::Iqn(a) => a.act_dim,
+        }
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        match self {
+            Actor::Aiqn(a) => a.obs_dim,
+            Actor::Iqn(a) => a.obs_dim,
+        }
+    }
+
+    /// `per_state` samples for each state; see [`AiqnActor::sample`].
+    pub fn sample(
+        &self,
+        scratch: &mut SampleScratch<T>,
+        states: &[T],
+        n_states: usize,
+        per_state: usize,
+        taus: &[T],
+        out: &mut [T],
+    ) {
+        match self {
+            Actor::Aiqn(a) => a.sample(scratch, states, n_states, per_state, taus, out),
+            Actor::Iqn(a) => a.sample(scratch, states, n_states, per_state, taus, out),
+        }
+    }
+
+    /// Teacher-forced predictions of `targets` (IQN ignores them: it has no conditioning).
+    pub fn train_forward(
+        &mut self,
+        states: &[T],
+        n_states: usize,
+        row_state: &[usize],
+        targets: &[T],
+        taus: &[T],
+    ) -> &[T] {
+        match self {
+            Actor::Aiqn(a) => a.train_forward(states, n_states, row_state, targets, taus),
+            Actor::Iqn(a) => a.train_forward(states, n_states, row_state, taus),
+        }
+    }
+
+    pub fn train_backward(&mut self, dpred: &[T]) {
+        match self {
+            Actor::Aiqn(a) => a.train_backward(dpred),
+            Actor::Iqn(a) => a.train_backward(dpred),
+        }
+    }
+}
+
+impl<T: Scalar> Module<T> for Actor<T> {
+    fn visit_params<'a>(&'a self, f: &mut dyn FnMut(&'a Param<T>)) {
+        match self {
+            Actor::Aiqn(a) => a.visit_params(f),
+            Actor::Iqn(a) => a.visit_params(f),
+        }
+    }
+    fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut Param<T>)) {
+        match self {
+            Actor::Aiqn(a) => a.visit_params_mut(f),
+            Actor::Iqn(a) => a.visit_params_mut(f),
+        }
+    }
+}

@@ -1,0 +1,132 @@
+//! The actors: agreement with PyTorch, the exact savings against the plain computation,
+//! sampling against teacher forcing, and gradient checks in f64.
+
+use std::path::PathBuf;
+
+use gac_core::actor::{AiqnActor, IqnActor, SampleScratch};
+use gac_nn::gradcheck::{check, test_values};
+use gac_nn::io::TensorFile;
+use gac_nn::param::Module;
+use rand::SeedableRng;
+
+fn rng(seed: u64) -> rand_chacha::ChaCha8Rng {
+    rand_chacha::ChaCha8Rng::seed_from_u64(seed)
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+#[test]
+fn aiqn_training_forward_and_backward_match_pytorch() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../gac-nn/tests/fixtures/composite.safetensors");
+    let f = TensorFile::open(&path).unwrap();
+    let get = |n: &str| f.get::<f32>(n, None).unwrap();
+    let mut actor = AiqnActor::<f32>::new(5, 3, 8, 6, &mut rng(0));
+    f.load_module("", &mut actor).unwrap_or_else(|e| panic!("{e}"));
+    let rows: Vec<usize> = (0..4).collect();
+    let pred = actor.train_forward(&get("state"), 4, &rows, &get("target_action"), &get("tau")).to_vec();
+    let want = get("output");
+    for (a, b) in pred.iter().zip(&want) {
+        assert!((a - b).abs() < 1e-5 * b.abs().max(1.0), "{a} vs {b}");
+    }
+    actor.zero_grad();
+    actor.train_forward(&get("state"), 4, &rows, &get("target_action"), &get("tau"));
+    actor.train_backward(&get("upstream"));
+    let mut checked = 0;
+    actor.visit_params(&mut |p| {
+        let want = get(&format!("grad.{}", p.name));
+        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs())).max(1.0);
+        for (a, b) in p.grad.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-5 * scale, "{}: {a} vs {b}", p.name);
+        }
+        checked += 1;
+    });
+    assert_eq!(checked, 14);
+}
+
+/// Two candidates per state, computed once with the per-state savings (3 states, 6 rows) and
+/// once plainly (each row its own copy of the state).
+#[test]
+fn per_state_savings_change_no_number() {
+    let (obs, dims, hidden, n_cos) = (4, 3, 6, 5);
+    let states = test_values(3 * obs, 1, -1.0, 1.0);
+    let row_state = [0usize, 0, 1, 2, 2, 2];
+    let dup: Vec<f64> = row_state.iter().flat_map(|&s| states[s * obs..(s + 1) * obs].to_vec()).collect();
+    let identity: Vec<usize> = (0..row_state.len()).collect();
+    let targets = test_values(6 * dims, 2, -0.9, 0.9);
+    let taus = test_values(6 * dims, 3, 0.0, 1.0);
+    let w = test_values(6 * dims, 4, -1.0, 1.0);
+    let mut shared = AiqnActor::<f64>::new(obs, dims, hidden, n_cos, &mut rng(1));
+    let mut plain = shared.clone();
+    let a = shared.train_forward(&states, 3, &row_state, &targets, &taus).to_vec();
+    let b = plain.train_forward(&dup, 6, &identity, &targets, &taus).to_vec();
+    assert_eq!(a, b, "forward values");
+    shared.train_backward(&w);
+    plain.train_backward(&w);
+    let (ga, gb) = (shared.flat_grads(), plain.flat_grads());
+    for (x, y) in ga.iter().zip(&gb) {
+        assert!((x - y).abs() <= 1e-12 * y.abs().max(1.0), "{x} vs {y}");
+    }
+    // The same holds for sampling: the grouped call equals per-row calls.
+    let sample_taus = test_values(3 * 4 * dims, 5, 0.0, 1.0);
+    let mut grouped = vec![0.0; 3 * 4 * dims];
+    shared.sample(&mut SampleScratch::default(), &states, 3, 4, &sample_taus, &mut grouped);
+    let dup4: Vec<f64> = (0..12).flat_map(|r| states[(r / 4) * obs..(r / 4 + 1) * obs].to_vec()).collect();
+    let mut single = vec![0.0; 12 * dims];
+    shared.sample(&mut SampleScratch::default(), &dup4, 12, 1, &sample_taus, &mut single);
+    assert_eq!(grouped, single);
+}
+
+#[test]
+fn sampling_equals_teacher_forcing_on_its_own_samples() {
+    let (obs, dims) = (3, 4);
+    let states = test_values(2 * obs, 10, -1.0, 1.0);
+    let taus = test_values(2 * 5 * dims, 11, 0.0, 1.0);
+    let row_state: Vec<usize> = (0..10).map(|r| r / 5).collect();
+    let mut aiqn = AiqnActor::<f64>::new(obs, dims, 8, 6, &mut rng(2));
+    let mut iqn = IqnActor::<f64>::new(obs, dims, 8, 7, 6, &mut rng(3));
+    let mut scratch = SampleScratch::default();
+    let mut samples = vec![0.0; 10 * dims];
+    aiqn.sample(&mut scratch, &states, 2, 5, &taus, &mut samples);
+    let forced = aiqn.train_forward(&states, 2, &row_state, &samples, &taus).to_vec();
+    for (a, b) in forced.iter().zip(&samples) {
+        assert!((a - b).abs() < 1e-14, "aiqn {a} vs {b}");
+    }
+    assert!(samples.iter().all(|a| a.abs() < 1.0));
+    iqn.sample(&mut scratch, &states, 2, 5, &taus, &mut samples);
+    let forced = iqn.train_forward(&states, 2, &row_state, &taus).to_vec();
+    for (a, b) in forced.iter().zip(&samples) {
+        assert!((a - b).abs() < 1e-14, "iqn {a} vs {b}");
+    }
+}
+
+#[test]
+fn actor_parameter_gradients_in_f64() {
+    let (obs, dims) = (3, 3);
+    let states = test_values(2 * obs, 20, -1.0, 1.0);
+    let row_state = [0usize, 1, 1, 0, 1];
+    let targets = test_values(5 * dims, 21, -0.9, 0.9);
+    let taus = test_values(5 * dims, 22, 0.0, 1.0);
+    let w = test_values(5 * dims, 23, -1.0, 1.0);
+    let mut aiqn = AiqnActor::<f64>::new(obs, dims, 5, 4, &mut rng(4));
+    aiqn.zero_grad();
+    aiqn.train_forward(&states, 2, &row_state, &targets, &taus);
+    aiqn.train_backward(&w);
+    let (x0, grads) = (aiqn.flat_values(), aiqn.flat_grads());
+    let mut loss = |p: &[f64]| {
+        aiqn.set_flat_values(p);
+        dot(aiqn.train_forward(&states, 2, &row_state, &targets, &taus), &w)
+    };
+    check("aiqn", &mut loss, &x0, &grads, 1e-6);
+    let mut iqn = IqnActor::<f64>::new(obs, dims, 5, 6, 4, &mut rng(5));
+    iqn.zero_grad();
+    iqn.train_forward(&states, 2, &row_state, &taus);
+    iqn.train_backward(&w);
+    let (x0, grads) = (iqn.flat_values(), iqn.flat_grads());
+    let mut loss = |p: &[f64]| {
+        iqn.set_flat_values(p);
+        dot(iqn.train_forward(&states, 2, &row_state, &taus), &w)
+    };
+    check("iqn", &mut loss, &x0, &grads, 1e-6);
+}
