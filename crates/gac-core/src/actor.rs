@@ -60,6 +60,7 @@ fn add_column_sums<T: Scalar>(acc: &mut [T], m: &[T]) {
 pub struct SampleScratch<T> {
     s: Vec<T>,
     state_proj: Vec<T>,
+    cos0: Vec<T>,
     c0: Vec<T>,
     p0: Vec<T>,
     gru_first: GruCache<T>,
@@ -87,8 +88,22 @@ pub struct AiqnActor<T> {
     pub prev_emb: Linear<T>,
     pub gru: Gru<T>,
     pub head: Mlp<T>,
+    /// Embed the previous coordinate `a` as cos(pi i (a + 1) / 2), which tells a from -a; the
+    /// reference embeds cos(pi i a), which is even in `a` (see [`PrevActionEmbedding`]).
+    pub prev_embedding: PrevActionEmbedding,
     cos: CosineEmbedding<T>,
     train: AiqnTrain<T>,
+}
+
+/// How the AIQN actor feeds the previous action coordinate to its cosine embedding.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PrevActionEmbedding {
+    /// cos(pi i (a + 1) / 2): one-to-one on [-1, 1], so a coordinate can depend on the sign of
+    /// the previous one.
+    Signed,
+    /// cos(pi i a), as the reference code: cos is even, so a and -a look the same.
+    Reference,
 }
 
 /// What a training forward keeps for its backward pass. Rows of per-sample tensors are
@@ -101,6 +116,7 @@ struct AiqnTrain<T> {
     states: Vec<T>,
     s: Vec<T>,
     state_proj: Vec<T>,
+    /// Cosine features of the first coordinate's previous action (0).
     ones: Vec<T>,
     p0: Vec<T>,
     c0: Vec<T>,
@@ -143,8 +159,18 @@ impl<T: Scalar> AiqnActor<T> {
             prev_emb: Linear::new("prev_emb", n_cos, hidden, rng),
             gru: Gru::new("gru", 2 * hidden, hidden, rng),
             head: Mlp::new("head", &[hidden, hidden, 1], LEAKY, Activation::Tanh, rng),
+            prev_embedding: PrevActionEmbedding::Signed,
             cos: CosineEmbedding::new(n_cos),
             train: AiqnTrain::default(),
+        }
+    }
+
+    /// The scalar the cosine embedding sees for a previous coordinate `a`.
+    #[inline]
+    fn prev_input(&self, a: T) -> T {
+        match self.prev_embedding {
+            PrevActionEmbedding::Signed => (a + T::one()) * T::of(0.5),
+            PrevActionEmbedding::Reference => a,
         }
     }
 
@@ -161,7 +187,17 @@ impl<T: Scalar> AiqnActor<T> {
 
     /// Per-state work shared by all of a state's samples: the state embedding `s`, its share of
     /// the GRU input projection plus `b_ih`, and the previous-action term of step 0 (`c0`).
-    fn per_state(&self, states: &[T], n: usize, s: &mut Vec<T>, proj: &mut Vec<T>, p0: &mut Vec<T>, c0: &mut Vec<T>) {
+    #[allow(clippy::too_many_arguments)]
+    fn per_state(
+        &self,
+        states: &[T],
+        n: usize,
+        s: &mut Vec<T>,
+        proj: &mut Vec<T>,
+        cos0: &mut Vec<T>,
+        p0: &mut Vec<T>,
+        c0: &mut Vec<T>,
+    ) {
         let (h, g) = (self.hidden, 3 * self.hidden);
         let s = buf(s, n * h);
         self.state_emb.forward_into(states, n, s);
@@ -171,13 +207,11 @@ impl<T: Scalar> AiqnActor<T> {
             row.copy_from_slice(&self.gru.bias_ih.value);
         }
         matmul(MatMut::row_major(proj, n, g), MatRef::row_major(s, n, h), self.w_state().t(), true);
-        // The first coordinate's previous action is 0, whose cosine features are all 1.
+        // The first coordinate's previous action is 0.
+        let cos0 = buf(cos0, self.n_cos);
+        self.cos.forward_into(&[self.prev_input(T::zero())], cos0);
         let p0 = buf(p0, h);
-        for (v, (w_row, &b)) in
-            p0.iter_mut().zip(self.prev_emb.weight.value.chunks_exact(self.n_cos).zip(&self.prev_emb.bias.value))
-        {
-            *v = b + w_row.iter().copied().sum::<T>();
-        }
+        self.prev_emb.forward_into(cos0, 1, p0);
         LEAKY.apply(p0);
         let c0 = buf(c0, g);
         c0.fill(T::zero());
@@ -199,7 +233,7 @@ impl<T: Scalar> AiqnActor<T> {
         let rows = n_states * per_state;
         assert!(taus.len() >= rows * dims && out.len() >= rows * dims, "AIQN sample: buffers too small");
         let sc = scratch;
-        self.per_state(states, n_states, &mut sc.s, &mut sc.state_proj, &mut sc.p0, &mut sc.c0);
+        self.per_state(states, n_states, &mut sc.s, &mut sc.state_proj, &mut sc.cos0, &mut sc.p0, &mut sc.c0);
         // Step 0 once per state.
         let first = sc.gru_first.projection_mut(1, n_states, h);
         for (row, proj) in first.chunks_exact_mut(g).zip(sc.state_proj.chunks_exact(g)) {
@@ -233,7 +267,7 @@ impl<T: Scalar> AiqnActor<T> {
             // Feed the sampled coordinate back: its embedding and the state's projection.
             let prev = buf(&mut sc.tau_col, rows);
             for (p, r) in prev.iter_mut().zip(0..rows) {
-                *p = out[r * dims + d];
+                *p = self.prev_input(out[r * dims + d]);
             }
             let cos = buf(&mut sc.cos, rows * nc);
             self.cos.forward_into(prev, cos);
@@ -283,8 +317,7 @@ impl<T: Scalar> AiqnActor<T> {
         tr.row_state.clear();
         tr.row_state.extend_from_slice(row_state);
         buf(&mut tr.states, n_states * self.obs_dim).copy_from_slice(&states[..n_states * self.obs_dim]);
-        self.per_state(states, n_states, &mut tr.s, &mut tr.state_proj, &mut tr.p0, &mut tr.c0);
-        buf(&mut tr.ones, nc).fill(T::one());
+        self.per_state(states, n_states, &mut tr.s, &mut tr.state_proj, &mut tr.ones, &mut tr.p0, &mut tr.c0);
         // Step 0 once per state.
         let first = tr.gru_first.projection_mut(1, n_states, h);
         for (row, proj) in first.chunks_exact_mut(g).zip(tr.state_proj.chunks_exact(g)) {
@@ -301,7 +334,7 @@ impl<T: Scalar> AiqnActor<T> {
             let prev = buf(&mut tr.prev, rest * rows);
             for d in 1..dims {
                 for r in 0..rows {
-                    prev[(d - 1) * rows + r] = targets[r * dims + d - 1];
+                    prev[(d - 1) * rows + r] = self.prev_input(targets[r * dims + d - 1]);
                 }
             }
             let cos_prev = buf(&mut tr.cos_prev, rest * rows * nc);

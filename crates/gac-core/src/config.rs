@@ -62,6 +62,9 @@ pub struct GacConfig {
     pub actor_hidden: usize,
     /// Number of cosine features of a scalar, cos(pi i x) for i = 1..n.
     pub cosine_features: usize,
+    /// AIQN: how the previous action coordinate enters its cosine embedding (`signed`: keeps
+    /// the sign, this project's default; `reference`: cos(pi i a), even in a, as the authors').
+    pub prev_action_embedding: crate::actor::PrevActionEmbedding,
     /// Hidden width of the IQN actor's second layer.
     pub iqn_hidden: usize,
     /// Hidden sizes of each critic and of the value network.
@@ -111,6 +114,7 @@ impl Default for GacConfig {
             actor: ActorKind::Aiqn,
             actor_hidden: 400,
             cosine_features: 64,
+            prev_action_embedding: crate::actor::PrevActionEmbedding::Signed,
             iqn_hidden: 200,
             critic_hidden: vec![400, 300],
             samples: 32,

@@ -28,6 +28,12 @@ struct Buffers {
     critic_in: Vec<f32>,
     targets: Vec<f32>,
     eval: Evaluation,
+    actor: ActorBuffers,
+}
+
+/// Buffers of the actor step.
+#[derive(Default)]
+pub struct ActorBuffers {
     kept_rows: Vec<usize>,
     kept_actions: Vec<f32>,
     kept_adv: Vec<f64>,
@@ -130,6 +136,83 @@ impl Gac {
                 }
             }
         }
+    }
+
+    /// The actor half of an iteration, given the candidates' evaluation: keep those with
+    /// positive advantage, weight them, one quantile-loss step. Returns (kept fraction, loss);
+    /// the loss is NaN when nothing was kept and the step skipped.
+    pub fn actor_step(&mut self, states: &[f32], n: usize, eval: &Evaluation, ab: &mut ActorBuffers) -> (f64, f64) {
+        let cfg = self.cfg.clone();
+        let act = self.act_dim;
+        let c = cfg.samples + cfg.uniform_samples;
+        ab.kept_rows.clear();
+        ab.kept_actions.clear();
+        ab.kept_adv.clear();
+        for i in 0..n {
+            for j in 0..c {
+                let adv = eval.candidate_q[i * c + j] as f64 - eval.state_value[i] as f64;
+                if adv > 0.0 {
+                    ab.kept_rows.push(i);
+                    ab.kept_adv.push(adv);
+                    ab.kept_actions.extend_from_slice(&eval.candidates[(i * c + j) * act..(i * c + j + 1) * act]);
+                }
+            }
+        }
+        let kept = ab.kept_rows.len();
+
+        // Update the actor by the weighted quantile loss, one tau per (candidate, dimension);
+        // skipped when no candidate has positive advantage.
+        let mut actor_loss = f64::NAN;
+        if kept > 0 {
+            candidate_weights(
+                cfg.target,
+                cfg.weight_normalization,
+                cfg.reference_quirks,
+                &ab.kept_adv,
+                &ab.kept_rows,
+                n,
+                &mut ab.weights,
+            );
+            let normalizer = if cfg.reference_quirks && ab.weights.iter().all(|&w| w == 1.0) {
+                kept as f64
+            } else {
+                // Algorithm 2's 1/N over the minibatch when each state's weights sum to one.
+                match cfg.weight_normalization {
+                    WeightNormalization::PerState => n as f64,
+                    WeightNormalization::Batch => 1.0,
+                }
+            };
+            // One tau per (candidate, dimension), from the stream of the candidate's state.
+            ab.taus.clear();
+            let mut start = 0;
+            while start < kept {
+                let state = ab.kept_rows[start];
+                let end = start + ab.kept_rows[start..].iter().take_while(|&&r| r == state).count();
+                let mut rng = stream(self.seed, Purpose::ActorTaus, self.iteration, state as u64);
+                ab.taus.extend((0..(end - start) * act).map(|_| rng.random::<f32>()));
+                start = end;
+            }
+            ab.dpred.resize(kept * act, 0.0);
+            let (actor, states, rows, targets, taus) =
+                (&mut self.actor, states, &ab.kept_rows, &ab.kept_actions, &ab.taus);
+            let (weights, dpred) = (&ab.weights, &mut ab.dpred);
+            let threads = self.pool.current_num_threads();
+            actor_loss = self.pool.install(|| {
+                kernel::with_threads(threads, || {
+                    actor.zero_grad();
+                    let pred = actor.train_forward(states, n, rows, targets, taus);
+                    let loss =
+                        quantile_huber_loss(pred, targets, taus, weights, act, cfg.huber_kappa, normalizer, dpred);
+                    actor.train_backward(dpred);
+                    loss
+                })
+            });
+            if let Some(clip) = cfg.actor_grad_clip {
+                clip_grad_norm(&mut self.actor, clip);
+            }
+            self.actor_opt.step(&mut self.actor);
+        }
+        (kept as f64 / (n * c) as f64, actor_loss)
     }
 
     fn critic_input(states: &[f32], actions: &[f32], rows: usize, obs: usize, act: usize, out: &mut Vec<f32>) {
@@ -281,83 +364,11 @@ impl Agent for Gac {
         stats.push("critic_loss", l1 + l2);
         stats.push("value_loss", lv);
 
-        // Keep the candidates with positive advantage, min(Q1', Q2') > v'(s), and weight them by
-        // the target distribution (normalised over each state's kept candidates).
-        let c = cfg.samples + cfg.uniform_samples;
-        buf.kept_rows.clear();
-        buf.kept_actions.clear();
-        buf.kept_adv.clear();
-        for i in 0..n {
-            for j in 0..c {
-                let adv = buf.eval.candidate_q[i * c + j] as f64 - buf.eval.state_value[i] as f64;
-                if adv > 0.0 {
-                    buf.kept_rows.push(i);
-                    buf.kept_adv.push(adv);
-                    buf.kept_actions.extend_from_slice(&buf.eval.candidates[(i * c + j) * act..(i * c + j + 1) * act]);
-                }
-            }
-        }
-        let kept = buf.kept_rows.len();
-        stats.push("kept_fraction", kept as f64 / (n * c) as f64);
+        // Keep the candidates with positive advantage, min(Q1', Q2') > v'(s), weight them by the
+        // target distribution, and update the actor by the weighted quantile loss.
+        let (kept_fraction, actor_loss) = self.actor_step(&b.obs, n, &buf.eval, &mut buf.actor);
+        stats.push("kept_fraction", kept_fraction);
         stats.push("value_mean", buf.eval.state_value.iter().map(|&v| v as f64).sum::<f64>() / n as f64);
-
-        // Update the actor by the weighted quantile loss, one tau per (candidate, dimension);
-        // skipped when no candidate has positive advantage.
-        let mut actor_loss = f64::NAN;
-        if kept > 0 {
-            candidate_weights(
-                cfg.target,
-                cfg.weight_normalization,
-                cfg.reference_quirks,
-                &buf.kept_adv,
-                &buf.kept_rows,
-                n,
-                &mut buf.weights,
-            );
-            let normalizer = if cfg.reference_quirks && buf.weights.iter().all(|&w| w == 1.0) {
-                kept as f64
-            } else {
-                match cfg.weight_normalization {
-                    WeightNormalization::PerState => {
-                        let mut states_with = 0;
-                        let mut last = usize::MAX;
-                        for &r in &buf.kept_rows {
-                            if r != last {
-                                states_with += 1;
-                                last = r;
-                            }
-                        }
-                        states_with as f64
-                    }
-                    WeightNormalization::Batch => 1.0,
-                }
-            };
-            buf.taus.clear();
-            for i in 0..n {
-                let count = buf.kept_rows.iter().filter(|&&r| r == i).count();
-                let mut rng = stream(self.seed, Purpose::ActorTaus, it, i as u64);
-                buf.taus.extend((0..count * act).map(|_| rng.random::<f32>()));
-            }
-            buf.dpred.resize(kept * act, 0.0);
-            let (actor, states, rows, targets, taus) =
-                (&mut self.actor, &b.obs, &buf.kept_rows, &buf.kept_actions, &buf.taus);
-            let (weights, dpred) = (&buf.weights, &mut buf.dpred);
-            let threads = self.pool.current_num_threads();
-            actor_loss = self.pool.install(|| {
-                kernel::with_threads(threads, || {
-                    actor.zero_grad();
-                    let pred = actor.train_forward(states, n, rows, targets, taus);
-                    let loss =
-                        quantile_huber_loss(pred, targets, taus, weights, act, cfg.huber_kappa, normalizer, dpred);
-                    actor.train_backward(dpred);
-                    loss
-                })
-            });
-            if let Some(clip) = cfg.actor_grad_clip {
-                clip_grad_norm(&mut self.actor, clip);
-            }
-            self.actor_opt.step(&mut self.actor);
-        }
         stats.push("actor_loss", actor_loss);
 
         // Update the target networks: theta' <- tau theta + (1 - tau) theta'.

@@ -23,6 +23,7 @@ fn aiqn_training_forward_and_backward_match_pytorch() {
     let f = TensorFile::open(&path).unwrap();
     let get = |n: &str| f.get::<f32>(n, None).unwrap();
     let mut actor = AiqnActor::<f32>::new(5, 3, 8, 6, &mut rng(0));
+    actor.prev_embedding = gac_core::actor::PrevActionEmbedding::Reference;
     f.load_module("", &mut actor).unwrap_or_else(|e| panic!("{e}"));
     let rows: Vec<usize> = (0..4).collect();
     let pred = actor.train_forward(&get("state"), 4, &rows, &get("target_action"), &get("tau")).to_vec();
