@@ -1,6 +1,6 @@
 //! The generative actors: AIQN (autoregressive, the paper's GAC actor) and IQN.
 //!
-//! Both map a state and a vector of quantile levels tau ~ U([0,1]^D) to an action in [-1, 1]^D.
+//! Both map a state and a vector of quantile levels tau ~ U(\[0,1\]^D) to an action in [-1, 1]^D.
 //! Two passes matter:
 //! * **sampling** (inference, the delayed actor): feeds back its own outputs dimension by
 //!   dimension; it only reads the weights, so threads share one actor and bring their own
@@ -736,8 +736,9 @@ impl<T: Scalar> Module<T> for IqnActor<T> {
     }
 }
 
-/// Either generative actor, behind one interface.
+/// Either generative actor, behind one interface (few and long-lived, so not boxed).
 #[derive(Clone, Debug)]
+#[allow(clippy::large_enum_variant)]
 pub enum Actor<T> {
     Aiqn(AiqnActor<T>),
     Iqn(IqnActor<T>),

@@ -208,6 +208,10 @@ impl ReplayBuffer {
     pub fn is_full(&self) -> bool {
         self.len == self.capacity
     }
+    /// Slot the next push writes; once full, also the oldest transition's slot.
+    pub fn next_slot(&self) -> usize {
+        self.next
+    }
     pub fn capacity(&self) -> usize {
         self.capacity
     }

@@ -48,6 +48,9 @@ struct BlockScratch {
     sorted: Vec<f32>,
 }
 
+/// One block's scratch and its slices of the outputs (value target, v'(s), candidates, Q).
+type BlockTask<'a> = (usize, ((((&'a mut BlockScratch, &'a mut [f32]), &'a mut [f32]), &'a mut [f32]), &'a mut [f32]));
+
 /// Owns the per-block scratch, reused across iterations.
 #[derive(Default)]
 pub struct Sampler {
@@ -111,10 +114,7 @@ impl Sampler {
             .zip(out.candidates.chunks_mut(block * c * dims))
             .zip(out.candidate_q.chunks_mut(block * c))
             .enumerate();
-        let run = |(b, ((((scratch, value_target), state_value), candidates), candidate_q)): (
-            usize,
-            ((((&mut BlockScratch, &mut [f32]), &mut [f32]), &mut [f32]), &mut [f32]),
-        )| {
+        let run = |(b, ((((scratch, value_target), state_value), candidates), candidate_q)): BlockTask<'_>| {
             let first = b * block;
             let m = value_target.len();
             let s = &states[first * obs..(first + m) * obs];

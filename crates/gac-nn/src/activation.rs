@@ -32,7 +32,7 @@ impl Activation {
                     }
                 })
             }
-            Activation::Tanh => x.iter_mut().for_each(|v| *v = v.tanh()),
+            Activation::Tanh => x.iter_mut().for_each(|v| *v = v.tanh_act()),
         }
     }
 

@@ -85,11 +85,6 @@ impl<T: Scalar> GruCache<T> {
     }
 }
 
-#[inline]
-fn sigmoid<T: Scalar>(x: T) -> T {
-    T::one() / (T::one() + (-x).exp())
-}
-
 impl<T: Scalar> Gru<T> {
     /// `name` prefixes the PyTorch names: `gru` gives `gru.weight_ih_l0`, ... Initialised
     /// U(-1/sqrt(H), 1/sqrt(H)) as PyTorch does.
@@ -218,20 +213,24 @@ impl<T: Scalar> Gru<T> {
             let gi_t = &c.gi[t * rows * g..(t + 1) * rows * g];
             let h_next = &mut h_next[..bh];
             for b in 0..rows {
-                let gi_row = &gi_t[b * g..(b + 1) * g];
-                let gh_row = &c.gh[b * g..(b + 1) * g];
+                let (gi_r, rest) = gi_t[b * g..(b + 1) * g].split_at(hd);
+                let (gi_z, gi_n) = rest.split_at(hd);
+                let (gh_r, rest) = c.gh[b * g..(b + 1) * g].split_at(hd);
+                let (gh_z, gh_n) = rest.split_at(hd);
                 let o = gate_off + b * hd;
+                let (rs, zs, ns, ghns) =
+                    (&mut c.r[o..o + hd], &mut c.z[o..o + hd], &mut c.n[o..o + hd], &mut c.ghn[o..o + hd]);
+                let (hp, hn) = (&h_prev[b * hd..(b + 1) * hd], &mut h_next[b * hd..(b + 1) * hd]);
+                // Straight-line arithmetic over j, so the compiler vectorises the whole gate.
                 for j in 0..hd {
-                    let r = sigmoid(gi_row[j] + gh_row[j]);
-                    let z = sigmoid(gi_row[hd + j] + gh_row[hd + j]);
-                    let ghn = gh_row[2 * hd + j];
-                    let n = (gi_row[2 * hd + j] + r * ghn).tanh();
-                    let hp = h_prev[b * hd + j];
-                    h_next[b * hd + j] = (T::one() - z) * n + z * hp;
-                    c.r[o + j] = r;
-                    c.z[o + j] = z;
-                    c.n[o + j] = n;
-                    c.ghn[o + j] = ghn;
+                    let r = (gi_r[j] + gh_r[j]).sigmoid();
+                    let z = (gi_z[j] + gh_z[j]).sigmoid();
+                    let n = (gi_n[j] + r * gh_n[j]).tanh_act();
+                    hn[j] = (T::one() - z) * n + z * hp[j];
+                    rs[j] = r;
+                    zs[j] = z;
+                    ns[j] = n;
+                    ghns[j] = gh_n[j];
                 }
             }
         }

@@ -18,6 +18,7 @@ pub mod gru;
 pub mod io;
 pub mod kernel;
 pub mod linear;
+pub mod math;
 pub mod mlp;
 pub mod param;
 pub mod scalar;

@@ -20,6 +20,10 @@ pub trait Scalar:
 
     fn of(x: f64) -> Self;
     fn as_f64(self) -> f64;
+    /// tanh for the layers: vectorisable polynomial for f32 ([`crate::math`]), std for f64.
+    fn tanh_act(self) -> Self;
+    /// 1 / (1 + e^-x), likewise.
+    fn sigmoid(self) -> Self;
 
     /// `c (+)= a * b` through the kernel selected for this type; see [`crate::kernel::matmul`].
     fn matmul_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, accumulate: bool);
@@ -36,6 +40,14 @@ impl Scalar for f32 {
     fn as_f64(self) -> f64 {
         self as f64
     }
+    #[inline(always)]
+    fn tanh_act(self) -> Self {
+        crate::math::tanh_f32(self)
+    }
+    #[inline(always)]
+    fn sigmoid(self) -> Self {
+        crate::math::sigmoid_f32(self)
+    }
     fn matmul_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, accumulate: bool) {
         crate::kernel::matmul_f32(c, a, b, accumulate)
     }
@@ -51,6 +63,14 @@ impl Scalar for f64 {
     #[inline]
     fn as_f64(self) -> f64 {
         self
+    }
+    #[inline]
+    fn tanh_act(self) -> Self {
+        self.tanh()
+    }
+    #[inline]
+    fn sigmoid(self) -> Self {
+        1.0 / (1.0 + (-self).exp())
     }
     fn matmul_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, accumulate: bool) {
         crate::kernel::matmul_generic(c, a, b, accumulate)

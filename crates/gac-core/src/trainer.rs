@@ -1,0 +1,328 @@
+//! The environment loop shared by GAC and TD3: act, store, learn, evaluate.
+//!
+//! Semantics follow gymnasium: only `terminated` is stored in replay (a time-limit cut still
+//! bootstraps), and the env is reset on `terminated || truncated`. Agents work in `[-1, 1]`;
+//! the loop maps actions onto the env's bounds with [`BoxSpace::from_unit`] and stores the
+//! `[-1, 1]` action.
+//!
+//! Reproducibility: training episode `e` starts with `reset(stream_seed(seed, EnvReset, e, 0))`,
+//! warm-up action `t` comes from `(seed, Explore, t, 1)`, and evaluation episode `i` (of every
+//! evaluation) from `reset(stream_seed(seed, Eval, i, 0))`. With the agent's own counter-keyed
+//! streams, the trainer's whole random state is its counters, which is what lets
+//! [`crate::checkpoint`] resume bit-identically.
+//!
+//! Global thread settings ([`crate::config::TrainConfig::threads`]) are left to the caller:
+//! they are process-wide, and a library loop should not change them behind a test's back.
+
+use std::fmt;
+use std::ops::ControlFlow;
+
+use rand::RngExt;
+
+use crate::agent::{Agent, UpdateStats};
+use crate::config::TrainConfig;
+use crate::env::{BoxSpace, Env, EnvError};
+use crate::replay::{ReplayBuffer, ReplayError};
+use crate::rng::{stream, stream_seed, Purpose};
+
+/// What [`Trainer::run`] reports as it goes.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Event<'a> {
+    /// A training episode ended (terminated or truncated) at environment step `step` (the count
+    /// of steps done, this one included). The trainer is at an episode boundary here, the place
+    /// for a bit-identical checkpoint.
+    EpisodeEnd { step: u64, episode: u64, ret: f64, length: u64 },
+    /// One agent update, the `iteration`-th (counted from 1), during environment step `step`.
+    Update { step: u64, iteration: u64, stats: &'a UpdateStats },
+    /// An evaluation after `step` environment steps.
+    Eval { step: u64, result: &'a EvalResult },
+}
+
+/// Returns of deterministic-policy episodes on the evaluation env.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalResult {
+    pub mean_return: f64,
+    pub returns: Vec<f64>,
+    pub lengths: Vec<u64>,
+}
+
+/// Why the loop stopped with an error.
+#[derive(Debug)]
+pub enum TrainError {
+    Env(EnvError),
+    Replay(ReplayError),
+    /// The agent and the envs disagree (dimensions, unbounded action space, ...).
+    Setup(String),
+}
+
+impl fmt::Display for TrainError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            TrainError::Env(e) => write!(f, "environment: {e}"),
+            TrainError::Replay(e) => write!(f, "replay buffer: {e}"),
+            TrainError::Setup(msg) => write!(f, "trainer setup: {msg}"),
+        }
+    }
+}
+
+impl std::error::Error for TrainError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            TrainError::Env(e) => Some(e),
+            TrainError::Replay(e) => Some(e),
+            TrainError::Setup(_) => None,
+        }
+    }
+}
+
+impl From<EnvError> for TrainError {
+    fn from(e: EnvError) -> Self {
+        TrainError::Env(e)
+    }
+}
+
+impl From<ReplayError> for TrainError {
+    fn from(e: ReplayError) -> Self {
+        TrainError::Replay(e)
+    }
+}
+
+/// The training episode in progress.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub(crate) struct EpisodeState {
+    /// The current observation; `None` at an episode boundary (the next step resets first).
+    pub obs: Option<Vec<f32>>,
+    pub ret: f64,
+    pub length: u64,
+}
+
+/// The loop's whole state: agent, envs, replay and the counters that key every random stream.
+/// `agent` and `replay` are public for inspection and experiments; pushing into `replay` by hand
+/// breaks the bit-identical resume of a mid-episode checkpoint (it replays the last transitions).
+pub struct Trainer<A: Agent> {
+    pub agent: A,
+    env: Box<dyn Env>,
+    eval_env: Box<dyn Env>,
+    pub replay: ReplayBuffer,
+    cfg: TrainConfig,
+    step: u64,
+    episode: u64,
+    pub(crate) current: EpisodeState,
+    action_space: BoxSpace,
+    // Scratch, so that a step does not allocate for the action.
+    unit_action: Vec<f32>,
+    env_action: Vec<f64>,
+}
+
+/// Observations cross into the learner as f32, the networks' precision.
+fn to_f32(x: &[f64]) -> Vec<f32> {
+    x.iter().map(|&v| v as f32).collect()
+}
+
+impl<A: Agent> Trainer<A> {
+    /// Checks that the agent and both envs agree on dimensions and that the action space is
+    /// bounded (the `[-1, 1]` map needs finite bounds), and allocates the replay buffer.
+    pub fn new(agent: A, env: Box<dyn Env>, eval_env: Box<dyn Env>, cfg: TrainConfig) -> Result<Self, TrainError> {
+        let (od, ad) = (agent.obs_dim(), agent.act_dim());
+        for (what, e) in [("training", &env), ("evaluation", &eval_env)] {
+            let (eo, ea) = (e.observation_space().dim(), e.action_space().dim());
+            if (eo, ea) != (od, ad) {
+                return Err(TrainError::Setup(format!(
+                    "{what} env {} has obs/action dims {eo}/{ea}, the {} agent {od}/{ad}",
+                    e.id(),
+                    agent.name()
+                )));
+            }
+            if !e.action_space().is_bounded() {
+                return Err(TrainError::Setup(format!(
+                    "{what} env {} has an unbounded action space {:?}; agents act in [-1, 1] and need finite bounds",
+                    e.id(),
+                    e.action_space()
+                )));
+            }
+        }
+        if env.action_space() != eval_env.action_space() {
+            return Err(TrainError::Setup(format!(
+                "training and evaluation envs have different action spaces: {:?} vs {:?}",
+                env.action_space(),
+                eval_env.action_space()
+            )));
+        }
+        let replay = ReplayBuffer::new(cfg.replay_capacity, od, ad)?;
+        let action_space = env.action_space().clone();
+        Ok(Self {
+            agent,
+            env,
+            eval_env,
+            replay,
+            cfg,
+            step: 0,
+            episode: 0,
+            current: EpisodeState::default(),
+            action_space,
+            unit_action: vec![0.0; ad],
+            env_action: vec![0.0; ad],
+        })
+    }
+
+    /// Environment steps done.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    /// Training episodes finished (also the index of the episode in progress or next).
+    pub fn episode(&self) -> u64 {
+        self.episode
+    }
+
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    pub fn env(&self) -> &dyn Env {
+        &*self.env
+    }
+
+    pub fn eval_env(&self) -> &dyn Env {
+        &*self.eval_env
+    }
+
+    /// True between episodes: a checkpoint taken now needs no env state to resume exactly.
+    pub fn at_episode_boundary(&self) -> bool {
+        self.current.obs.is_none()
+    }
+
+    /// Return and length so far of the training episode in progress (0 and 0 at a boundary).
+    pub fn episode_progress(&self) -> (f64, u64) {
+        (self.current.ret, self.current.length)
+    }
+
+    /// The reset seed of training episode `e`; checkpoint resume replays with it.
+    pub fn train_reset_seed(&self, e: u64) -> u64 {
+        stream_seed(self.cfg.seed, Purpose::EnvReset, e, 0)
+    }
+
+    /// The reset seed of the `i`-th episode of every evaluation: a different purpose from
+    /// training, so evaluation never replays a training start, and independent of when the
+    /// evaluation happens, so every evaluation sees the same episodes.
+    pub fn eval_reset_seed(&self, i: u64) -> u64 {
+        stream_seed(self.cfg.seed, Purpose::Eval, i, 0)
+    }
+
+    pub(crate) fn set_counters(&mut self, step: u64, episode: u64, current: EpisodeState) {
+        self.step = step;
+        self.episode = episode;
+        self.current = current;
+    }
+
+    pub(crate) fn env_mut(&mut self) -> &mut dyn Env {
+        &mut *self.env
+    }
+
+    /// Runs environment steps until `until_step` are done in total or `on_event` returns
+    /// `Break`. A `Break` takes effect at the end of the current environment step (after its
+    /// updates, episode bookkeeping and evaluation), so the trainer always stops in a state it
+    /// could have reached without the break: a checkpoint then resumes exactly. Breaking on
+    /// [`Event::EpisodeEnd`] stops at an episode boundary.
+    pub fn run(
+        &mut self,
+        until_step: u64,
+        on_event: &mut dyn FnMut(&Event<'_>) -> ControlFlow<()>,
+    ) -> Result<(), TrainError> {
+        while self.step < until_step {
+            let stop = self.env_step(on_event)?;
+            if stop {
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    /// One environment step with its updates; returns whether a callback asked to stop.
+    fn env_step(&mut self, on_event: &mut dyn FnMut(&Event<'_>) -> ControlFlow<()>) -> Result<bool, TrainError> {
+        let mut stop = false;
+        let obs = match self.current.obs.take() {
+            Some(obs) => obs,
+            None => {
+                let seed = self.train_reset_seed(self.episode);
+                self.current = EpisodeState::default();
+                to_f32(&self.env.reset(Some(seed))?)
+            }
+        };
+        let t = self.step;
+        if t < self.cfg.warmup_steps {
+            let mut rng = stream(self.cfg.seed, Purpose::Explore, t, 1);
+            for a in &mut self.unit_action {
+                *a = rng.random_range(-1.0f32..=1.0);
+            }
+        } else {
+            self.agent.explore(&obs, t, &mut self.unit_action);
+        }
+        self.action_space.from_unit(&self.unit_action, &mut self.env_action);
+        let s = self.env.step(&self.env_action)?;
+        let next_obs = to_f32(&s.obs);
+        self.replay.push(&obs, &self.unit_action, s.reward as f32, &next_obs, s.terminated);
+        self.step += 1;
+        self.current.ret += s.reward;
+        self.current.length += 1;
+
+        if t >= self.cfg.warmup_steps {
+            for _ in 0..self.cfg.updates_per_step {
+                let stats = self.agent.update(&self.replay);
+                let ev = Event::Update { step: self.step, iteration: self.agent.iterations(), stats: &stats };
+                stop |= on_event(&ev).is_break();
+            }
+        }
+
+        if s.terminated || s.truncated {
+            let ev = Event::EpisodeEnd {
+                step: self.step,
+                episode: self.episode,
+                ret: self.current.ret,
+                length: self.current.length,
+            };
+            self.episode += 1;
+            self.current = EpisodeState::default();
+            stop |= on_event(&ev).is_break();
+        } else {
+            self.current.obs = Some(next_obs);
+        }
+
+        if self.cfg.eval_every > 0 && self.step % self.cfg.eval_every == 0 {
+            let result = self.evaluate(self.cfg.eval_episodes)?;
+            stop |= on_event(&Event::Eval { step: self.step, result: &result }).is_break();
+        }
+        Ok(stop)
+    }
+
+    /// `episodes` episodes of the deterministic policy on the evaluation env, episode `i` reset
+    /// with [`Trainer::eval_reset_seed`]`(i)`. Touches neither the training env nor any
+    /// counter, so evaluating does not change the training run. An env must end its episodes
+    /// (gymnasium's time limits do), or this does not return.
+    pub fn evaluate(&mut self, episodes: usize) -> Result<EvalResult, EnvError> {
+        let ad = self.agent.act_dim();
+        let mut unit = vec![0.0f32; ad];
+        let mut action = vec![0.0f64; ad];
+        let mut returns = Vec::with_capacity(episodes);
+        let mut lengths = Vec::with_capacity(episodes);
+        for i in 0..episodes {
+            let mut obs = to_f32(&self.eval_env.reset(Some(self.eval_reset_seed(i as u64)))?);
+            let (mut ret, mut len) = (0.0, 0u64);
+            loop {
+                self.agent.predict(&obs, 1, true, &mut unit);
+                self.action_space.from_unit(&unit, &mut action);
+                let s = self.eval_env.step(&action)?;
+                ret += s.reward;
+                len += 1;
+                if s.terminated || s.truncated {
+                    break;
+                }
+                obs = to_f32(&s.obs);
+            }
+            returns.push(ret);
+            lengths.push(len);
+        }
+        let mean_return = if episodes == 0 { f64::NAN } else { returns.iter().sum::<f64>() / episodes as f64 };
+        Ok(EvalResult { mean_return, returns, lengths })
+    }
+}

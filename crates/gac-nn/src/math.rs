@@ -1,0 +1,87 @@
+//! Vectorisable f32 exp, sigmoid and tanh.
+//!
+//! libm's scalar `tanhf`/`expf` took about 40% of a GRU-heavy iteration; these are straight-line
+//! arithmetic (no calls, no branches), so the compiler vectorises the gate loops that use them.
+//! Errors against f64 are checked in the tests below (a few ulp).
+
+#![allow(clippy::excessive_precision)] // coefficients as published
+
+/// e^x for f32, Cephes-style: x = n ln2 + r with |r| <= ln2 / 2, a degree-6 polynomial for
+/// e^r, and 2^n put into the exponent bits. Clamped to [-87, 88] (no denormals, no inf).
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E + 0.5).floor();
+    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let r2 = r * r;
+    let p = (((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1)
+        * r
+        + 5.000_000_1e-1)
+        * r2
+        + r
+        + 1.0;
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    p * scale
+}
+
+/// 1 / (1 + e^-x).
+#[inline(always)]
+pub fn sigmoid_f32(x: f32) -> f32 {
+    1.0 / (1.0 + exp_f32(-x))
+}
+
+/// tanh as a rational function of x (odd degree-13 numerator, degree-6 denominator, as in
+/// Eigen), clamped where tanh is 1 in f32.
+#[inline(always)]
+pub fn tanh_f32(x: f32) -> f32 {
+    let x = x.clamp(-7.905_311, 7.905_311);
+    let x2 = x * x;
+    let mut p = -2.760_768_5e-16f32;
+    p = p * x2 + 2.000_187_9e-13;
+    p = p * x2 - 8.604_671_5e-11;
+    p = p * x2 + 5.122_297e-8;
+    p = p * x2 + 1.485_722_4e-5;
+    p = p * x2 + 6.372_619_3e-4;
+    p = p * x2 + 4.893_524_6e-3;
+    p *= x;
+    let mut q = 1.198_258_4e-6f32;
+    q = q * x2 + 1.185_347_1e-4;
+    q = q * x2 + 2.268_434_6e-3;
+    q = q * x2 + 4.893_525_2e-3;
+    p / q
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid() -> impl Iterator<Item = f32> {
+        (-200_000..=200_000).map(|i| i as f32 * 1e-4)
+    }
+
+    #[test]
+    fn exp_is_accurate_to_a_few_ulp() {
+        for x in grid().chain([-86.0, -50.0, 30.0, 87.5]) {
+            let want = (x as f64).exp();
+            let rel = ((exp_f32(x) as f64 - want) / want).abs();
+            assert!(rel < 4e-7, "exp({x}): rel error {rel}");
+        }
+        assert!(exp_f32(-1000.0) >= 0.0 && exp_f32(-1000.0) < 1e-37);
+        assert!(exp_f32(1000.0).is_finite());
+    }
+
+    #[test]
+    fn sigmoid_and_tanh_are_accurate() {
+        for x in grid() {
+            let s = 1.0 / (1.0 + (-(x as f64)).exp());
+            assert!((sigmoid_f32(x) as f64 - s).abs() < 2e-7, "sigmoid({x})");
+            let t = (x as f64).tanh();
+            let err = (tanh_f32(x) as f64 - t).abs();
+            // Absolute error within 8 f32 ulp of 1, relative error tight near 0 (tanh x ~ x).
+            assert!(err < 5e-7 && err <= 1e-6 * t.abs() + 3e-8, "tanh({x}): {err}");
+        }
+        assert_eq!(tanh_f32(50.0), 1.0f32.min(tanh_f32(50.0)));
+        assert!((tanh_f32(-50.0) + 1.0).abs() < 1e-6 && tanh_f32(f32::MAX) <= 1.0);
+    }
+}
