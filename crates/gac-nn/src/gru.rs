@@ -221,17 +221,7 @@ impl<T: Scalar> Gru<T> {
                 let (rs, zs, ns, ghns) =
                     (&mut c.r[o..o + hd], &mut c.z[o..o + hd], &mut c.n[o..o + hd], &mut c.ghn[o..o + hd]);
                 let (hp, hn) = (&h_prev[b * hd..(b + 1) * hd], &mut h_next[b * hd..(b + 1) * hd]);
-                // Straight-line arithmetic over j, so the compiler vectorises the whole gate.
-                for j in 0..hd {
-                    let r = (gi_r[j] + gh_r[j]).sigmoid();
-                    let z = (gi_z[j] + gh_z[j]).sigmoid();
-                    let n = (gi_n[j] + r * gh_n[j]).tanh_act();
-                    hn[j] = (T::one() - z) * n + z * hp[j];
-                    rs[j] = r;
-                    zs[j] = z;
-                    ns[j] = n;
-                    ghns[j] = gh_n[j];
-                }
+                gate_row(gi_r, gi_z, gi_n, gh_r, gh_z, gh_n, hp, rs, zs, ns, ghns, hn);
             }
         }
     }
@@ -353,6 +343,40 @@ impl<T: Scalar> Gru<T> {
             );
         }
         add_column_sums(&mut self.bias_hh.grad, &c.dgh[..steps * rows * g]);
+    }
+}
+
+/// The gates of one row. A function of its own so that its slice arguments are known not to
+/// alias (they come from different buffers of one struct, which the compiler cannot see inside
+/// the caller): the loop is straight-line arithmetic and vectorises.
+#[inline(never)]
+fn gate_row<T: Scalar>(
+    gi_r: &[T],
+    gi_z: &[T],
+    gi_n: &[T],
+    gh_r: &[T],
+    gh_z: &[T],
+    gh_n: &[T],
+    hp: &[T],
+    rs: &mut [T],
+    zs: &mut [T],
+    ns: &mut [T],
+    ghns: &mut [T],
+    hn: &mut [T],
+) {
+    let hd = hp.len();
+    let (gi_r, gi_z, gi_n, gh_r, gh_z, gh_n) =
+        (&gi_r[..hd], &gi_z[..hd], &gi_n[..hd], &gh_r[..hd], &gh_z[..hd], &gh_n[..hd]);
+    let (rs, zs, ns, ghns, hn) = (&mut rs[..hd], &mut zs[..hd], &mut ns[..hd], &mut ghns[..hd], &mut hn[..hd]);
+    for j in 0..hd {
+        let r = (gi_r[j] + gh_r[j]).sigmoid();
+        let z = (gi_z[j] + gh_z[j]).sigmoid();
+        let n = (gi_n[j] + r * gh_n[j]).tanh_act();
+        hn[j] = (T::one() - z) * n + z * hp[j];
+        rs[j] = r;
+        zs[j] = z;
+        ns[j] = n;
+        ghns[j] = gh_n[j];
     }
 }
 

@@ -8,11 +8,16 @@
 
 /// e^x for f32, Cephes-style: x = n ln2 + r with |r| <= ln2 / 2, a degree-6 polynomial for
 /// e^r, and 2^n put into the exponent bits. Clamped to [-87, 88] (no denormals, no inf).
+///
+/// n is rounded with the 1.5 * 2^23 trick and moved to the exponent with integer arithmetic,
+/// so there is no float-to-int conversion (Rust's saturating `as` does not vectorise well).
 #[inline(always)]
 pub fn exp_f32(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
-    let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + 0.5).floor();
+    const MAGIC: f32 = 12_582_912.0;
+    let x = x.max(-87.0).min(88.0);
+    let t = x * LOG2E + MAGIC;
+    let n = t - MAGIC;
     let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
     let r2 = r * r;
     let p = (((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1)
@@ -21,7 +26,8 @@ pub fn exp_f32(x: f32) -> f32 {
         * r2
         + r
         + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    let n_int = t.to_bits().wrapping_sub(MAGIC.to_bits());
+    let scale = f32::from_bits(n_int.wrapping_add(127) << 23);
     p * scale
 }
 
@@ -35,7 +41,7 @@ pub fn sigmoid_f32(x: f32) -> f32 {
 /// Eigen), clamped where tanh is 1 in f32.
 #[inline(always)]
 pub fn tanh_f32(x: f32) -> f32 {
-    let x = x.clamp(-7.905_311, 7.905_311);
+    let x = x.max(-7.905_311).min(7.905_311);
     let x2 = x * x;
     let mut p = -2.760_768_5e-16f32;
     p = p * x2 + 2.000_187_9e-13;
