@@ -260,16 +260,18 @@ impl Config {
         }
     }
 
-    /// Smaller actor and fewer samples, so that an iteration costs about five TD3 updates.
+    /// Smaller networks, fewer samples and a smaller minibatch, so that an iteration at Hopper
+    /// sizes costs about five TD3 updates (measured: 26 ms against 5.2 ms per TD3 update of the
+    /// default `Td3Config`, one thread each; BENCHMARKS.md).
     pub fn fast() -> Self {
         let mut c = Self::paper();
         c.gac.actor_hidden = 128;
         c.gac.cosine_features = 32;
         c.gac.iqn_hidden = 128;
         c.gac.critic_hidden = vec![256, 256];
-        c.gac.samples = 16;
-        c.gac.uniform_samples = 16;
-        c.gac.batch_size = 128;
+        c.gac.samples = 8;
+        c.gac.uniform_samples = 8;
+        c.gac.batch_size = 64;
         c.gac.actor_lr = 3e-4;
         c
     }
