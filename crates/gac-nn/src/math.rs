@@ -15,6 +15,7 @@
 pub fn exp_f32(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const MAGIC: f32 = 12_582_912.0;
+    #[allow(clippy::manual_clamp)] // max/min, unlike clamp, maps NaN to a bound and vectorises
     let x = x.max(-87.0).min(88.0);
     let t = x * LOG2E + MAGIC;
     let n = t - MAGIC;
@@ -41,6 +42,7 @@ pub fn sigmoid_f32(x: f32) -> f32 {
 /// Eigen), clamped where tanh is 1 in f32.
 #[inline(always)]
 pub fn tanh_f32(x: f32) -> f32 {
+    #[allow(clippy::manual_clamp)]
     let x = x.max(-7.905_311).min(7.905_311);
     let x2 = x * x;
     let mut p = -2.760_768_5e-16f32;
