@@ -97,7 +97,10 @@ pub struct GacConfig {
     pub candidate_noise_clip: f64,
     /// Half-width of the uniform noise added to stored actions before the critic fit (0: none).
     pub critic_action_noise: f64,
-    /// Huber threshold kappa of the quantile loss.
+    /// Huber threshold kappa of the quantile loss (the reference's 1). Actions live in [-1, 1],
+    /// so with kappa = 1 nearly every error is in the quadratic branch and the actor learns
+    /// expectiles rather than quantiles, which smooths a multi-modal target between its modes;
+    /// a small kappa (0.01) gives quantiles (measured in tests/gac.rs, correlated bandit).
     pub huber_kappa: f64,
     /// Std of the Gaussian exploration noise added to the actor's sample when acting.
     pub exploration_noise: f64,
