@@ -1,0 +1,341 @@
+//! A gymnasium environment as a gac [`Env`].
+//!
+//! Translation only: `reset(seed)` is gymnasium's `reset(seed=...)`, `step` returns gymnasium's
+//! `terminated` and `truncated` as they are, observations and actions cross as float64 numpy
+//! arrays (flattened; actions reshaped to the action space's shape). Every Python exception
+//! becomes an [`EnvError::Backend`] carrying the exception's type and message, with the fix
+//! spelled out where there is one (a missing package). Nothing here panics.
+//!
+//! The env holds a `Py<PyAny>` and attaches to the interpreter for each call, so it is `Send`:
+//! the trainer may move it to another thread. Wrap it in [`gac_core::env::Checked`] (as
+//! [`make_env`] does) to turn a NaN in an observation into [`EnvError::NonFinite`].
+
+use gac_core::env::{BoxSpace, Checked, Env, EnvError, Step};
+use numpy::{PyArray1, PyArrayMethods};
+use pyo3::exceptions::PyImportError;
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyTuple};
+
+/// A gymnasium environment with Box observation and action spaces.
+pub struct GymEnv {
+    env: Py<PyAny>,
+    numpy: Py<PyModule>,
+    id: String,
+    observation_space: BoxSpace,
+    action_space: BoxSpace,
+    /// The action space's shape (MuJoCo's are 1-D; others may not be).
+    action_shape: Vec<usize>,
+    /// Before the first reset and after an episode ended.
+    needs_reset: bool,
+}
+
+impl std::fmt::Debug for GymEnv {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GymEnv")
+            .field("id", &self.id)
+            .field("observation_space", &self.observation_space)
+            .field("action_space", &self.action_space)
+            .finish_non_exhaustive()
+    }
+}
+
+/// A Python thread state kept alive for the life of an OS thread that Python did not create.
+///
+/// Attaching from such a thread otherwise creates and destroys a thread state on every call
+/// (`PyGILState_Ensure` / `PyGILState_Release` with a count back to zero), which costs about
+/// 5 us per attach and roughly doubles the bridge's cost on a cheap env such as
+/// InvertedPendulum-v5 (`examples/bridge_overhead.rs`). Holding one `PyGILState_Ensure` per
+/// thread, with the GIL released, makes later attaches find the thread state and only take the
+/// GIL.
+struct KeptThreadState {
+    gstate: pyo3::ffi::PyGILState_STATE,
+    tstate: *mut pyo3::ffi::PyThreadState,
+}
+
+impl Drop for KeptThreadState {
+    fn drop(&mut self) {
+        // SAFETY: on the thread that made it (thread-local), which does not hold the GIL here
+        // (it is dropped at thread exit, outside any attach); skipped once Python is gone.
+        unsafe {
+            if pyo3::ffi::Py_IsInitialized() != 0 {
+                pyo3::ffi::PyEval_RestoreThread(self.tstate);
+                pyo3::ffi::PyGILState_Release(self.gstate);
+            }
+        }
+    }
+}
+
+thread_local! {
+    static KEPT_THREAD_STATE: std::cell::RefCell<Option<KeptThreadState>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Gives this thread a lasting Python thread state if it has none (see [`KeptThreadState`]).
+fn keep_thread_state() {
+    // SAFETY: these calls may be made from any thread once Python is initialised; the thread
+    // has no thread state, so it holds no GIL, and the Ensure/SaveThread pair leaves it so.
+    unsafe {
+        use pyo3::ffi;
+        if ffi::Py_IsInitialized() == 0 || !ffi::PyGILState_GetThisThreadState().is_null() {
+            return;
+        }
+        let _ = KEPT_THREAD_STATE.try_with(|kept| {
+            let mut kept = kept.borrow_mut();
+            if kept.is_none() {
+                let gstate = ffi::PyGILState_Ensure();
+                let tstate = ffi::PyEval_SaveThread();
+                *kept = Some(KeptThreadState { gstate, tstate });
+            }
+        });
+    }
+}
+
+/// Runs `f` attached to the interpreter (starting it first in the embedded build), with
+/// Python errors turned into [`EnvError::Backend`] messages prefixed by `context`.
+pub(crate) fn with_python<R>(context: &str, f: impl FnOnce(Python<'_>) -> PyResult<R>) -> Result<R, EnvError> {
+    #[cfg(feature = "embed")]
+    crate::embed::ensure_initialized().map_err(|e| EnvError::Backend(format!("{context}: {e}")))?;
+    keep_thread_state();
+    Python::try_attach(|py| f(py).map_err(|e| python_error(py, context, &e))).unwrap_or_else(|| {
+        Err(EnvError::Backend(format!(
+            "{context}: the Python interpreter is not running (build with gac-py's `embed` feature to start it from Rust)"
+        )))
+    })
+}
+
+/// `Type: message` of a Python exception, with install instructions for a missing package.
+pub(crate) fn python_error(py: Python<'_>, context: &str, err: &PyErr) -> EnvError {
+    let value = err.value(py);
+    let type_name = value.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "Exception".into());
+    let message = value.str().map(|s| s.to_string()).unwrap_or_default();
+    let executable = py
+        .import("sys")
+        .and_then(|sys| sys.getattr("executable"))
+        .and_then(|e| e.extract::<String>())
+        .unwrap_or_else(|_| "python".into());
+    if err.is_instance_of::<PyImportError>(py) {
+        let module: Option<String> = value.getattr("name").ok().and_then(|n| n.extract().ok());
+        let top = module.as_deref().map(|m| m.split('.').next().unwrap_or(m).to_string());
+        return EnvError::Backend(match top {
+            Some(package) if crate::BRIDGE_PACKAGES.contains(&package.as_str()) => format!(
+                "{context}: the Python package `{package}` is missing for {executable} ({type_name}: {message}). {}",
+                crate::install_hint(&executable)
+            ),
+            Some(package) => format!(
+                "{context}: the Python module `{package}` is missing for {executable} ({type_name}: {message}); \
+                 install the package that provides it, e.g. `{executable} -m pip install {package}`"
+            ),
+            None => format!("{context}: {type_name}: {message} (Python {executable})"),
+        });
+    }
+    if type_name == "DependencyNotInstalled" {
+        return EnvError::Backend(format!("{context}: {type_name}: {message} {}", crate::install_hint(&executable)));
+    }
+    EnvError::Backend(format!("{context}: {type_name}: {message}"))
+}
+
+/// `np.ascontiguousarray(x, dtype=np.float64).ravel()` as a Vec; the fast path reads a 1-D
+/// float64 array directly.
+fn to_f64_vec<'py>(numpy: &Bound<'py, PyModule>, x: &Bound<'py, PyAny>) -> PyResult<Vec<f64>> {
+    if let Ok(a) = x.cast::<PyArray1<f64>>() {
+        if let Ok(slice) = a.readonly().as_slice() {
+            return Ok(slice.to_vec());
+        }
+    }
+    let kwargs = PyDict::new(numpy.py());
+    kwargs.set_item("dtype", numpy.getattr("float64")?)?;
+    let flat = numpy.call_method("ascontiguousarray", (x,), Some(&kwargs))?.call_method0("ravel")?;
+    let a = flat.cast_into::<PyArray1<f64>>()?;
+    let v = a.readonly().as_slice().map(<[f64]>::to_vec);
+    v.map_err(|e| pyo3::exceptions::PyValueError::new_err(format!("reading an array: {e}")))
+}
+
+/// A gymnasium Box space as a [`BoxSpace`] and its shape; any other space is an error naming it.
+fn box_space<'py>(
+    numpy: &Bound<'py, PyModule>,
+    box_type: &Bound<'py, PyAny>,
+    space: &Bound<'py, PyAny>,
+    what: &str,
+) -> PyResult<Result<(BoxSpace, Vec<usize>), String>> {
+    if !space.is_instance(box_type)? {
+        let repr = space.repr().map(|r| r.to_string()).unwrap_or_else(|_| "?".into());
+        let kind = space.get_type().name().map(|n| n.to_string()).unwrap_or_default();
+        return Ok(Err(format!(
+            "its {what} space is {repr} ({kind}); the bridge needs gymnasium.spaces.Box observation and action spaces \
+             (gac learns continuous control)"
+        )));
+    }
+    let shape: Vec<usize> = space.getattr("shape")?.extract()?;
+    let low = to_f64_vec(numpy, &space.getattr("low")?)?;
+    let high = to_f64_vec(numpy, &space.getattr("high")?)?;
+    Ok(BoxSpace::new(low, high).map(|b| (b, shape)).map_err(|e| format!("its {what} space: {e}")))
+}
+
+impl GymEnv {
+    /// `gymnasium.make(id)`: a registered environment with its default wrappers (time limit,
+    /// order enforcing, passive checker), exactly as a Python loop would get it.
+    pub fn make(id: &str) -> Result<Self, EnvError> {
+        let context = format!("gymnasium.make({id:?})");
+        let env = with_python(&context, |py| {
+            py.import("numpy")?;
+            let gym = py.import("gymnasium")?;
+            Ok(gym.call_method1("make", (id,))?.unbind())
+        })?;
+        Self::from_python_with_id(env, Some(id.to_string()))
+    }
+
+    /// Wraps an existing Python environment object (a gymnasium `Env`, possibly wrapped); the
+    /// id is its `spec.id`, or its class name.
+    pub fn from_python(env: Py<PyAny>) -> Result<Self, EnvError> {
+        Self::from_python_with_id(env, None)
+    }
+
+    fn from_python_with_id(env: Py<PyAny>, id: Option<String>) -> Result<Self, EnvError> {
+        let context = id.as_deref().map(|i| format!("gymnasium env {i:?}")).unwrap_or_else(|| "gymnasium env".into());
+        let built = with_python(&context, |py| {
+            let numpy = py.import("numpy")?;
+            let spaces = py.import("gymnasium.spaces")?;
+            let box_type = spaces.getattr("Box")?;
+            let e = env.bind(py);
+            let id = match id.clone() {
+                Some(id) => id,
+                None => {
+                    let spec = e.getattr("spec").ok().filter(|s| !s.is_none());
+                    match spec.and_then(|s| s.getattr("id").ok()).and_then(|i| i.extract::<String>().ok()) {
+                        Some(id) => id,
+                        None => e.get_type().name()?.to_string(),
+                    }
+                }
+            };
+            let obs = box_space(&numpy, &box_type, &e.getattr("observation_space")?, "observation")?;
+            let act = box_space(&numpy, &box_type, &e.getattr("action_space")?, "action")?;
+            Ok((id, numpy.unbind(), obs, act))
+        });
+        let (id, numpy, obs, act) = match built {
+            Ok(b) => b,
+            Err(e) => {
+                close(&env);
+                return Err(e);
+            }
+        };
+        let spaces = obs.and_then(|(o, _)| act.map(|(a, shape)| (o, a, shape)));
+        let (observation_space, action_space, action_shape) = match spaces {
+            Ok(s) => s,
+            Err(msg) => {
+                close(&env);
+                return Err(EnvError::InvalidConfig(format!("{id}: {msg}")));
+            }
+        };
+        if !action_space.is_bounded() {
+            close(&env);
+            return Err(EnvError::InvalidConfig(format!(
+                "{id}: its action space {action_space:?} is unbounded; gac maps actions onto finite bounds"
+            )));
+        }
+        Ok(Self { env, numpy, id, observation_space, action_space, action_shape, needs_reset: true })
+    }
+
+    /// The Python environment object.
+    pub fn python_env(&self) -> &Py<PyAny> {
+        &self.env
+    }
+}
+
+/// `env.close()`, ignoring errors (a failed close must not hide the error that led to it).
+fn close(env: &Py<PyAny>) {
+    let _ = Python::try_attach(|py| env.bind(py).call_method0("close").map(|_| ()));
+}
+
+impl Drop for GymEnv {
+    fn drop(&mut self) {
+        close(&self.env);
+    }
+}
+
+/// Unpacks `(obs, info)` or `(obs, reward, terminated, truncated, info)`.
+fn tuple_of<'py>(x: Bound<'py, PyAny>, n: usize, call: &str) -> PyResult<Bound<'py, PyTuple>> {
+    let t = x.cast_into::<PyTuple>().map_err(|e| {
+        pyo3::exceptions::PyTypeError::new_err(format!("{call} returned {}, not a tuple", e.into_inner()))
+    })?;
+    if t.len() != n {
+        return Err(pyo3::exceptions::PyTypeError::new_err(format!(
+            "{call} returned {} values; gymnasium's API returns {n}",
+            t.len()
+        )));
+    }
+    Ok(t)
+}
+
+impl Env for GymEnv {
+    fn id(&self) -> &str {
+        &self.id
+    }
+
+    fn observation_space(&self) -> &BoxSpace {
+        &self.observation_space
+    }
+
+    fn action_space(&self) -> &BoxSpace {
+        &self.action_space
+    }
+
+    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
+        let context = format!("{}: reset", self.id);
+        let obs = with_python(&context, |py| {
+            let kwargs = PyDict::new(py);
+            if let Some(seed) = seed {
+                kwargs.set_item("seed", seed)?;
+            }
+            let out = self.env.bind(py).call_method(pyo3::intern!(py, "reset"), (), Some(&kwargs))?;
+            let t = tuple_of(out, 2, "reset")?;
+            to_f64_vec(self.numpy.bind(py), &t.get_item(0)?)
+        })?;
+        self.needs_reset = false;
+        Ok(obs)
+    }
+
+    fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
+        let expected = self.action_space.dim();
+        if action.len() != expected {
+            return Err(EnvError::ActionShape { expected, got: action.len() });
+        }
+        if self.needs_reset {
+            return Err(EnvError::NotReset);
+        }
+        let context = format!("{}: step", self.id);
+        let shape = &self.action_shape;
+        let step = with_python(&context, |py| {
+            let mut a = PyArray1::from_slice(py, action).into_any();
+            if shape.len() != 1 {
+                a = a.call_method1(pyo3::intern!(py, "reshape"), (PyTuple::new(py, shape)?,))?;
+            }
+            let out = self.env.bind(py).call_method1(pyo3::intern!(py, "step"), (a,))?;
+            let t = tuple_of(out, 5, "step")?;
+            Ok(Step {
+                obs: to_f64_vec(self.numpy.bind(py), &t.get_item(0)?)?,
+                reward: t.get_item(1)?.extract::<f64>()?,
+                terminated: t.get_item(2)?.is_truthy()?,
+                truncated: t.get_item(3)?.is_truthy()?,
+            })
+        });
+        match step {
+            Ok(s) => {
+                self.needs_reset = s.terminated || s.truncated;
+                Ok(s)
+            }
+            Err(e) => {
+                // The env's state is unknown after an exception: a reset must come first.
+                self.needs_reset = true;
+                Err(e)
+            }
+        }
+    }
+}
+
+/// An environment by id, pure-Rust first (`gac_core::envs::KNOWN_IDS`, no Python involved), then
+/// gymnasium, wrapped in [`Checked`] either way.
+pub fn make_env(id: &str) -> Result<Box<dyn Env>, EnvError> {
+    if gac_core::envs::KNOWN_IDS.contains(&id) {
+        return gac_core::envs::make(id);
+    }
+    Ok(Box::new(Checked::new(GymEnv::make(id)?)))
+}

@@ -1,0 +1,663 @@
+//! The training program behind `examples/hopper.rs` (feature `cli`): GAC or TD3 on a gymnasium
+//! environment through the bridge, or on a pure-Rust env, with a progress bar, a CSV log, a
+//! learning-curve PNG, a checkpoint at every evaluation, Ctrl-C handling and bit-identical
+//! `--resume`.
+//!
+//! Files under `--out` (default `runs/<env>-<algo>-<seed>`):
+//! - `config.toml`: the run's whole configuration;
+//! - `progress.csv`: one row per training episode (its return and length, the mean of each
+//!   update statistic over the episode's updates) and one per evaluation (`eval_return`), with
+//!   `step`, `steps_per_s` (since the previous row) and `wall_clock_s` (across resumes);
+//!   the statistic columns carry the agent's own `UpdateStats` names;
+//! - `curve.png`: training-episode returns and evaluation returns against steps, redrawn after
+//!   each evaluation;
+//! - `checkpoint.safetensors`: everything needed to continue exactly (`gac_core::checkpoint`),
+//!   written atomically after each evaluation, on Ctrl-C and at the end.
+//!
+//! Ctrl-C once: stop at the end of the current episode, save, exit with status 130. Twice: stop
+//! after the current step (a mid-episode checkpoint, which resume replays exactly). Three times:
+//! exit at once without saving.
+
+use std::fs::File;
+use std::ops::ControlFlow;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+use clap::{Parser, ValueEnum};
+use gac_core::agent::Agent;
+use gac_core::checkpoint::{self, Checkpoint};
+use gac_core::config::{Algorithm, Config};
+use gac_core::env::Env;
+use gac_core::gac::Gac;
+use gac_core::replay::ReplayBuffer;
+use gac_core::td3::Td3;
+use gac_core::trainer::{Event, Trainer};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+/// Train GAC (or TD3) on a gymnasium MuJoCo task through the Python bridge, or on a pure-Rust
+/// environment. Defaults: GAC, the `fast` preset, Hopper-v5, 1,000,000 steps (the paper's
+/// budget), seed 0, evaluation every 5000 steps over 10 episodes.
+#[derive(Parser, Debug, Clone, Default)]
+#[command(name = "hopper", version)]
+pub struct Args {
+    /// Environment: a gymnasium id with Box spaces (Hopper-v5, Walker2d-v5, HalfCheetah-v5, Ant-v5,
+    /// Humanoid-v5, Swimmer-v5, InvertedPendulum-v5, ...) or a pure-Rust one (Pendulum-v1, ...)
+    /// [default: Hopper-v5; on --resume, the checkpoint's]
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Algorithm [default: gac]
+    #[arg(long, value_enum)]
+    pub algo: Option<AlgoArg>,
+    /// Configuration preset: fast or paper [default: fast]
+    #[arg(long, conflicts_with = "config")]
+    pub preset: Option<String>,
+    /// A TOML configuration file (as written to <out>/config.toml), instead of a preset.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Environment steps in total [default: 1000000, or the config's train.total_steps]
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Seed of everything: networks, exploration, replay sampling, environment resets [default: 0]
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Threads for products and the sampler (0: all cores) [default: the config's, 0]
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Output folder [default: runs/<env>-<algo>-<seed>]
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue bit-identically from <out>/checkpoint.safetensors (its config, env and seed).
+    #[arg(long)]
+    pub resume: bool,
+    /// Evaluate (and checkpoint) every this many steps [default: 5000]
+    #[arg(long)]
+    pub eval_every: Option<u64>,
+    /// Evaluation episodes, with seeds distinct from training [default: 10]
+    #[arg(long)]
+    pub eval_episodes: Option<usize>,
+    /// Uniform-random steps before learning starts [default: the preset's, 10000]
+    #[arg(long)]
+    pub warmup: Option<u64>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum AlgoArg {
+    Gac,
+    Td3,
+}
+
+impl From<AlgoArg> for Algorithm {
+    fn from(a: AlgoArg) -> Self {
+        match a {
+            AlgoArg::Gac => Algorithm::Gac,
+            AlgoArg::Td3 => Algorithm::Td3,
+        }
+    }
+}
+
+fn algo_name(a: Algorithm) -> &'static str {
+    match a {
+        Algorithm::Gac => "gac",
+        Algorithm::Td3 => "td3",
+    }
+}
+
+pub const DEFAULT_ENV: &str = "Hopper-v5";
+pub const CHECKPOINT: &str = "checkpoint.safetensors";
+pub const CSV: &str = "progress.csv";
+pub const CURVE: &str = "curve.png";
+/// The log's partial sums of the episode in progress at the last checkpoint, so that a resumed
+/// run writes the same CSV rows as an uninterrupted one.
+pub const LOG_STATE: &str = "progress.state";
+
+/// Exit status after Ctrl-C (128 + SIGINT), checkpoint saved.
+pub const INTERRUPTED: u8 = 130;
+
+/// Parses the command line and runs; for `fn main`.
+pub fn main() -> ExitCode {
+    let args = Args::parse();
+    match run(&args) {
+        Ok(Outcome::Finished { .. }) => ExitCode::SUCCESS,
+        Ok(Outcome::Interrupted { .. }) => ExitCode::from(INTERRUPTED),
+        Err(msg) => {
+            eprintln!("error: {msg}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// How a run ended (errors aside).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Outcome {
+    /// The step target was reached; the checkpoint holds the final state.
+    Finished { step: u64 },
+    /// Stopped by Ctrl-C; the checkpoint holds the state at `step`.
+    Interrupted { step: u64 },
+}
+
+/// Everything a run needs, resolved from the flags or the checkpoint.
+struct Plan {
+    env_id: String,
+    config: Config,
+    out: PathBuf,
+    until: u64,
+    resume: Option<Checkpoint>,
+}
+
+fn plan(args: &Args) -> Result<Plan, String> {
+    let default_out =
+        |env: &str, algo: Algorithm, seed: u64| PathBuf::from("runs").join(format!("{env}-{}-{seed}", algo_name(algo)));
+    if args.resume {
+        let given: Vec<&str> = [
+            ("--preset", args.preset.is_some()),
+            ("--config", args.config.is_some()),
+            ("--eval-every", args.eval_every.is_some()),
+            ("--eval-episodes", args.eval_episodes.is_some()),
+            ("--warmup", args.warmup.is_some()),
+        ]
+        .into_iter()
+        .filter_map(|(name, set)| set.then_some(name))
+        .collect();
+        if !given.is_empty() {
+            return Err(format!(
+                "--resume continues the checkpoint's run exactly, with its stored configuration, so {} cannot be \
+                 given; --steps sets a new target",
+                given.join(", ")
+            ));
+        }
+        let env = args.env.clone().unwrap_or_else(|| DEFAULT_ENV.to_string());
+        let algo = args.algo.map_or(Algorithm::Gac, Algorithm::from);
+        let out = args.out.clone().unwrap_or_else(|| default_out(&env, algo, args.seed.unwrap_or(0)));
+        let path = out.join(CHECKPOINT);
+        if !path.exists() {
+            return Err(format!("--resume: there is no checkpoint at {} (pass the run's --out)", path.display()));
+        }
+        let ckpt = Checkpoint::open(&path).map_err(|e| e.to_string())?;
+        let file = gac_nn::io::TensorFile::open(&path).map_err(|e| e.to_string())?;
+        let saved_env = file.meta("trainer.env_id").unwrap_or(DEFAULT_ENV).to_string();
+        drop(file);
+        let mut config = ckpt.config().clone();
+        let mismatch = |flag: &str, given: String, saved: String| {
+            Err(format!("{flag} {given}: the checkpoint in {} has {saved}", out.display()))
+        };
+        if args.env.as_ref().is_some_and(|e| *e != saved_env) {
+            return mismatch("--env", env, saved_env);
+        }
+        if args.algo.is_some_and(|a| Algorithm::from(a) != config.algorithm) {
+            return mismatch("--algo", algo_name(algo).into(), algo_name(config.algorithm).into());
+        }
+        if args.seed.is_some_and(|s| s != config.train.seed) {
+            return mismatch("--seed", args.seed.unwrap_or(0).to_string(), config.train.seed.to_string());
+        }
+        // Threads change how fast, not what: products split into fixed blocks. (A different
+        // count may still change float rounding of threaded products; keep it for exactness.)
+        if let Some(n) = args.threads {
+            config.train.threads = n;
+        }
+        let until = args.steps.unwrap_or(config.train.total_steps);
+        return Ok(Plan { env_id: saved_env, config, out, until, resume: Some(ckpt) });
+    }
+
+    let mut config = match (&args.config, &args.preset) {
+        (Some(path), _) => Config::load(path).map_err(|e| e.to_string())?,
+        (None, preset) => Config::preset(preset.as_deref().unwrap_or("fast")).map_err(|e| e.to_string())?,
+    };
+    if let Some(a) = args.algo {
+        config.algorithm = a.into();
+    }
+    let t = &mut config.train;
+    if let Some(s) = args.steps {
+        t.total_steps = s;
+    }
+    if let Some(s) = args.seed {
+        t.seed = s;
+    }
+    if let Some(n) = args.threads {
+        t.threads = n;
+    }
+    if let Some(n) = args.eval_every {
+        t.eval_every = n;
+    }
+    if let Some(n) = args.eval_episodes {
+        t.eval_episodes = n;
+    }
+    if let Some(n) = args.warmup {
+        t.warmup_steps = n;
+    }
+    config.validate().map_err(|e| e.to_string())?;
+    let env_id = args.env.clone().unwrap_or_else(|| DEFAULT_ENV.to_string());
+    let out = args.out.clone().unwrap_or_else(|| default_out(&env_id, config.algorithm, config.train.seed));
+    if out.join(CHECKPOINT).exists() {
+        return Err(format!(
+            "{} already holds a run's checkpoint: continue it with --resume --out {0}, or choose another --out",
+            out.display()
+        ));
+    }
+    let until = config.train.total_steps;
+    Ok(Plan { env_id, config, out, until, resume: None })
+}
+
+/// Runs the whole program; `Err` is a message for the user.
+pub fn run(args: &Args) -> Result<Outcome, String> {
+    let plan = plan(args)?;
+    let python = !gac_core::envs::KNOWN_IDS.contains(&plan.env_id.as_str());
+    if python {
+        crate::embed::reexec_if_wrong_libpython().map_err(|e| e.to_string())?;
+        let interp = crate::setup().map_err(|e| e.to_string())?;
+        eprintln!("gac: Python {} at {}", interp.version, interp.executable);
+    }
+    std::fs::create_dir_all(&plan.out).map_err(|e| format!("creating {}: {e}", plan.out.display()))?;
+    if plan.resume.is_none() {
+        let path = plan.out.join("config.toml");
+        plan.config.save(&path).map_err(|e| format!("writing {}: {e}", path.display()))?;
+    }
+    let make = |what: &str| {
+        crate::make_env(&plan.env_id).map_err(|e| format!("making the {what} environment {}: {e}", plan.env_id))
+    };
+    let (env, eval_env) = (make("training")?, make("evaluation")?);
+    let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
+    let c = &plan.config;
+    gac_nn::kernel::set_threads(c.train.threads);
+    match c.algorithm {
+        Algorithm::Gac => {
+            let new = || Gac::new(od, ad, &c.gac, c.train.seed, c.train.threads);
+            let names = stat_names(new(), c.gac.batch_size, od, ad);
+            train(&plan, new(), env, eval_env, names)
+        }
+        Algorithm::Td3 => {
+            let new = || Td3::new(od, ad, &c.td3, c.train.seed);
+            let names = stat_names(new(), c.td3.batch_size, od, ad);
+            train(&plan, new(), env, eval_env, names)
+        }
+    }
+}
+
+/// The names of an agent's update statistics, from one update of a throwaway agent on a replay
+/// of zeros (the `Agent` trait does not list them).
+fn stat_names<A: Agent>(mut agent: A, batch: usize, od: usize, ad: usize) -> Vec<&'static str> {
+    let Ok(mut rb) = ReplayBuffer::new(batch.max(1), od, ad) else { return Vec::new() };
+    let (o, a) = (vec![0.0f32; od], vec![0.0f32; ad]);
+    for _ in 0..batch.max(1) {
+        rb.push(&o, &a, 0.0, &o, false);
+    }
+    agent.update(&rb).values.iter().map(|(n, _)| *n).collect()
+}
+
+/// Ctrl-C presses since the current run started; the handler is installed once per process.
+fn interrupt_counter() -> &'static AtomicUsize {
+    static INTERRUPTS: AtomicUsize = AtomicUsize::new(0);
+    static HANDLER: std::sync::Once = std::sync::Once::new();
+    HANDLER.call_once(|| {
+        let handler = ctrlc::set_handler(|| match INTERRUPTS.fetch_add(1, Ordering::SeqCst) {
+            0 => eprintln!(
+                "\ngac: Ctrl-C: stopping at the end of this episode and saving a checkpoint (again: stop after this step)"
+            ),
+            1 => eprintln!("\ngac: Ctrl-C: stopping after this step (again: exit without saving)"),
+            _ => std::process::exit(i32::from(INTERRUPTED)),
+        });
+        if let Err(e) = handler {
+            eprintln!("gac: warning: cannot handle Ctrl-C ({e}); interrupting will lose the work since the last checkpoint");
+        }
+    });
+    &INTERRUPTS
+}
+
+/// Why a `Trainer::run` call returned early.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Stop {
+    Evaluated,
+    Interrupted,
+}
+
+fn train<A: Agent>(
+    plan: &Plan,
+    agent: A,
+    env: Box<dyn Env>,
+    eval_env: Box<dyn Env>,
+    stat_names: Vec<&'static str>,
+) -> Result<Outcome, String> {
+    let ckpt_path = plan.out.join(CHECKPOINT);
+    let csv_path = plan.out.join(CSV);
+    let curve_path = plan.out.join(CURVE);
+    let config = &plan.config;
+    let mut trainer = match &plan.resume {
+        Some(ckpt) => ckpt.restore(agent, env, eval_env).map_err(|e| e.to_string())?,
+        None => Trainer::new(agent, env, eval_env, config.train.clone()).map_err(|e| e.to_string())?,
+    };
+    let start_step = trainer.step();
+    let mut log = Log::open(&csv_path, stat_names, start_step, plan.resume.is_some())?;
+    if plan.resume.is_some() {
+        log.load_state(&plan.out.join(LOG_STATE), start_step);
+    }
+    let title =
+        format!("{} on {} (seed {})", algo_name(config.algorithm).to_uppercase(), plan.env_id, config.train.seed);
+
+    let interrupts = interrupt_counter();
+    interrupts.store(0, Ordering::SeqCst);
+
+    let bar = ProgressBar::with_draw_target(Some(plan.until), ProgressDrawTarget::stderr_with_hz(4));
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{wide_bar:.cyan/blue}] {human_pos}/{human_len} steps  {rate}  eval {msg}  ETA {eta}",
+        )
+        .expect("a valid template")
+        .with_key("rate", |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+            let _ = write!(w, "{:.0} steps/s", s.per_sec());
+        })
+        .progress_chars("=> "),
+    );
+    bar.set_position(start_step);
+    bar.reset_eta();
+    bar.set_message(log.last_eval.map_or("-".to_string(), |r| format!("{r:.1}")));
+    if start_step > 0 {
+        bar.suspend(|| eprintln!("gac: resumed {} at step {start_step}", ckpt_path.display()));
+    }
+
+    let state_path = plan.out.join(LOG_STATE);
+    let save = |trainer: &Trainer<A>, log: &Log| -> Result<(), String> {
+        checkpoint::save(&ckpt_path, trainer, config).map_err(|e| format!("saving the checkpoint: {e}"))?;
+        log.save_state(&state_path, trainer.step())
+    };
+    let mut error: Option<String> = None;
+    let status = loop {
+        if trainer.step() >= plan.until {
+            break None;
+        }
+        let mut stop = None;
+        let result = trainer.run(plan.until, &mut |ev| {
+            match ev {
+                Event::Update { step, stats, .. } => {
+                    log.add_stats(stats);
+                    bar.set_position(*step);
+                    if interrupts.load(Ordering::SeqCst) >= 2 {
+                        stop = Some(Stop::Interrupted);
+                    }
+                }
+                Event::EpisodeEnd { step, episode, ret, length } => {
+                    bar.set_position(*step);
+                    if let Err(e) = log.episode(*step, *episode, *ret, *length) {
+                        error.get_or_insert(e);
+                    }
+                    if interrupts.load(Ordering::SeqCst) >= 1 {
+                        stop = Some(Stop::Interrupted);
+                    }
+                }
+                Event::Eval { step, result } => {
+                    bar.set_position(*step);
+                    bar.set_message(format!("{:.1}", result.mean_return));
+                    if let Err(e) = log.eval(*step, result.mean_return) {
+                        error.get_or_insert(e);
+                    }
+                    bar.suspend(|| {
+                        eprintln!(
+                            "step {step:>9}: evaluation return {:9.2} (min {:.1}, max {:.1}, {} episodes)",
+                            result.mean_return,
+                            result.returns.iter().copied().fold(f64::INFINITY, f64::min),
+                            result.returns.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                            result.returns.len()
+                        )
+                    });
+                    if let Err(e) = log.plot(&curve_path, &title) {
+                        bar.suspend(|| eprintln!("gac: warning: drawing {}: {e}", curve_path.display()));
+                    }
+                    stop.get_or_insert(Stop::Evaluated);
+                }
+            }
+            if stop.is_some() || error.is_some() {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        });
+        if let Err(e) = result {
+            bar.abandon();
+            return Err(format!(
+                "training stopped at step {}: {e} (the last checkpoint, if any, is in {})",
+                trainer.step(),
+                ckpt_path.display()
+            ));
+        }
+        if let Some(e) = error.take() {
+            bar.abandon();
+            return Err(e);
+        }
+        match stop {
+            // A checkpoint at every evaluation; an interrupt that arrived during one stops here.
+            Some(Stop::Evaluated) => {
+                save(&trainer, &log)?;
+                if interrupts.load(Ordering::SeqCst) >= 1 {
+                    break Some(Stop::Interrupted);
+                }
+            }
+            Some(Stop::Interrupted) => {
+                save(&trainer, &log)?;
+                break Some(Stop::Interrupted);
+            }
+            None => {}
+        }
+    };
+    log.flush()?;
+    if status.is_none() {
+        save(&trainer, &log)?;
+    }
+    bar.abandon();
+    let summary = format!(
+        "{} steps (episode {}), last evaluation return {}; {} / {} / {}",
+        trainer.step(),
+        trainer.episode(),
+        log.last_eval.map_or("-".into(), |r| format!("{r:.2}")),
+        csv_path.display(),
+        curve_path.display(),
+        ckpt_path.display()
+    );
+    match status {
+        Some(_) => {
+            eprintln!("gac: interrupted at {summary}\ncontinue with: --resume --out {}", plan.out.display());
+            Ok(Outcome::Interrupted { step: trainer.step() })
+        }
+        None => {
+            eprintln!("gac: done: {summary}");
+            Ok(Outcome::Finished { step: trainer.step() })
+        }
+    }
+}
+
+/// The CSV log and the curve's data.
+struct Log {
+    writer: csv::Writer<File>,
+    /// Statistic columns, in the file's order.
+    stat_names: Vec<String>,
+    sums: Vec<(f64, u64)>,
+    /// Training returns and evaluation returns so far, for the curve.
+    episodes: Vec<(u64, f64)>,
+    evals: Vec<(u64, f64)>,
+    last_eval: Option<f64>,
+    wall_offset: f64,
+    started: Instant,
+    last_row: (u64, Instant),
+}
+
+const FIXED: [&str; 7] =
+    ["step", "wall_clock_s", "steps_per_s", "episode", "episode_return", "episode_length", "eval_return"];
+
+impl Log {
+    /// A new log, or on resume the existing one cut back to the rows up to `start_step` (rows
+    /// written after the checkpoint belong to work that is being redone).
+    fn open(path: &Path, stat_names: Vec<&'static str>, start_step: u64, resume: bool) -> Result<Self, String> {
+        let io = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+        let mut names: Vec<String> = stat_names.iter().map(|s| s.to_string()).collect();
+        let mut kept: Vec<csv::StringRecord> = Vec::new();
+        if resume && path.exists() {
+            let mut reader = csv::Reader::from_path(path).map_err(|e| io(&e))?;
+            let header = reader.headers().map_err(|e| io(&e))?.clone();
+            if header.iter().take(FIXED.len()).ne(FIXED.iter().copied()) {
+                return Err(format!("{}: not a progress log of this program (header {header:?})", path.display()));
+            }
+            names = header.iter().skip(FIXED.len()).map(str::to_string).collect();
+            for rec in reader.records() {
+                let rec = rec.map_err(|e| io(&e))?;
+                if rec.get(0).and_then(|s| s.parse::<u64>().ok()).is_some_and(|s| s <= start_step) {
+                    kept.push(rec);
+                }
+            }
+        }
+        let file = File::create(path).map_err(|e| io(&e))?;
+        let mut writer = csv::Writer::from_writer(file);
+        let header: Vec<&str> = FIXED.iter().copied().chain(names.iter().map(String::as_str)).collect();
+        writer.write_record(&header).map_err(|e| io(&e))?;
+        let mut log = Self {
+            writer,
+            sums: vec![(0.0, 0); names.len()],
+            stat_names: names,
+            episodes: Vec::new(),
+            evals: Vec::new(),
+            last_eval: None,
+            wall_offset: 0.0,
+            started: Instant::now(),
+            last_row: (start_step, Instant::now()),
+        };
+        for rec in &kept {
+            log.writer.write_record(rec).map_err(|e| io(&e))?;
+            let num = |i: usize| rec.get(i).and_then(|s| s.parse::<f64>().ok());
+            let step = rec.get(0).and_then(|s| s.parse::<u64>().ok()).unwrap_or(0);
+            if let Some(w) = num(1) {
+                log.wall_offset = w;
+            }
+            if let Some(r) = num(4) {
+                log.episodes.push((step, r));
+            }
+            if let Some(r) = num(6) {
+                log.evals.push((step, r));
+                log.last_eval = Some(r);
+            }
+        }
+        log.writer.flush().map_err(|e| io(&e))?;
+        Ok(log)
+    }
+
+    /// Writes the statistic sums of the episode in progress (exact: `{}` round-trips an f64).
+    fn save_state(&self, path: &Path, step: u64) -> Result<(), String> {
+        let mut text = format!("{step}\n");
+        for (name, (sum, n)) in self.stat_names.iter().zip(&self.sums) {
+            text.push_str(&format!("{name} {sum} {n}\n"));
+        }
+        gac_nn::io::atomic_write(path, text.as_bytes()).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Restores the sums saved with the checkpoint at `step` (anything else is ignored: the
+    /// episode's row then averages over the updates after the resume only).
+    fn load_state(&mut self, path: &Path, step: u64) {
+        let Ok(text) = std::fs::read_to_string(path) else { return };
+        let mut lines = text.lines();
+        if lines.next().and_then(|l| l.parse::<u64>().ok()) != Some(step) {
+            return;
+        }
+        for line in lines {
+            let mut parts = line.split(' ');
+            let (Some(name), Some(sum), Some(n)) = (parts.next(), parts.next(), parts.next()) else { continue };
+            if let (Some(i), Ok(sum), Ok(n)) =
+                (self.stat_names.iter().position(|s| s == name), sum.parse::<f64>(), n.parse::<u64>())
+            {
+                self.sums[i] = (sum, n);
+            }
+        }
+    }
+
+    fn add_stats(&mut self, stats: &gac_core::agent::UpdateStats) {
+        for (i, name) in self.stat_names.iter().enumerate() {
+            if let Some(v) = stats.get(name).filter(|v| v.is_finite()) {
+                self.sums[i].0 += v;
+                self.sums[i].1 += 1;
+            }
+        }
+    }
+
+    /// `step, wall_clock_s, steps_per_s`, and the interval restarted.
+    fn timing(&mut self, step: u64) -> [String; 3] {
+        let now = Instant::now();
+        let dt = now.duration_since(self.last_row.1).max(Duration::from_micros(1)).as_secs_f64();
+        let rate = step.saturating_sub(self.last_row.0) as f64 / dt;
+        self.last_row = (step, now);
+        let wall = self.wall_offset + self.started.elapsed().as_secs_f64();
+        [step.to_string(), format!("{wall:.3}"), format!("{rate:.1}")]
+    }
+
+    fn write(&mut self, row: Vec<String>) -> Result<(), String> {
+        self.writer.write_record(&row).map_err(|e| format!("writing the progress log: {e}"))?;
+        self.writer.flush().map_err(|e| format!("writing the progress log: {e}"))
+    }
+
+    fn episode(&mut self, step: u64, episode: u64, ret: f64, length: u64) -> Result<(), String> {
+        let mut row: Vec<String> = self.timing(step).into();
+        row.extend([episode.to_string(), format!("{ret}"), length.to_string(), String::new()]);
+        for s in &mut self.sums {
+            row.push(if s.1 > 0 { format!("{}", s.0 / s.1 as f64) } else { String::new() });
+            *s = (0.0, 0);
+        }
+        self.episodes.push((step, ret));
+        self.write(row)
+    }
+
+    fn eval(&mut self, step: u64, mean_return: f64) -> Result<(), String> {
+        let mut row: Vec<String> = self.timing(step).into();
+        row.extend([String::new(), String::new(), String::new(), format!("{mean_return}")]);
+        row.extend(std::iter::repeat_n(String::new(), self.stat_names.len()));
+        self.evals.push((step, mean_return));
+        self.last_eval = Some(mean_return);
+        self.write(row)
+    }
+
+    fn flush(&mut self) -> Result<(), String> {
+        self.writer.flush().map_err(|e| format!("writing the progress log: {e}"))
+    }
+
+    /// Redraws the learning curve into a temporary file and renames it over `path`.
+    fn plot(&self, path: &Path, title: &str) -> Result<(), Box<dyn std::error::Error>> {
+        use plotters::prelude::*;
+        let tmp = path.with_extension("tmp.png");
+        {
+            let root = BitMapBackend::new(&tmp, (1000, 600)).into_drawing_area();
+            root.fill(&WHITE)?;
+            let x_max = self.episodes.iter().chain(&self.evals).map(|p| p.0).max().unwrap_or(1).max(1) as f64;
+            let ys = self.episodes.iter().chain(&self.evals).map(|p| p.1).filter(|y| y.is_finite());
+            let (lo, hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), y| (lo.min(y), hi.max(y)));
+            let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (0.0, 1.0) };
+            let pad = ((hi - lo) * 0.05).max(1e-6);
+            let mut chart = ChartBuilder::on(&root)
+                .caption(title, ("sans-serif", 22))
+                .margin(15)
+                .x_label_area_size(45)
+                .y_label_area_size(70)
+                .build_cartesian_2d(0.0..x_max * 1.02, (lo - pad)..(hi + pad))?;
+            chart
+                .configure_mesh()
+                .light_line_style(BLACK.mix(0.04))
+                .x_label_formatter(&|x| format!("{x:.0}"))
+                .x_desc("environment steps")
+                .y_desc("return")
+                .draw()?;
+            let episodes = self.episodes.iter().map(|&(s, r)| (s as f64, r));
+            chart
+                .draw_series(episodes.map(|p| Circle::new(p, 2, RGBColor(120, 150, 200).mix(0.5).filled())))?
+                .label("training episode")
+                .legend(|(x, y)| Circle::new((x + 10, y), 3, RGBColor(120, 150, 200).filled()));
+            let evals: Vec<(f64, f64)> = self.evals.iter().map(|&(s, r)| (s as f64, r)).collect();
+            chart
+                .draw_series(LineSeries::new(evals.iter().copied(), RGBColor(200, 60, 30).stroke_width(3)))?
+                .label("evaluation (mean)")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(200, 60, 30).stroke_width(3)));
+            chart.draw_series(evals.iter().map(|&p| Circle::new(p, 4, RGBColor(200, 60, 30).filled())))?;
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperLeft)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK.mix(0.3))
+                .draw()?;
+            root.present()?;
+        }
+        std::fs::rename(&tmp, path)?;
+        Ok(())
+    }
+}
