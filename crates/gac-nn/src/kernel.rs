@@ -133,9 +133,15 @@ static PARALLEL_THRESHOLD: AtomicUsize = AtomicUsize::new(DEFAULT_PARALLEL_THRES
 static GEMM_THRESHOLD: AtomicUsize = AtomicUsize::new(DEFAULT_GEMM_THRESHOLD);
 static BACKEND: AtomicU8 = AtomicU8::new(Backend::Auto as u8);
 
-/// Default for [`set_parallel_threshold`]; see `BENCHMARKS.md` for the measurement behind it.
-pub const DEFAULT_PARALLEL_THRESHOLD: usize = 128 * 400 * 300;
-/// Default work above which `Auto` uses gemm; see `BENCHMARKS.md`.
+/// Default for [`set_parallel_threshold`]: the 128-row critic step ran 1.20 ms with its products
+/// on one thread against 1.38 ms split over two (BENCHMARKS.md), so products up to four times
+/// a 128 x 400 x 300 product stay on one thread.
+pub const DEFAULT_PARALLEL_THRESHOLD: usize = 4 * 128 * 400 * 300;
+/// Default work above which `Auto` uses gemm. gemm was as fast or faster than faer on every
+/// shape measured here (critic step 1.20 against 1.27 ms on one thread, GRU step forward and
+/// backward 657 against 996 ms on two; BENCHMARKS.md), but it allocates its packing buffers on
+/// every call while faer reuses them: below this size, where a call is short, faer keeps the
+/// steady state free of allocations (tests/no_alloc.rs).
 pub const DEFAULT_GEMM_THRESHOLD: usize = 1024 * 400 * 300;
 
 /// Sets the number of threads products may use (0: rayon's global pool size).
