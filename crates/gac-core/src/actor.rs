@@ -46,6 +46,24 @@ fn scatter_add_rows<T: Scalar>(src: &[T], w: usize, row_state: impl Iterator<Ite
     }
 }
 
+/// `[rows, dims]` (candidate-major) into `[dims, rows]` (step-major, row `d * rows + r`).
+fn to_step_major<T: Copy>(src: &[T], rows: usize, dims: usize, dst: &mut [T]) {
+    for d in 0..dims {
+        for r in 0..rows {
+            dst[d * rows + r] = src[r * dims + d];
+        }
+    }
+}
+
+/// The inverse of [`to_step_major`].
+fn from_step_major<T: Copy>(src: &[T], rows: usize, dims: usize, dst: &mut [T]) {
+    for d in 0..dims {
+        for r in 0..rows {
+            dst[r * dims + d] = src[d * rows + r];
+        }
+    }
+}
+
 /// `acc[j] += sum_rows m[row, j]` for a row-major `m` whose width is `acc.len()`.
 fn add_column_sums<T: Scalar>(acc: &mut [T], m: &[T]) {
     for row in m.chunks_exact(acc.len()) {
@@ -361,11 +379,7 @@ impl<T: Scalar> AiqnActor<T> {
             gbuf[rows * h..].copy_from_slice(tr.gru_rest.outputs());
         }
         let tau_sm = buf(&mut tr.tau_sm, dims * rows);
-        for d in 0..dims {
-            for r in 0..rows {
-                tau_sm[d * rows + r] = taus[r * dims + d];
-            }
-        }
+        to_step_major(taus, rows, dims, tau_sm);
         let cos_tau = buf(&mut tr.cos_tau, dims * rows * nc);
         self.cos.forward_into(tau_sm, cos_tau);
         let t = buf(&mut tr.t, dims * rows * h);
@@ -377,11 +391,7 @@ impl<T: Scalar> AiqnActor<T> {
         // The head caches its own activations (it is the one sub-network run in Train mode).
         let a = self.head.forward(u, dims * rows, Mode::Train);
         let pred = buf(&mut tr.pred, rows * dims);
-        for d in 0..dims {
-            for r in 0..rows {
-                pred[r * dims + d] = a[d * rows + r];
-            }
-        }
+        from_step_major(a, rows, dims, pred);
     }
 
     /// Backward of the last [`AiqnActor::train_forward`] for `d loss / d prediction` (`[R, D]`):
@@ -399,11 +409,7 @@ impl<T: Scalar> AiqnActor<T> {
         assert!(dpred.len() >= rows * dims, "AIQN backward: dpred too small");
         // Head.
         let da = buf(&mut tr.da, m);
-        for d in 0..dims {
-            for r in 0..rows {
-                da[d * rows + r] = dpred[r * dims + d];
-            }
-        }
+        to_step_major(dpred, rows, dims, da);
         let du = buf(&mut tr.du, m * h);
         self.head.backward(da, Some(du));
         // u = g * t.
@@ -621,11 +627,7 @@ impl<T: Scalar> IqnActor<T> {
         let hrows = buf(&mut sc.h, m * h);
         gather_rows(s, h, (0..m).map(|i| (i % rows) / per_state), hrows);
         let tau_sm = buf(&mut sc.tau_col, m);
-        for d in 0..dims {
-            for r in 0..rows {
-                tau_sm[d * rows + r] = taus[r * dims + d];
-            }
-        }
+        to_step_major(taus, rows, dims, tau_sm);
         self.eval(
             &sc.h[..m * h],
             &sc.tau_col[..m],
@@ -659,11 +661,7 @@ impl<T: Scalar> IqnActor<T> {
         let s_rows = buf(&mut tr.s_rows, m * h);
         gather_rows(s, h, (0..m).map(|i| row_state[i % rows]), s_rows);
         let tau_sm = buf(&mut tr.tau_sm, m);
-        for d in 0..dims {
-            for r in 0..rows {
-                tau_sm[d * rows + r] = taus[r * dims + d];
-            }
-        }
+        to_step_major(taus, rows, dims, tau_sm);
         self.eval(
             &tr.s_rows[..m * h],
             &tr.tau_sm[..m],

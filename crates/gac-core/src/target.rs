@@ -162,7 +162,7 @@ mod tests {
         let want = 0.5 * (0.25 * 0.125 + (0.9f64 - 1.0).abs() * 1.5);
         assert!((loss - want).abs() < 1e-15, "{loss} vs {want}");
         assert!((d[0] - (-0.5 * 0.25 * 0.5)).abs() < 1e-15);
-        assert!((d[1] - (-0.5 * 0.1 * -1.0)).abs() < 1e-15);
+        assert!((d[1] - 0.5 * 0.1).abs() < 1e-15);
         // The minimiser of the expected loss is the tau-quantile: check on a discrete target.
         let samples = [0.0, 1.0, 2.0, 3.0, 10.0];
         let best = (0..=1000)
