@@ -133,15 +133,21 @@ static PARALLEL_THRESHOLD: AtomicUsize = AtomicUsize::new(DEFAULT_PARALLEL_THRES
 static GEMM_THRESHOLD: AtomicUsize = AtomicUsize::new(DEFAULT_GEMM_THRESHOLD);
 static BACKEND: AtomicU8 = AtomicU8::new(Backend::Auto as u8);
 
-/// Default for [`set_parallel_threshold`]: the 128-row critic step ran 1.20 ms with its products
-/// on one thread against 1.38 ms split over two (BENCHMARKS.md), so products up to four times
-/// a 128 x 400 x 300 product stay on one thread.
+/// Default for [`set_parallel_threshold`] (BENCHMARKS.md, "Kernel defaults"): splitting a
+/// product over 2 threads lost up to 256 x 300 x 400 (work 31M: 419-438 us on one thread against
+/// 464-499 us on two) and won from 128 x 1200 x 400 and 1024 x 300 x 400 on (61M: 843 against
+/// 1053 us; 123M: 1.29 against 1.65 ms); in between it is a wash. Every product of the 128-row
+/// critic step (at most 128 x 400 x 300, 15M) stays on one thread: the step took 1.27 ms so
+/// against 2.15 ms split.
 pub const DEFAULT_PARALLEL_THRESHOLD: usize = 4 * 128 * 400 * 300;
-/// Default work above which `Auto` uses gemm. gemm was as fast or faster than faer on every
-/// shape measured here (critic step 1.20 against 1.27 ms on one thread, GRU step forward and
-/// backward 657 against 996 ms on two; BENCHMARKS.md), but it allocates its packing buffers on
-/// every call while faer reuses them: below this size, where a call is short, faer keeps the
-/// steady state free of allocations (tests/no_alloc.rs).
+/// Default work at and above which `Auto` uses gemm (BENCHMARKS.md, "Kernel defaults"). On one
+/// thread gemm was 10-20% faster than faer per product from 128 x 300 x 400 up; on two threads
+/// the two tie between 61M and 250M of work, and gemm wins on the large shapes (2048^3: 80 against
+/// 96 ms; the 8192-row GRU products 250 against 195-210 GFLOP/s). But gemm allocates one or two
+/// packing buffers on every call (up to 512 KB for the critic's shapes) where faer allocates
+/// nothing, so below this size, where calls are short, faer keeps the steady state free of
+/// allocations (tests/no_alloc.rs); the whole 128-row critic step on faer is as fast as on gemm
+/// within the noise (1.27-1.33 against 1.20-1.41 ms).
 pub const DEFAULT_GEMM_THRESHOLD: usize = 1024 * 400 * 300;
 
 /// Sets the number of threads products may use (0: rayon's global pool size).
