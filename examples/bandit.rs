@@ -14,7 +14,8 @@
 //! taken during training (for the figures) draw their own taus and do not touch the agents'
 //! random streams, so they change nothing in the runs.
 //!
-//! Output: a table of where each run ends, a summary line per algorithm, and PNGs under `--out`:
+//! Output: a table of where each run ends (also written to `<out>/runs.csv`, one row per run), a
+//! summary line per algorithm, and PNGs under `--out`:
 //! `<env>_<algo>_evolution.png` (the reward r(a) with the policy's sample histogram at several
 //! iterations, seed 0, like the paper's policy-evolution figures) and `<env>_learning_curve.png`
 //! (the policy's mean reward against iteration, mean and min-max band over seeds).
@@ -687,6 +688,8 @@ fn run(args: &Args) -> Result<(), String> {
             verdict(r, args.threshold)
         );
     }
+    let csv_path = args.out.join("runs.csv");
+    write_csv(&csv_path, &runs, args.threshold).map_err(|e| format!("writing {}: {e}", csv_path.display()))?;
     println!();
     for &which in &bandits {
         let bandit = Bandit::new(which.config()).map_err(|e| e.to_string())?;
@@ -726,8 +729,34 @@ fn run(args: &Args) -> Result<(), String> {
         train_time.as_secs_f64(),
         plot_start.elapsed().as_secs_f64()
     );
-    for p in &written {
+    for p in [&csv_path].into_iter().chain(&written) {
         println!("  {}", p.display());
     }
     Ok(())
+}
+
+/// The table above as CSV, for the results report.
+fn write_csv(path: &Path, runs: &[RunResult], threshold: f64) -> std::io::Result<()> {
+    use std::io::Write;
+    let mut text = String::from(
+        "bandit,algo,seed,iterations,final_mean_action,final_mean_reward,global_fraction,local_fraction,verdict,seconds\n",
+    );
+    for r in runs {
+        text.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{:.3}\n",
+            r.job.which.env_id(),
+            r.job.algo.label(),
+            r.job.seed,
+            r.iterations,
+            r.final_mean_action,
+            r.final_mean_reward,
+            r.global_fraction,
+            r.local_fraction,
+            verdict(r, threshold),
+            r.elapsed.as_secs_f64()
+        ));
+    }
+    let tmp = path.with_extension("csv.tmp");
+    std::fs::File::create(&tmp)?.write_all(text.as_bytes())?;
+    std::fs::rename(tmp, path)
 }
