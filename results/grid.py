@@ -1,0 +1,168 @@
+#!/usr/bin/env python3
+"""The results grid: (algorithm, environment, seed, preset) trials, on Ray Tune or one after another.
+
+Each trial is one run of the hopper example's training program (`gac.run` from the wheel, or the
+example's binary with `--via binary`), writing its CSV, curve and checkpoints under
+    <root>/<env>/<algo>-<preset>-s<seed>/
+and a file DONE holding the step count once it has finished. Running the same grid again resumes
+it trial by trial: finished trials are skipped, interrupted ones continue bit-identically from
+their last checkpoint (written at every evaluation), new ones start. So a grid longer than one
+session is run by starting this script again in the next.
+
+    # the Hopper grid of results/RESULTS.md, one trial at a time, 1 thread each, no Ray
+    python results/grid.py --backend sequential
+    # the same on a local Ray cluster started here (2 trials at once on 2 cores)
+    python results/grid.py --backend ray --concurrent 2
+    # on an existing multi-machine cluster: --address auto, with --root on storage every node sees
+    python results/grid.py --backend ray --address auto --root /shared/gac-results
+
+Threads: each trial uses --threads threads for its products and sampler (default 1), and Ray is
+told so (`resources={"cpu": threads}`), so trials never share a core unless asked to.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+
+
+def trial_dir(root: Path, t: dict) -> Path:
+    return root / t["env"] / f"{t['algo']}-{t['preset']}-s{t['seed']}"
+
+
+def finished(out: Path, steps: int) -> bool:
+    done = out / "DONE"
+    try:
+        return int(done.read_text().strip()) >= steps
+    except (OSError, ValueError):
+        return False
+
+
+def run_trial(t: dict) -> dict:
+    """Runs (or resumes, or skips) one trial; returns what it reached."""
+    out = Path(t["root"]) / t["env"] / f"{t['algo']}-{t['preset']}-s{t['seed']}"
+    steps = int(t["steps"])
+    if finished(out, steps):
+        return {"outcome": "already finished", "step": steps, "out": str(out)}
+    resume = (out / "checkpoint.safetensors").exists()
+    start = time.time()
+    if t["via"] == "wheel":
+        import gac  # the wheel: pip install ./crates/gac-py
+
+        kwargs = dict(steps=steps, threads=int(t["threads"]), out=str(out), resume=resume)
+        if not resume:
+            kwargs.update(env=t["env"], algo=t["algo"], preset=t["preset"], seed=int(t["seed"]))
+            kwargs.update({k: t[k] for k in ("eval_every", "eval_episodes") if t.get(k) is not None})
+        result = dict(gac.run(**kwargs))
+    else:
+        cmd = [t["binary"], "--out", str(out), "--steps", str(steps), "--threads", str(t["threads"])]
+        if resume:
+            cmd.append("--resume")
+        else:
+            cmd += ["--env", t["env"], "--algo", t["algo"], "--preset", t["preset"], "--seed", str(t["seed"])]
+            cmd += [f"--{k.replace('_', '-')}={t[k]}" for k in ("eval_every", "eval_episodes") if t.get(k) is not None]
+        rc = subprocess.call(cmd, cwd=REPO)
+        if rc not in (0, 130):
+            raise RuntimeError(f"{' '.join(cmd)} exited with status {rc}")
+        result = {"outcome": "finished" if rc == 0 else "interrupted", "out": str(out)}
+    if result.get("outcome") == "finished":
+        (out / "DONE").write_text(f"{steps}\n")
+    result["seconds"] = round(time.time() - start, 1)
+    return result
+
+
+def ray_trainable(config: dict) -> dict:
+    # Tune passes the grid point under "trial"; the return value becomes the trial's last result.
+    return run_trial(config["trial"])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--backend", choices=["sequential", "ray"], default="sequential")
+    ap.add_argument("--via", choices=["wheel", "binary"], default="wheel", help="gac.run (the wheel) or the example's binary")
+    ap.add_argument("--binary", default=str(REPO / "target/release/examples/hopper"), help="for --via binary")
+    ap.add_argument("--envs", default="Hopper-v5")
+    ap.add_argument("--algos", default="td3,gac")
+    ap.add_argument("--presets", default="fast")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--steps", type=int, default=100_000)
+    ap.add_argument("--threads", type=int, default=1, help="threads per trial")
+    ap.add_argument("--eval-every", type=int, default=None)
+    ap.add_argument("--eval-episodes", type=int, default=None)
+    ap.add_argument("--root", type=Path, default=HERE / "runs", help="where trials write (shared storage on a cluster)")
+    ap.add_argument("--concurrent", type=int, default=1, help="ray: trials at once")
+    ap.add_argument("--address", default=None, help="ray: an existing cluster (default: start a local one)")
+    args = ap.parse_args()
+
+    if args.via == "binary" and not Path(args.binary).exists():
+        print(f"error: {args.binary} does not exist: cargo build --release --example hopper", file=sys.stderr)
+        return 2
+    if args.via == "wheel":
+        try:
+            import gac  # noqa: F401
+        except ImportError as e:
+            print(f"error: the gac wheel is not importable ({e}): pip install ./crates/gac-py", file=sys.stderr)
+            return 2
+    split = lambda s: [x for x in s.split(",") if x]  # noqa: E731
+    # Seed-major order: an interrupted grid has comparable seeds of every algorithm.
+    trials = [
+        dict(env=env, algo=algo, preset=preset, seed=int(seed), steps=args.steps, threads=args.threads,
+             eval_every=args.eval_every, eval_episodes=args.eval_episodes, root=str(args.root.resolve()),
+             via=args.via, binary=str(Path(args.binary).resolve()))
+        for env, preset, seed, algo in itertools.product(
+            split(args.envs), split(args.presets), split(args.seeds), split(args.algos)
+        )
+    ]
+    todo = [t for t in trials if not finished(trial_dir(Path(t["root"]), t), args.steps)]
+    print(f"grid: {len(trials)} trials, {len(trials) - len(todo)} finished, {len(todo)} to run ({args.backend})")
+
+    if not todo:
+        return 0
+    if args.backend == "sequential":
+        for t in todo:
+            print(f"== {t['env']} {t['algo']} {t['preset']} seed {t['seed']}", flush=True)
+            result = run_trial(t)
+            print(f"   {result}", flush=True)
+            if result.get("outcome") == "interrupted":
+                return 130
+        return 0
+
+    try:
+        import ray
+        from ray import tune
+    except ImportError:
+        print('error: the ray backend needs Ray Tune: pip install "ray[tune]==2.60.0"', file=sys.stderr)
+        return 2
+    # Trials write under --root by absolute path; keep Tune from moving them into its own folders.
+    os.environ.setdefault("RAY_CHDIR_TO_TRIAL_DIR", "0")
+    if args.address:
+        ray.init(address=args.address)
+    else:
+        ray.init(num_cpus=os.cpu_count(), include_dashboard=False)
+    storage = args.root.resolve().parent / "ray"
+    tuner = tune.Tuner(
+        tune.with_resources(ray_trainable, {"cpu": args.threads}),
+        param_space={"trial": tune.grid_search(todo)},
+        tune_config=tune.TuneConfig(max_concurrent_trials=args.concurrent),
+        run_config=tune.RunConfig(name="grid", storage_path=str(storage), verbose=1),
+    )
+    grid = tuner.fit()
+    failed = [r for r in grid if r.error]
+    for r in grid:
+        print(r.metrics.get("out"), r.metrics.get("outcome"), r.error or "")
+    ray.shutdown()
+    shutil.rmtree(storage / "grid", ignore_errors=True)  # Tune's own records: the trials' folders hold everything
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
