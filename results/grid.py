@@ -16,6 +16,9 @@ session is run by starting this script again in the next.
     # on an existing multi-machine cluster: --address auto, with --root on storage every node sees
     python results/grid.py --backend ray --address auto --root /shared/gac-results
 
+Several workers may share a grid (for example `--backend sequential` in two shells, one per
+core): a trial's folder is locked while it runs, and a worker skips trials locked by another.
+
 Threads: each trial uses --threads threads for its products and sampler (default 1), and Ray is
 told so (`resources={"cpu": threads}`), so trials never share a core unless asked to.
 """
@@ -23,6 +26,7 @@ told so (`resources={"cpu": threads}`), so trials never share a core unless aske
 from __future__ import annotations
 
 import argparse
+import fcntl
 import itertools
 import os
 import shutil
@@ -51,6 +55,24 @@ def run_trial(t: dict) -> dict:
     """Runs (or resumes, or skips) one trial; returns what it reached."""
     out = Path(t["root"]) / t["env"] / f"{t['algo']}-{t['preset']}-s{t['seed']}"
     steps = int(t["steps"])
+    if finished(out, steps):
+        return {"outcome": "already finished", "step": steps, "out": str(out)}
+    # One process per trial folder: several workers (shells, Ray processes) can share one grid.
+    # The lock is the kernel's, so it goes with a worker that dies.
+    out.mkdir(parents=True, exist_ok=True)
+    lock = open(out / "LOCK", "w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.close()
+        return {"outcome": "running elsewhere", "out": str(out)}
+    try:
+        return _run_locked(t, out, steps)
+    finally:
+        lock.close()
+
+
+def _run_locked(t: dict, out: Path, steps: int) -> dict:
     if finished(out, steps):
         return {"outcome": "already finished", "step": steps, "out": str(out)}
     resume = (out / "checkpoint.safetensors").exists()
