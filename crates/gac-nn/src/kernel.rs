@@ -11,8 +11,15 @@
 //! threads costs more than it saves (`../shared/PERFORMANCE-NOTES.md`; the default is measured in
 //! `BENCHMARKS.md`). Both kernels split the output into fixed blocks, so for a given thread count
 //! the result does not depend on scheduling.
+//!
+//! Precision: [`set_precision`]`(`[`Precision::Bf16`]`)` runs the f32 products with operands
+//! rounded to bf16 and f32 accumulation on AMX tiles ([`crate::amx`]) where the CPU and the OS
+//! allow it ([`bf16_available`]); elsewhere, and for products too small to gain
+//! ([`set_bf16_min_work`]), the f32 kernels run. f64 products are never rounded.
 
-use std::sync::atomic::{AtomicU8, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicUsize, Ordering};
+
+pub use crate::amx::{bf16_to_f32, f32_to_bf16, round_to_bf16, Precision};
 
 use crate::scalar::Scalar;
 
@@ -111,6 +118,15 @@ impl<'a, T> MatMut<'a, T> {
     }
     pub fn rb(&self) -> MatRef<'_, T> {
         MatRef { data: self.data, rows: self.rows, cols: self.cols, rs: self.rs, cs: self.cs }
+    }
+    pub fn row_stride(&self) -> usize {
+        self.rs
+    }
+    pub fn col_stride(&self) -> usize {
+        self.cs
+    }
+    pub(crate) fn as_mut_ptr(&mut self) -> *mut T {
+        self.data.as_mut_ptr()
     }
 }
 
@@ -212,6 +228,17 @@ pub fn backend() -> Backend {
 /// error and panics with the shapes. An empty inner dimension leaves `c` zeroed (or unchanged).
 #[track_caller]
 pub fn matmul<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<'_, T>, accumulate: bool) {
+    matmul_checked(c, a, b, accumulate, T::matmul_dispatch)
+}
+
+#[track_caller]
+fn matmul_checked<T: Scalar>(
+    c: MatMut<'_, T>,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    accumulate: bool,
+    run: impl FnOnce(MatMut<'_, T>, MatRef<'_, T>, MatRef<'_, T>, bool),
+) {
     assert!(
         c.rows == a.rows && c.cols == b.cols && a.cols == b.rows,
         "matmul shapes: c {}x{} = a {}x{} * b {}x{}",
@@ -231,7 +258,7 @@ pub fn matmul<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<'_, T>, a
         }
         return;
     }
-    T::matmul_dispatch(c, a, b, accumulate)
+    run(c, a, b, accumulate)
 }
 
 fn fill_view<T: Copy>(c: MatMut<'_, T>, value: T) {
@@ -254,7 +281,122 @@ fn thread_count_for(m: usize, n: usize, k: usize) -> usize {
     }
 }
 
+static PRECISION: AtomicU8 = AtomicU8::new(Precision::F32 as u8);
+static BF16_MIN_WORK: AtomicUsize = AtomicUsize::new(DEFAULT_BF16_MIN_WORK);
+static BF16_MIN_K: AtomicUsize = AtomicUsize::new(DEFAULT_BF16_MIN_K);
+static BF16_CALLS: AtomicUsize = AtomicUsize::new(0);
+
+/// Default for [`set_bf16_min_work`]: see BENCHMARKS.md, "bf16 on AMX (issue 6)".
+pub const DEFAULT_BF16_MIN_WORK: usize = 0;
+/// Default smallest inner dimension for which bf16 products run on AMX (BENCHMARKS.md, "bf16 on
+/// AMX (issue 6)"): the tiles consume k in steps of 32, so a smaller k is mostly zero padding.
+pub const DEFAULT_BF16_MIN_K: usize = 32;
+
+thread_local! {
+    static PRECISION_OVERRIDE: std::cell::Cell<Option<Precision>> = const { std::cell::Cell::new(None) };
+}
+
+/// Sets the operand precision of the f32 products, process-wide (f64 products are unaffected).
+/// `Bf16` where AMX is unavailable runs f32 and says so once on stderr.
+pub fn set_precision(p: Precision) {
+    PRECISION.store(p as u8, Ordering::Relaxed);
+}
+
+/// Runs `f` with the products on this thread at precision `p`, whatever the global setting.
+pub fn with_precision<R>(p: Precision, f: impl FnOnce() -> R) -> R {
+    let previous = PRECISION_OVERRIDE.with(|c| c.replace(Some(p)));
+    let result = f();
+    PRECISION_OVERRIDE.with(|c| c.set(previous));
+    result
+}
+
+/// The precision requested for this thread's products (the setting, not what runs).
+pub fn precision() -> Precision {
+    if let Some(p) = PRECISION_OVERRIDE.with(|c| c.get()) {
+        return p;
+    }
+    match PRECISION.load(Ordering::Relaxed) {
+        1 => Precision::Bf16,
+        _ => Precision::F32,
+    }
+}
+
+/// Whether the bf16 AMX kernel can run in this process (CPU, OS and the kernel's tile-data grant;
+/// asked once). `GAC_NO_AMX=1` makes it false.
+pub fn bf16_available() -> bool {
+    crate::amx::available()
+}
+
+/// What the large products of this thread really run in: `Bf16` only if requested and available.
+pub fn effective_precision() -> Precision {
+    match precision() {
+        Precision::Bf16 if bf16_available() => Precision::Bf16,
+        _ => Precision::F32,
+    }
+}
+
+/// Under `Bf16`, products whose work `m * n * k` is below `work` (or whose k is below `min_k`)
+/// run in f32 instead; see [`DEFAULT_BF16_MIN_WORK`] and [`DEFAULT_BF16_MIN_K`].
+pub fn set_bf16_min_work(work: usize, min_k: usize) {
+    BF16_MIN_WORK.store(work, Ordering::Relaxed);
+    BF16_MIN_K.store(min_k, Ordering::Relaxed);
+}
+
+/// Whether a product of this shape would run on AMX now (precision, availability, size rule).
+pub fn uses_bf16(m: usize, n: usize, k: usize) -> bool {
+    precision() == Precision::Bf16
+        && k >= BF16_MIN_K.load(Ordering::Relaxed)
+        && work(m, n, k) >= BF16_MIN_WORK.load(Ordering::Relaxed)
+        && bf16_ready()
+}
+
+/// The number of products the AMX kernel has run in this process (for tests and benches that
+/// must know the bf16 path really ran).
+pub fn bf16_calls() -> usize {
+    BF16_CALLS.load(Ordering::Relaxed)
+}
+
+/// [`bf16_available`], printing the one-line fallback notice the first time it says no.
+fn bf16_ready() -> bool {
+    static NOTICE: AtomicBool = AtomicBool::new(false);
+    match crate::amx::status() {
+        Ok(()) => true,
+        Err(why) => {
+            if !NOTICE.swap(true, Ordering::Relaxed) {
+                eprintln!("gac-nn: bf16 products requested but unavailable ({why}); running them in f32");
+            }
+            false
+        }
+    }
+}
+
+/// `c (+)= a * b` with bf16 operands on AMX regardless of the precision setting and the size rule
+/// (f32 kernels where AMX is unavailable, with the notice). Returns whether AMX ran.
+#[track_caller]
+pub fn matmul_bf16(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) -> bool {
+    let amx = bf16_ready();
+    if amx {
+        matmul_checked(c, a, b, accumulate, run_amx);
+    } else {
+        matmul_checked(c, a, b, accumulate, matmul_f32_kernels);
+    }
+    amx
+}
+
+fn run_amx(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
+    let threads = thread_count_for(c.rows, c.cols, a.cols);
+    BF16_CALLS.fetch_add(1, Ordering::Relaxed);
+    crate::amx::matmul(c, a, b, accumulate, threads)
+}
+
 pub(crate) fn matmul_f32(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
+    if uses_bf16(c.rows, c.cols, a.cols) {
+        return run_amx(c, a, b, accumulate);
+    }
+    matmul_f32_kernels(c, a, b, accumulate)
+}
+
+fn matmul_f32_kernels(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
     let use_gemm = match backend() {
         Backend::Faer => false,
         Backend::Gemm => true,

@@ -11,6 +11,7 @@
 
 pub mod activation;
 pub mod adam;
+pub mod amx;
 pub mod cosine;
 pub mod error;
 pub mod gradcheck;

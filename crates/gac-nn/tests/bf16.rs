@@ -1,0 +1,569 @@
+//! The bf16 AMX product (issue 6): conversion, products against f64 over odd shapes and layouts,
+//! determinism across thread counts, the steady state without allocations, the fallback, and the
+//! PyTorch fixtures run in bf16 against their f32 values.
+//!
+//! On a machine whose /proc/cpuinfo lists amx_bf16 and amx_tile (or with `GAC_EXPECT_AMX=1`) the
+//! tests also assert that AMX really ran, so a silent fallback to f32 cannot pass there.
+
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use gac_nn::gradcheck::test_values;
+use gac_nn::io::TensorFile;
+use gac_nn::kernel::{self, bf16_to_f32, f32_to_bf16, round_to_bf16, MatMut, MatRef, Precision};
+use gac_nn::param::Module;
+use gac_nn::{Gru, Mode};
+use rand::SeedableRng;
+
+struct Counting;
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards to the system allocator; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Whether this machine must run the AMX path (not the fallback).
+fn expect_amx() -> bool {
+    if std::env::var("GAC_NO_AMX").is_ok_and(|v| !v.is_empty() && v != "0") {
+        return false;
+    }
+    match std::env::var("GAC_EXPECT_AMX").as_deref() {
+        Ok("1") => return true,
+        Ok("0") => return false,
+        _ => {}
+    }
+    let flags = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let flags = flags.lines().find(|l| l.starts_with("flags")).unwrap_or("");
+    flags.split_whitespace().any(|f| f == "amx_bf16") && flags.split_whitespace().any(|f| f == "amx_tile")
+}
+
+/// `matmul_bf16`, asserting AMX ran where it must.
+#[track_caller]
+fn bf16_product(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
+    let amx = kernel::matmul_bf16(c, a, b, accumulate);
+    if expect_amx() {
+        assert!(amx, "this machine has AMX but the bf16 product fell back to f32: {:?}", gac_nn::amx::status());
+    }
+}
+
+fn values(n: usize, seed: u64) -> Vec<f32> {
+    test_values(n, seed, -1.0, 1.0).into_iter().map(|v| v as f32).collect()
+}
+
+/// The reference rounding, written differently from the kernel's: the two bf16 neighbours of x
+/// (truncation and the next one away from zero), the nearer one in f64, ties to the even one.
+fn reference_bf16(x: f32) -> u16 {
+    if x.is_nan() {
+        return u16::MAX; // only is_nan() of the result is checked
+    }
+    let lo = (x.to_bits() >> 16) as u16;
+    let hi = lo.wrapping_add(1);
+    let (dl, dh) = ((x as f64 - bf16_to_f32(lo) as f64).abs(), (bf16_to_f32(hi) as f64 - x as f64).abs());
+    if bf16_to_f32(lo).is_infinite() {
+        return lo;
+    }
+    // Past the largest finite bf16 the upper neighbour is infinity: IEEE rounds to it when x is
+    // at least halfway to 2^128, the value the next exponent would have.
+    let dh = if bf16_to_f32(hi).is_infinite() { (2f64.powi(128) - (x as f64).abs()).abs() } else { dh };
+    match dl.partial_cmp(&dh).unwrap() {
+        std::cmp::Ordering::Less => lo,
+        std::cmp::Ordering::Greater => hi,
+        std::cmp::Ordering::Equal => {
+            if lo & 1 == 0 {
+                lo
+            } else {
+                hi
+            }
+        }
+    }
+}
+
+#[test]
+fn conversion_rounds_to_nearest_even_and_keeps_nan() {
+    let cases: &[(f32, u16)] = &[
+        (1.0, 0x3f80),
+        (1.0 + 2f32.powi(-8), 0x3f80),                     // halfway, 0x3f80 is even: down
+        (1.0 + 3.0 * 2f32.powi(-8), 0x3f82),               // halfway, 0x3f81 is odd: up
+        (1.0 + 2f32.powi(-8) + 2f32.powi(-20), 0x3f81),    // just above halfway: up (truncation: 0x3f80)
+        (-(1.0 + 2f32.powi(-8) + 2f32.powi(-20)), 0xbf81), // the same, negative
+        (1.0 + 2f32.powi(-8) - 2f32.powi(-20), 0x3f80),    // just below halfway: down
+        (f32::INFINITY, 0x7f80),
+        (f32::NEG_INFINITY, 0xff80),
+        (f32::MAX, 0x7f80), // past bf16's largest finite value: rounds to infinity
+        (0.0, 0x0000),
+        (-0.0, 0x8000),
+        (f32::from_bits(0x0000_8000), 0x0000), // subnormal tie to even (0)
+        (f32::from_bits(0x0001_8000), 0x0002), // subnormal tie to even (2)
+    ];
+    for &(x, want) in cases {
+        assert_eq!(f32_to_bf16(x), want, "{x:e} ({:#010x})", x.to_bits());
+    }
+    // NaNs stay NaN, including those whose payload lies only in the bits truncation drops.
+    for bits in [0x7fc0_0000u32, 0x7f80_0001, 0xff80_0001, 0x7f80_ffff, 0xffff_ffff] {
+        let h = f32_to_bf16(f32::from_bits(bits));
+        assert!(bf16_to_f32(h).is_nan(), "{bits:#010x} -> {h:#06x}");
+        assert_eq!(h & 0x8000, ((bits >> 16) & 0x8000) as u16, "sign of {bits:#010x}");
+    }
+    // Many bit patterns against the independent reference.
+    let mut s = 0x1234_5678_9abc_def0u64;
+    for _ in 0..200_000 {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        let x = f32::from_bits(s as u32);
+        if x.is_nan() {
+            continue;
+        }
+        assert_eq!(f32_to_bf16(x), reference_bf16(x), "{x:e} ({:#010x})", x.to_bits());
+    }
+}
+
+#[test]
+fn packing_converts_like_the_scalar_rounding() {
+    // The packing paths (row-major and transposed a, both b layouts, full tiles and edges) on
+    // values around rounding ties, NaN and infinities. One operand is one-hot along k at `pick`,
+    // so c[i][j] is the other operand's value at `pick`, rounded, times 1 plus exact zeros.
+    let mut specials = vec![
+        1.0 + 2f32.powi(-8),
+        1.0 + 3.0 * 2f32.powi(-8),
+        1.0 + 2f32.powi(-8) + 2f32.powi(-20),
+        -(1.0 + 3.0 * 2f32.powi(-8)),
+        f32::MAX,
+        f32::from_bits(0x7f80_0001),
+        f32::NEG_INFINITY,
+        f32::from_bits(0x0001_8000),
+    ];
+    specials.extend(values(24, 5));
+    let store = |rows: usize, cols: usize, t: bool, f: &dyn Fn(usize, usize) -> f32| -> Vec<f32> {
+        if t {
+            (0..rows * cols).map(|x| f(x % rows, x / rows)).collect()
+        } else {
+            (0..rows * cols).map(|x| f(x / cols, x % cols)).collect()
+        }
+    };
+    for (m, n, k) in [(64, 32, 64), (33, 20, 50)] {
+        for pick in [0, 17, k - 1] {
+            for ta in [false, true] {
+                for tb in [false, true] {
+                    for special_in_a in [true, false] {
+                        let fa = |i: usize, p: usize| {
+                            if special_in_a {
+                                if p == pick {
+                                    specials[i % specials.len()]
+                                } else {
+                                    0.3 + p as f32
+                                }
+                            } else {
+                                (p == pick) as u8 as f32
+                            }
+                        };
+                        let fb = |p: usize, j: usize| {
+                            if special_in_a {
+                                (p == pick) as u8 as f32
+                            } else if p == pick {
+                                specials[j % specials.len()]
+                            } else {
+                                0.7 - p as f32
+                            }
+                        };
+                        let a_store = store(m, k, ta, &fa);
+                        let b_store = store(k, n, tb, &fb);
+                        let a =
+                            if ta { MatRef::row_major(&a_store, k, m).t() } else { MatRef::row_major(&a_store, m, k) };
+                        let b =
+                            if tb { MatRef::row_major(&b_store, n, k).t() } else { MatRef::row_major(&b_store, k, n) };
+                        let mut c = vec![0.0f32; m * n];
+                        bf16_product(MatMut::row_major(&mut c, m, n), a, b, false);
+                        for i in 0..m {
+                            for j in 0..n {
+                                let x = if special_in_a { fa(i, pick) } else { fb(pick, j) };
+                                let got = c[i * n + j];
+                                let what =
+                                    format!("{m}x{n}x{k} pick {pick} ta={ta} tb={tb} a={special_in_a} c[{i}][{j}]");
+                                if !kernel::bf16_available() {
+                                    assert!(
+                                        got == x || (got.is_nan() && x.is_nan()),
+                                        "{what}: f32 fallback {got} vs {x}"
+                                    );
+                                } else if x.is_nan() {
+                                    assert!(got.is_nan(), "{what}: {got} should be NaN");
+                                } else if round_to_bf16(x).is_subnormal() {
+                                    // tdpbf16ps treats subnormal inputs as zero (Intel SDM); the
+                                    // conversion itself keeps them (tested above).
+                                    assert_eq!(got, 0.0, "{what}: subnormal {x:e} should be flushed");
+                                } else {
+                                    assert_eq!(got.to_bits(), round_to_bf16(x).to_bits(), "{what}: {x:e}");
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `a` (m x k) and `b` (k x n) as the layouts under test, with strided storage around them.
+struct Case {
+    m: usize,
+    n: usize,
+    k: usize,
+    ta: bool,
+    tb: bool,
+    /// Extra columns of storage per row: the views are column blocks of wider matrices.
+    pad: usize,
+    a_store: Vec<f32>,
+    b_store: Vec<f32>,
+}
+
+impl Case {
+    fn new(m: usize, n: usize, k: usize, ta: bool, tb: bool, pad: usize, seed: u64, round: bool) -> Self {
+        let (ar, ac) = if ta { (k, m + pad) } else { (m, k + pad) };
+        let (br, bc) = if tb { (n, k + pad) } else { (k, n + pad) };
+        let mut a_store = values(ar * ac, seed);
+        let mut b_store = values(br * bc, seed + 1);
+        if round {
+            a_store.iter_mut().chain(b_store.iter_mut()).for_each(|x| *x = round_to_bf16(*x));
+        }
+        Self { m, n, k, ta, tb, pad, a_store, b_store }
+    }
+    fn a(&self) -> MatRef<'_, f32> {
+        let (m, k, p) = (self.m, self.k, self.pad);
+        if self.ta {
+            MatRef::strided(&self.a_store, k, m, m + p, 1).cols_range(0, m).t()
+        } else {
+            MatRef::strided(&self.a_store, m, k, k + p, 1)
+        }
+    }
+    fn b(&self) -> MatRef<'_, f32> {
+        let (n, k, p) = (self.n, self.k, self.pad);
+        if self.tb {
+            MatRef::strided(&self.b_store, n, k, k + p, 1).t()
+        } else {
+            MatRef::strided(&self.b_store, k, n, n + p, 1)
+        }
+    }
+    /// Exact product (f64) and sum_k |a_ik| |b_kj| per element, row-major m x n.
+    fn reference(&self) -> (Vec<f64>, Vec<f64>) {
+        let (a, b) = (self.a(), self.b());
+        let (m, n, k) = (self.m, self.n, self.k);
+        let mut at = vec![0.0f64; m * k];
+        for i in 0..m {
+            for p in 0..k {
+                at[i * k + p] = *a.at(i, p) as f64;
+            }
+        }
+        let mut bt = vec![0.0f64; n * k];
+        for p in 0..k {
+            for j in 0..n {
+                bt[j * k + p] = *b.at(p, j) as f64;
+            }
+        }
+        let mut exact = vec![0.0; m * n];
+        let mut mag = vec![0.0; m * n];
+        for i in 0..m {
+            let ar = &at[i * k..][..k];
+            for j in 0..n {
+                let br = &bt[j * k..][..k];
+                let (mut s, mut t) = (0.0, 0.0);
+                for p in 0..k {
+                    s += ar[p] * br[p];
+                    t += (ar[p] * br[p]).abs();
+                }
+                exact[i * n + j] = s;
+                mag[i * n + j] = t;
+            }
+        }
+        (exact, mag)
+    }
+}
+
+/// Runs the case into an output that is itself strided (a column block, or transposed), with or
+/// without accumulation, and checks every element against `exact + c0` within `rel * mag`.
+fn check_case(case: &Case, rel: f64, what: &str) -> f64 {
+    let (m, n) = (case.m, case.n);
+    let (exact, mag) = case.reference();
+    let mut worst: f64 = 0.0;
+    for (layout, accumulate) in [(0, false), (1, true), (2, true)] {
+        // 0: row-major c; 1: a column block of a wider c; 2: c^T stored row-major (unit row stride).
+        let width = n + 3;
+        let mut store = values(if layout == 2 { n * m } else { m * width }, 77);
+        let before = store.clone();
+        let (rs, cs) = match layout {
+            0 => (n, 1),
+            1 => (width, 1),
+            _ => (1, m),
+        };
+        let len = store.len();
+        bf16_product(MatMut::strided(&mut store[..len], m, n, rs, cs), case.a(), case.b(), accumulate);
+        for i in 0..m {
+            for j in 0..n {
+                let at = i * rs + j * cs;
+                let c0 = if accumulate { before[at] as f64 } else { 0.0 };
+                let want = exact[i * n + j] + c0;
+                let err = (store[at] as f64 - want).abs();
+                let bound = rel * mag[i * n + j] + 2f64.powi(-23) * (c0.abs() + want.abs()) + 1e-30;
+                worst = worst.max(err / (mag[i * n + j] + c0.abs()).max(1e-30));
+                assert!(
+                    err <= bound,
+                    "{what} {m}x{n}x{} ta={} tb={} pad={} layout {layout} acc={accumulate}: c[{i}][{j}] = {} vs {want} (err {err:e} > {bound:e})",
+                    case.k, case.ta, case.tb, case.pad, store[at]
+                );
+            }
+        }
+        // Storage outside the view is untouched.
+        if layout == 1 {
+            for i in 0..m {
+                for j in n..width {
+                    assert_eq!(
+                        store[i * width + j].to_bits(),
+                        before[i * width + j].to_bits(),
+                        "{what}: wrote outside c"
+                    );
+                }
+            }
+        }
+    }
+    worst
+}
+
+const ROWS: [usize; 5] = [1, 7, 31, 128, 400];
+const INNER: [usize; 6] = [1, 3, 14, 33, 400, 417];
+const COLS: [usize; 5] = [1, 5, 17, 33, 301];
+
+fn sweep(round: bool, rel: f64, what: &str) {
+    let mut worst: f64 = 0.0;
+    let mut seed = 10;
+    for (ri, &m) in ROWS.iter().enumerate() {
+        for (ki, &k) in INNER.iter().enumerate() {
+            let n = COLS[(ri + ki) % COLS.len()];
+            let (ta, tb) = [(false, false), (true, false), (false, true), (true, true)][(ri + 2 * ki) % 4];
+            let pad = (ri * 3 + ki) % 3;
+            seed += 2;
+            worst = worst.max(check_case(&Case::new(m, n, k, ta, tb, pad, seed, round), rel, what));
+        }
+    }
+    // 8192 rows (the actor's batch) with modest n and k, both a layouts.
+    for ta in [false, true] {
+        worst = worst.max(check_case(&Case::new(8192, 33, 417, ta, !ta, 1, 3, round), rel, what));
+    }
+    eprintln!("{what}: worst |err| / (sum |a||b| + |c0|) = {worst:e}");
+}
+
+#[test]
+fn bf16_inputs_give_the_exact_product_within_f32_accumulation() {
+    // With operands already bf16 the products are exact; only the f32 accumulation rounds.
+    sweep(true, 1e-5, "bf16 inputs");
+}
+
+#[test]
+fn f32_inputs_are_within_the_bf16_bound() {
+    // Rounding both operands: |err| <= (2u + u^2) sum |a||b| with u = 2^-8, plus accumulation.
+    sweep(false, 2.01 * 2f64.powi(-8) + 1e-5, "f32 inputs");
+}
+
+#[test]
+fn rounding_is_unbiased_on_positive_data() {
+    // Truncation (or any rounding toward zero) of positive operands shrinks every product by
+    // about 2^-8 on average: the mean relative error of a 400-term sum would be about -2^-8.
+    // Round to nearest even is unbiased, so the mean is orders of magnitude smaller.
+    let (m, n, k) = (64, 64, 400);
+    let a: Vec<f32> = test_values(m * k, 21, 0.5, 1.0).into_iter().map(|v| v as f32).collect();
+    let b: Vec<f32> = test_values(k * n, 22, 0.5, 1.0).into_iter().map(|v| v as f32).collect();
+    let mut c = vec![0.0f32; m * n];
+    bf16_product(MatMut::row_major(&mut c, m, n), MatRef::row_major(&a, m, k), MatRef::row_major(&b, k, n), false);
+    let mut mean = 0.0;
+    for i in 0..m {
+        for j in 0..n {
+            let exact: f64 = (0..k).map(|p| a[i * k + p] as f64 * b[p * n + j] as f64).sum();
+            mean += (c[i * n + j] as f64 - exact) / exact;
+        }
+    }
+    mean /= (m * n) as f64;
+    eprintln!("mean relative error on positive data: {mean:e} (truncation would give about -{:e})", 2f64.powi(-8));
+    if kernel::bf16_available() {
+        assert!(mean.abs() < 2f64.powi(-12), "mean relative error {mean:e}: biased rounding");
+    }
+}
+
+#[test]
+fn results_are_deterministic_and_independent_of_the_thread_count() {
+    // 1024 x 300 x 400 splits by rows; 64 x 2048 x 512 by columns (few row blocks). Both are
+    // above the default parallel threshold, so 2 threads really split them.
+    for (m, n, k) in [(1024, 300, 400), (64, 2048, 512), (96, 1200, 1100)] {
+        assert!(m * n * k >= kernel::DEFAULT_PARALLEL_THRESHOLD);
+        let case = Case::new(m, n, k, false, true, 0, 9, false);
+        let run = |threads: usize| {
+            let mut c = vec![0.0f32; m * n];
+            kernel::with_threads(threads, || bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false));
+            c
+        };
+        let one = run(1);
+        assert!(one.iter().all(|x| x.is_finite()));
+        let again = run(1);
+        let two = run(2);
+        let two_again = run(2);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&one), bits(&again), "{m}x{n}x{k}: 1 thread, two runs");
+        assert_eq!(bits(&two), bits(&two_again), "{m}x{n}x{k}: 2 threads, two runs");
+        assert_eq!(bits(&one), bits(&two), "{m}x{n}x{k}: 1 against 2 threads");
+    }
+}
+
+#[test]
+fn warm_bf16_products_do_not_allocate() {
+    let case = Case::new(300, 301, 417, true, false, 1, 4, false);
+    let mut c = vec![0.0f32; 300 * 301];
+    for threads in [1, 2] {
+        kernel::with_threads(threads, || {
+            let mut run = || bf16_product(MatMut::row_major(&mut c, 300, 301), case.a(), case.b(), true);
+            run();
+            run();
+            let before = ALLOCATIONS.load(Ordering::SeqCst);
+            run();
+            run();
+            let after = ALLOCATIONS.load(Ordering::SeqCst);
+            // Other tests of this binary run concurrently and allocate: this counts everyone's,
+            // so it can only be asserted where this test is alone (`--test-threads 1`), or
+            // approximately: a per-call allocation here would add at least 2.
+            if std::env::var("RUST_TEST_THREADS").as_deref() == Ok("1") {
+                assert_eq!(after - before, 0, "{threads} thread(s): warm bf16 products allocated");
+            }
+        });
+    }
+}
+
+#[test]
+fn precision_knob_parses_displays_and_routes() {
+    assert_eq!("bf16".parse::<Precision>().unwrap(), Precision::Bf16);
+    assert_eq!(" F32 ".parse::<Precision>().unwrap(), Precision::F32);
+    assert!("f16".parse::<Precision>().is_err());
+    assert_eq!(Precision::Bf16.to_string(), "bf16");
+    assert_eq!(serde_json::to_string(&Precision::Bf16).unwrap(), "\"bf16\"");
+    assert_eq!(serde_json::from_str::<Precision>("\"f32\"").unwrap(), Precision::F32);
+    assert_eq!(kernel::precision(), Precision::F32, "the default");
+    assert_eq!(kernel::with_precision(Precision::Bf16, kernel::precision), Precision::Bf16);
+    let (m, n, k) = (256, 256, 256);
+    let case = Case::new(m, n, k, false, false, 0, 31, false);
+    let mut f32_out = vec![0.0f32; m * n];
+    kernel::matmul(MatMut::row_major(&mut f32_out, m, n), case.a(), case.b(), false);
+    let mut bf16_out = vec![0.0f32; m * n];
+    kernel::with_precision(Precision::Bf16, || {
+        kernel::matmul(MatMut::row_major(&mut bf16_out, m, n), case.a(), case.b(), false)
+    });
+    let mut direct = vec![0.0f32; m * n];
+    bf16_product(MatMut::row_major(&mut direct, m, n), case.a(), case.b(), false);
+    if expect_amx() {
+        assert_eq!(kernel::with_precision(Precision::Bf16, kernel::effective_precision), Precision::Bf16);
+        assert_ne!(f32_out, bf16_out, "Bf16 precision ran the f32 kernel");
+        assert_eq!(bf16_out, direct, "the layers' path and the direct bf16 call differ");
+    } else {
+        assert_eq!(f32_out, bf16_out, "without AMX the Bf16 setting runs f32");
+    }
+}
+
+/// The fallback: in a child process with `GAC_NO_AMX=1` the bf16 tests pass on the f32 path and
+/// the notice is printed (once).
+#[test]
+fn fallback_without_amx_passes_and_says_so() {
+    if std::env::var("GAC_NO_AMX").is_ok() {
+        return;
+    }
+    let exe = std::env::current_exe().unwrap();
+    let out = std::process::Command::new(exe)
+        .args(["--exact", "precision_knob_parses_displays_and_routes", "--nocapture", "--test-threads", "1"])
+        .env("GAC_NO_AMX", "1")
+        .env_remove("GAC_EXPECT_AMX")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "fallback run failed:\n{stderr}");
+    let notices = stderr.matches("gac-nn: bf16 products requested but unavailable").count();
+    assert_eq!(notices, 1, "one fallback notice expected:\n{stderr}");
+}
+
+fn fixture(name: &str) -> TensorFile {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name);
+    TensorFile::open(&path).unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn get(f: &TensorFile, name: &str) -> Vec<f32> {
+    f.get::<f32>(name, None).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// max |got - want| / max(1, max |want|), the scale pytorch.rs uses.
+fn scaled_diff(got: &[f32], want: &[f32]) -> f64 {
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1.0) as f64;
+    got.iter().zip(want).map(|(g, w)| (*g as f64 - *w as f64).abs()).fold(0.0, f64::max) / scale
+}
+
+/// Tolerance of the bf16 fixture runs against PyTorch f32, relative to each tensor's scale (as in
+/// pytorch.rs, where f32 holds 1e-5): a few bf16 roundings (2^-8 = 3.9e-3) through the network.
+const FIXTURE_TOL: f64 = 1.5e-2;
+
+#[test]
+fn pytorch_fixtures_in_bf16_agree_with_f32() {
+    // The fixtures' products are tiny (k <= 16), below the default size rule: route every
+    // product of this test through AMX. No other test of this binary goes through the rule.
+    kernel::set_bf16_min_work(0, 0);
+    let calls0 = kernel::bf16_calls();
+    let mut report = Vec::new();
+    kernel::with_precision(Precision::Bf16, || {
+        let f = fixture("composite.safetensors");
+        let mut net = common::Composite::<f32>::new(5, 8, 6, 0);
+        f.load_module("", &mut net).unwrap_or_else(|e| panic!("{e}"));
+        let out = net.forward(&get(&f, "state"), &get(&f, "tau"), &get(&f, "target_action"), 4, 3).to_vec();
+        report.push(("composite output".to_string(), scaled_diff(&out, &get(&f, "output"))));
+        let (dstate, dtau) = net.backward(&get(&f, "upstream"));
+        net.visit_params(&mut |p| {
+            report.push((
+                format!("composite grad.{}", p.name),
+                scaled_diff(&p.grad, &get(&f, &format!("grad.{}", p.name))),
+            ));
+        });
+        report.push(("composite grad.state".into(), scaled_diff(&dstate, &get(&f, "grad.state"))));
+        report.push(("composite grad.tau".into(), scaled_diff(&dtau, &get(&f, "grad.tau"))));
+
+        let f = fixture("gru.safetensors");
+        let mut gru = Gru::<f32>::new("", 6, 5, &mut rand_chacha::ChaCha8Rng::seed_from_u64(0));
+        f.load_module("", &mut gru).unwrap();
+        let x = get(&f, "input");
+        let h0 = get(&f, "h0");
+        let out = gru.forward(&x, 4, 3, Some(&h0), Mode::Train).to_vec();
+        report.push(("gru output".into(), scaled_diff(&out, &get(&f, "output"))));
+        let mut dx = vec![0.0; x.len()];
+        let mut dh0 = vec![0.0; 15];
+        gru.backward(&get(&f, "upstream"), Some(&mut dx), Some(&mut dh0));
+        report.push(("gru grad.input".into(), scaled_diff(&dx, &get(&f, "grad.input"))));
+        report.push(("gru grad.h0".into(), scaled_diff(&dh0, &get(&f, "grad.h0"))));
+    });
+    kernel::set_bf16_min_work(kernel::DEFAULT_BF16_MIN_WORK, kernel::DEFAULT_BF16_MIN_K);
+    let worst = report.iter().map(|r| r.1).fold(0.0, f64::max);
+    for (name, d) in &report {
+        eprintln!("bf16 vs PyTorch f32: {name}: {d:.2e}");
+    }
+    eprintln!("bf16 vs PyTorch f32: worst {worst:.2e} (tolerance {FIXTURE_TOL:e})");
+    assert!(worst <= FIXTURE_TOL, "bf16 fixture difference {worst:e} above {FIXTURE_TOL:e}");
+    if expect_amx() {
+        assert!(kernel::bf16_calls() > calls0 + 20, "the fixtures' products did not run on AMX");
+        // bf16 really changed the numbers (f32 agrees to 1e-5 in pytorch.rs).
+        assert!(worst > 1e-4, "bf16 differences {worst:e} look like f32: was bf16 active?");
+    }
+}
