@@ -1,5 +1,5 @@
 //! The Python bridge (issue 4): gymnasium environments as gac [`Env`](gac_core::env::Env)s, the
-//! provisioning of the Python they need, and (later) the `gac` Python module.
+//! provisioning of the Python they need, and the `gac` Python module.
 //!
 //! - [`GymEnv`]: any gymnasium environment with Box spaces (the MuJoCo v5 family: Hopper,
 //!   Walker2d, HalfCheetah, Ant, Humanoid, Swimmer, InvertedPendulum, ...) behind the `Env`
@@ -13,14 +13,24 @@
 //! project's virtual environment ([`provision`]) and initialises Python with that venv's
 //! interpreter ([`embed`]). Without it (the wheel, built by maturin, which sets
 //! `PYO3_BUILD_EXTENSION_MODULE`) libpython is not linked and Python is already running.
-//! The `cli` feature adds [`runner`], the training program behind `examples/hopper.rs`.
+//! The `runner` feature adds [`runner`], the training program behind `examples/hopper.rs` and
+//! `gac.run`; `python` adds the extension module `gac._gac` (the wheel, `pyproject.toml`).
+
+#[cfg(all(feature = "embed", feature = "python"))]
+compile_error!(
+    "gac-py's `embed` (a Rust program that starts Python) and `python` (an extension module loaded by Python) \
+     are two linking modes: enable one"
+);
 
 pub mod bridge;
 #[cfg(feature = "embed")]
 pub mod embed;
+pub mod overrides;
 #[cfg(feature = "embed")]
 pub mod provision;
-#[cfg(feature = "cli")]
+#[cfg(feature = "python")]
+mod pymodule;
+#[cfg(feature = "runner")]
 pub mod runner;
 
 pub use bridge::{make_env, GymEnv};

@@ -1,7 +1,12 @@
-//! The training program behind `examples/hopper.rs` (feature `cli`): GAC or TD3 on a gymnasium
-//! environment through the bridge, or on a pure-Rust env, with a progress bar, a CSV log, a
-//! learning-curve PNG, a checkpoint at every evaluation, Ctrl-C handling and bit-identical
-//! `--resume`.
+//! The training program behind `examples/hopper.rs` and `gac.run` in Python (feature `runner`):
+//! GAC or TD3 on a gymnasium environment through the bridge, or on a pure-Rust env, with a
+//! progress bar, a CSV log, a learning-curve PNG, a checkpoint at every evaluation, interrupt
+//! handling and bit-identical `--resume`.
+//!
+//! One program, two front ends ([`Frontend`]): the command line (feature `cli`: embeds and
+//! provisions Python, Ctrl-C through the `ctrlc` crate) and the Python module (feature `python`:
+//! Python is already running, KeyboardInterrupt through Python's own signal handling). Both write
+//! the same files with the same meaning, so a run started by one can be resumed by the other.
 //!
 //! Files under `--out` (default `runs/<env>-<algo>-<seed>`):
 //! - `config.toml`: the run's whole configuration;
@@ -16,12 +21,15 @@
 //!
 //! Ctrl-C once: stop at the end of the current episode, save, exit with status 130. Twice: stop
 //! after the current step (a mid-episode checkpoint, which resume replays exactly). Three times:
-//! exit at once without saving.
+//! exit at once without saving. (The Python front end keeps the same three levels.)
 
+use std::fmt;
 use std::fs::File;
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
+#[cfg(feature = "cli")]
 use std::process::ExitCode;
+#[cfg(feature = "cli")]
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
@@ -33,8 +41,10 @@ use gac_core::env::Env;
 use gac_core::gac::Gac;
 use gac_core::replay::ReplayBuffer;
 use gac_core::td3::Td3;
-use gac_core::trainer::{Event, Trainer};
+use gac_core::trainer::{EvalResult, Event, Trainer};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use crate::overrides::{self, Override};
 
 /// Train GAC (or TD3) on a gymnasium MuJoCo task through the Python bridge, or on a pure-Rust
 /// environment. Defaults: GAC, the `fast` preset, Hopper-v5, 1,000,000 steps (the paper's
@@ -80,6 +90,10 @@ pub struct Args {
     /// Uniform-random steps before learning starts [default: the preset's, 10000]
     #[arg(long)]
     pub warmup: Option<u64>,
+    /// Config fields set by name (`batch_size`, `gac.actor_lr`, ...; see [`overrides`]) on top
+    /// of the preset or file, before the flags; the Python front end's `config=dict(...)`.
+    #[arg(skip)]
+    pub overrides: Vec<Override>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -97,7 +111,7 @@ impl From<AlgoArg> for Algorithm {
     }
 }
 
-fn algo_name(a: Algorithm) -> &'static str {
+pub fn algo_name(a: Algorithm) -> &'static str {
     match a {
         Algorithm::Gac => "gac",
         Algorithm::Td3 => "td3",
@@ -116,6 +130,7 @@ pub const LOG_STATE: &str = "progress.state";
 pub const INTERRUPTED: u8 = 130;
 
 /// Parses the command line and runs; for `fn main`.
+#[cfg(feature = "cli")]
 pub fn main() -> ExitCode {
     let args = Args::parse();
     match run(&args) {
@@ -125,6 +140,58 @@ pub fn main() -> ExitCode {
             eprintln!("error: {msg}");
             ExitCode::FAILURE
         }
+    }
+}
+
+/// How far the user has asked a run to stop; the levels only go up during a run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Interrupt {
+    None,
+    /// Stop at the end of the current episode (a checkpoint that needs no replay).
+    AtEpisodeEnd,
+    /// Stop after the current environment step.
+    Now,
+}
+
+/// What differs between the command line and the Python module around the one training program.
+pub trait Frontend {
+    /// Makes Python ready before the first gymnasium env is made (the command line provisions
+    /// and starts it; in the Python module it is running already).
+    fn prepare_python(&mut self) -> Result<(), String>;
+    /// An env by id (pure-Rust ids first, then gymnasium), wrapped in `Checked`.
+    fn make_env(&mut self, id: &str) -> Result<Box<dyn Env>, String>;
+    /// Polled after every update and at every episode end; must be cheap when nothing happened.
+    fn interrupt(&mut self, at_episode_end: bool) -> Interrupt;
+    /// After each evaluation (logged and plotted); a stop request is honoured like an interrupt,
+    /// after the evaluation's checkpoint.
+    fn on_eval(&mut self, _step: u64, _result: &EvalResult) -> Interrupt {
+        Interrupt::None
+    }
+    fn progress_bar(&self) -> bool;
+    /// Once the run's output folder exists, before training.
+    fn on_start(&mut self, _out: &Path, _env_id: &str, _config: &Config) {}
+}
+
+/// Why a run did not start or did not finish.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum RunError {
+    /// The request contradicts itself or the files under `--out` (nothing was trained).
+    Usage(String),
+    /// Making envs, training, or writing files failed.
+    Failed(String),
+}
+
+impl fmt::Display for RunError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            RunError::Usage(m) | RunError::Failed(m) => f.write_str(m),
+        }
+    }
+}
+
+impl From<String> for RunError {
+    fn from(m: String) -> Self {
+        RunError::Failed(m)
     }
 }
 
@@ -156,6 +223,7 @@ fn plan(args: &Args) -> Result<Plan, String> {
             ("--eval-every", args.eval_every.is_some()),
             ("--eval-episodes", args.eval_episodes.is_some()),
             ("--warmup", args.warmup.is_some()),
+            ("config overrides", !args.overrides.is_empty()),
         ]
         .into_iter()
         .filter_map(|(name, set)| set.then_some(name))
@@ -207,6 +275,7 @@ fn plan(args: &Args) -> Result<Plan, String> {
     if let Some(a) = args.algo {
         config.algorithm = a.into();
     }
+    overrides::apply(&mut config, &args.overrides)?;
     let t = &mut config.train;
     if let Some(s) = args.steps {
         t.total_steps = s;
@@ -239,22 +308,57 @@ fn plan(args: &Args) -> Result<Plan, String> {
     Ok(Plan { env_id, config, out, until, resume: None })
 }
 
-/// Runs the whole program; `Err` is a message for the user.
+/// Runs the whole program from the command line; `Err` is a message for the user.
+#[cfg(feature = "cli")]
 pub fn run(args: &Args) -> Result<Outcome, String> {
-    let plan = plan(args)?;
-    let python = !gac_core::envs::KNOWN_IDS.contains(&plan.env_id.as_str());
-    if python {
+    run_with(args, &mut Cli).map_err(|e| e.to_string())
+}
+
+/// The command line's front end: embedded Python, Ctrl-C through the `ctrlc` crate.
+#[cfg(feature = "cli")]
+struct Cli;
+
+#[cfg(feature = "cli")]
+impl Frontend for Cli {
+    fn prepare_python(&mut self) -> Result<(), String> {
         crate::embed::reexec_if_wrong_libpython().map_err(|e| e.to_string())?;
         let interp = crate::setup().map_err(|e| e.to_string())?;
         eprintln!("gac: Python {} at {}", interp.version, interp.executable);
+        Ok(())
+    }
+
+    fn make_env(&mut self, id: &str) -> Result<Box<dyn Env>, String> {
+        crate::make_env(id).map_err(|e| e.to_string())
+    }
+
+    fn interrupt(&mut self, _at_episode_end: bool) -> Interrupt {
+        match interrupt_counter().load(Ordering::SeqCst) {
+            0 => Interrupt::None,
+            1 => Interrupt::AtEpisodeEnd,
+            _ => Interrupt::Now,
+        }
+    }
+
+    fn progress_bar(&self) -> bool {
+        true
+    }
+}
+
+/// Runs the whole program with `frontend`'s Python, envs and interrupts.
+pub fn run_with(args: &Args, frontend: &mut dyn Frontend) -> Result<Outcome, RunError> {
+    let plan = plan(args).map_err(RunError::Usage)?;
+    let python = !gac_core::envs::KNOWN_IDS.contains(&plan.env_id.as_str());
+    if python {
+        frontend.prepare_python()?;
     }
     std::fs::create_dir_all(&plan.out).map_err(|e| format!("creating {}: {e}", plan.out.display()))?;
+    frontend.on_start(&plan.out, &plan.env_id, &plan.config);
     if plan.resume.is_none() {
         let path = plan.out.join("config.toml");
         plan.config.save(&path).map_err(|e| format!("writing {}: {e}", path.display()))?;
     }
-    let make = |what: &str| {
-        crate::make_env(&plan.env_id).map_err(|e| format!("making the {what} environment {}: {e}", plan.env_id))
+    let mut make = |what: &str| {
+        frontend.make_env(&plan.env_id).map_err(|e| format!("making the {what} environment {}: {e}", plan.env_id))
     };
     let (env, eval_env) = (make("training")?, make("evaluation")?);
     let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
@@ -264,12 +368,12 @@ pub fn run(args: &Args) -> Result<Outcome, String> {
         Algorithm::Gac => {
             let new = || Gac::new(od, ad, &c.gac, c.train.seed, c.train.threads);
             let names = stat_names(new(), c.gac.batch_size, od, ad);
-            train(&plan, new(), env, eval_env, names)
+            Ok(train(&plan, new(), env, eval_env, names, frontend)?)
         }
         Algorithm::Td3 => {
             let new = || Td3::new(od, ad, &c.td3, c.train.seed);
             let names = stat_names(new(), c.td3.batch_size, od, ad);
-            train(&plan, new(), env, eval_env, names)
+            Ok(train(&plan, new(), env, eval_env, names, frontend)?)
         }
     }
 }
@@ -286,6 +390,7 @@ fn stat_names<A: Agent>(mut agent: A, batch: usize, od: usize, ad: usize) -> Vec
 }
 
 /// Ctrl-C presses since the current run started; the handler is installed once per process.
+#[cfg(feature = "cli")]
 fn interrupt_counter() -> &'static AtomicUsize {
     static INTERRUPTS: AtomicUsize = AtomicUsize::new(0);
     static HANDLER: std::sync::Once = std::sync::Once::new();
@@ -317,6 +422,7 @@ fn train<A: Agent>(
     env: Box<dyn Env>,
     eval_env: Box<dyn Env>,
     stat_names: Vec<&'static str>,
+    frontend: &mut dyn Frontend,
 ) -> Result<Outcome, String> {
     let ckpt_path = plan.out.join(CHECKPOINT);
     let csv_path = plan.out.join(CSV);
@@ -334,20 +440,15 @@ fn train<A: Agent>(
     let title =
         format!("{} on {} (seed {})", algo_name(config.algorithm).to_uppercase(), plan.env_id, config.train.seed);
 
-    let interrupts = interrupt_counter();
-    interrupts.store(0, Ordering::SeqCst);
+    #[cfg(feature = "cli")]
+    interrupt_counter().store(0, Ordering::SeqCst);
+    // The highest level seen: the Python front end reports a key press once.
+    let mut interrupt = Interrupt::None;
 
-    let bar = ProgressBar::with_draw_target(Some(plan.until), ProgressDrawTarget::stderr_with_hz(4));
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{elapsed_precise} [{wide_bar:.cyan/blue}] {human_pos}/{human_len} steps  {rate}  eval {msg}  ETA {eta}",
-        )
-        .expect("a valid template")
-        .with_key("rate", |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
-            let _ = write!(w, "{:.0} steps/s", s.per_sec());
-        })
-        .progress_chars("=> "),
-    );
+    let target =
+        if frontend.progress_bar() { ProgressDrawTarget::stderr_with_hz(4) } else { ProgressDrawTarget::hidden() };
+    let bar = ProgressBar::with_draw_target(Some(plan.until), target);
+    bar.set_style(progress_style());
     bar.set_position(start_step);
     bar.reset_eta();
     bar.set_message(log.last_eval.map_or("-".to_string(), |r| format!("{r:.1}")));
@@ -371,7 +472,8 @@ fn train<A: Agent>(
                 Event::Update { step, stats, .. } => {
                     log.add_stats(stats);
                     bar.set_position(*step);
-                    if interrupts.load(Ordering::SeqCst) >= 2 {
+                    interrupt = interrupt.max(frontend.interrupt(false));
+                    if interrupt >= Interrupt::Now {
                         stop = Some(Stop::Interrupted);
                     }
                 }
@@ -380,7 +482,8 @@ fn train<A: Agent>(
                     if let Err(e) = log.episode(*step, *episode, *ret, *length) {
                         error.get_or_insert(e);
                     }
-                    if interrupts.load(Ordering::SeqCst) >= 1 {
+                    interrupt = interrupt.max(frontend.interrupt(true));
+                    if interrupt >= Interrupt::AtEpisodeEnd {
                         stop = Some(Stop::Interrupted);
                     }
                 }
@@ -402,6 +505,7 @@ fn train<A: Agent>(
                     if let Err(e) = log.plot(&curve_path, &title) {
                         bar.suspend(|| eprintln!("gac: warning: drawing {}: {e}", curve_path.display()));
                     }
+                    interrupt = interrupt.max(frontend.on_eval(*step, result));
                     stop.get_or_insert(Stop::Evaluated);
                 }
             }
@@ -427,7 +531,8 @@ fn train<A: Agent>(
             // A checkpoint at every evaluation; an interrupt that arrived during one stops here.
             Some(Stop::Evaluated) => {
                 save(&trainer, &log)?;
-                if interrupts.load(Ordering::SeqCst) >= 1 {
+                interrupt = interrupt.max(frontend.interrupt(false));
+                if interrupt >= Interrupt::AtEpisodeEnd {
                     break Some(Stop::Interrupted);
                 }
             }
@@ -462,6 +567,18 @@ fn train<A: Agent>(
             Ok(Outcome::Finished { step: trainer.step() })
         }
     }
+}
+
+/// The progress bar's look (steps, rate, last evaluation return, ETA).
+pub fn progress_style() -> ProgressStyle {
+    ProgressStyle::with_template(
+        "{elapsed_precise} [{wide_bar:.cyan/blue}] {human_pos}/{human_len} steps  {rate}  eval {msg}  ETA {eta}",
+    )
+    .expect("a valid template")
+    .with_key("rate", |s: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+        let _ = write!(w, "{:.0} steps/s", s.per_sec());
+    })
+    .progress_chars("=> ")
 }
 
 /// The CSV log and the curve's data.

@@ -1,0 +1,113 @@
+"""Type stubs of the public API (the implementation is the Rust module ``gac._gac``)."""
+
+import os
+from typing import Any, Callable, ClassVar, Literal, TypedDict
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+_Env = str | Any  # a gymnasium id, or a gymnasium.Env with Box observation and action spaces
+_Path = str | os.PathLike[str]
+
+class _Agent:
+    algorithm: ClassVar[str]
+    def __init__(self, env: _Env, preset: str = "fast", seed: int = 0, **overrides: Any) -> None:
+        """Builds the agent and its training and evaluation envs.
+
+        env: a gymnasium id ("Hopper-v5", ...), a pure-Rust id ("Pendulum-v1", ...), or a
+        gymnasium environment object with Box spaces (a second copy, gymnasium.make(env.spec) or
+        copy.deepcopy(env), is made for evaluation so that evaluating never disturbs training).
+        preset: "fast" or "paper". seed: drives networks, exploration, replay and env resets.
+        overrides: config fields by name, looked up in the algorithm's section then in "train"
+        (batch_size=32, actor_lr=1e-4, warmup_steps=1000, eval_every=0, target="uniform",
+        actor_grad_clip=None, or "section.field" through **{...}); an unknown name or a bad value
+        raises ValueError naming the valid fields.
+        """
+    def learn(self, total_timesteps: int, progress_bar: bool = False) -> "_Agent":
+        """Trains for total_timesteps more environment steps and returns self.
+
+        Calls continue one another. The GIL is released while Rust updates the agent (only the
+        env's steps take it). Ctrl-C: the first press stops at the end of the episode, the second
+        after the current step; the model stays consistent and KeyboardInterrupt is raised.
+        """
+    def predict(self, obs: npt.ArrayLike, deterministic: bool = True) -> npt.NDArray[np.float32]:
+        """Actions for one observation (obs_dim,) -> (act_dim,) or a batch (n, obs_dim) ->
+        (n, act_dim), float32 within the env's action bounds. Returns the actions alone (not
+        SB3's (actions, state)). Wrong shapes and non-finite values raise ValueError."""
+    def evaluate(self, n_episodes: int = 10) -> float:
+        """Mean return of deterministic-policy episodes on the evaluation env (fixed seeds)."""
+    def save(self, path: _Path) -> None:
+        """Writes a gac checkpoint (networks, optimiser state, replay, counters, config)
+        atomically; load() continues from it bit-identically."""
+    @property
+    def num_timesteps(self) -> int: ...
+    @property
+    def env_id(self) -> str: ...
+    @property
+    def config(self) -> dict[str, Any]:
+        """The whole configuration: {"algorithm": ..., "train": {...}, "gac": {...}, "td3": {...}}."""
+    @property
+    def evaluations(self) -> list[tuple[int, float]]:
+        """(step, mean return) of the periodic evaluations of this object's learn() calls."""
+    def __reduce__(self) -> tuple[Callable[..., Any], tuple[str, bytes]]: ...
+
+class GAC(_Agent):
+    """The Generative Actor Critic: an autoregressive implicit-quantile actor trained towards the
+    critic's better actions, with twin critics and a value network."""
+    @staticmethod
+    def load(path: _Path, env: _Env | None = None) -> "GAC":
+        """Loads save()'s file or an example run's checkpoint.safetensors; env None makes the
+        checkpoint's env again by its id."""
+
+class TD3(_Agent):
+    """TD3 (Fujimoto et al. 2018), the paper's baseline, with the same API as GAC."""
+    @staticmethod
+    def load(path: _Path, env: _Env | None = None) -> "TD3": ...
+
+class EvalReport(TypedDict):
+    step: int
+    eval_return: float
+    returns: list[float]
+    lengths: list[int]
+
+class RunReport(TypedDict):
+    outcome: Literal["finished", "interrupted"]
+    step: int
+    out: str
+    eval_return: float | None
+    evaluations: list[tuple[int, float]]
+
+def run(
+    env: str | None = None,
+    algo: Literal["gac", "td3"] | None = None,
+    preset: str | None = None,
+    steps: int | None = None,
+    seed: int | None = None,
+    threads: int | None = None,
+    out: _Path | None = None,
+    resume: bool = False,
+    eval_every: int | None = None,
+    eval_episodes: int | None = None,
+    warmup: int | None = None,
+    config: _Path | dict[str, Any] | None = None,
+    progress_bar: bool = False,
+    callback: Callable[[EvalReport], Any] | None = None,
+    on_interrupt: Literal["raise", "return"] = "raise",
+) -> RunReport:
+    """Runs exactly the program of `cargo run --release --example hopper`, once.
+
+    The arguments are its flags; None means "not given", so the example's defaults apply
+    (Hopper-v5, gac, the fast preset, the config's 1M steps, seed 0, runs/<env>-<algo>-<seed>) and,
+    with resume=True, the checkpoint's own values (giving a different env, algo or seed is an
+    error, as are preset/config/eval_every/eval_episodes/warmup). config: a TOML file (as
+    written to <out>/config.toml) or a dict of config fields as in GAC(**overrides).
+    Writes config.toml, progress.csv, curve.png and checkpoint.safetensors under out, exactly
+    as the example does, so either can resume the other's runs bit-identically.
+
+    callback is called after every evaluation (and its checkpoint) with an EvalReport; an
+    exception from it stops the run, which is saved, and is raised. Ctrl-C: once, stop at the end
+    of the episode; twice, after this step; the checkpoint is saved and KeyboardInterrupt raised,
+    or with on_interrupt="return" the report has outcome "interrupted".
+    """
