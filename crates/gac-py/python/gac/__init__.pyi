@@ -22,7 +22,7 @@ class _Agent:
         preset: "fast" or "paper". seed: drives networks, exploration, replay and env resets.
         overrides: config fields by name, looked up in the algorithm's section then in "train"
         (batch_size=32, actor_lr=1e-4, warmup_steps=1000, eval_every=0, target="uniform",
-        actor_grad_clip=None, or "section.field" through **{...}); an unknown name or a bad value
+        or "section.field" through **{...}); an unknown name or a bad value
         raises ValueError naming the valid fields.
         """
     def learn(self, total_timesteps: int, progress_bar: bool = False) -> "_Agent":

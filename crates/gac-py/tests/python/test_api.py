@@ -1,0 +1,145 @@
+"""gac.GAC / gac.TD3: construction, predict, errors, save/load, pickling, determinism."""
+
+import pickle
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import gac
+
+SMALL = dict(warmup_steps=100, eval_every=0, threads=1)
+
+
+def test_predict_shapes_dtype_and_bounds():
+    env = gym.make("InvertedPendulum-v5")
+    model = gac.GAC("InvertedPendulum-v5", **SMALL)
+    rng = np.random.default_rng(0)
+    one = model.predict(rng.normal(size=4) * 10)
+    assert one.shape == (1,) and one.dtype == np.float32
+    assert env.action_space.contains(one)
+    batch = model.predict(rng.normal(size=(7, 4)) * 10, deterministic=False)
+    assert batch.shape == (7, 1)
+    assert np.all(batch >= -3.0) and np.all(batch <= 3.0)
+    # A list works like an array; an empty batch gives an empty batch.
+    assert model.predict([0.0, 0.0, 0.0, 0.0]).shape == (1,)
+    assert model.predict(np.zeros((0, 4))).shape == (0, 1)
+    # Deterministic predictions repeat; the batch and the single path agree.
+    obs = rng.normal(size=(3, 4))
+    np.testing.assert_array_equal(model.predict(obs), model.predict(obs))
+    # (Products of 1 and of 3 rows may take different kernels: equal up to rounding.)
+    np.testing.assert_allclose(model.predict(obs[1]), model.predict(obs)[1], rtol=1e-5)
+
+
+def test_actions_are_mapped_onto_asymmetric_bounds_of_a_wrapped_env_object():
+    env = gym.wrappers.RescaleAction(gym.make("Pendulum-v1"), min_action=0.0, max_action=5.0)
+    model = gac.TD3(env, **SMALL)
+    assert model.env_id == "Pendulum-v1"
+    actions = model.predict(np.random.default_rng(1).normal(size=(64, 3)) * 5)
+    assert actions.shape == (64, 1)
+    assert np.all(actions >= 0.0) and np.all(actions <= 5.0)
+    assert actions.max() - actions.min() > 0.01, "a random actor should not be constant"
+    model.learn(300)
+    assert model.num_timesteps == 300
+
+
+@pytest.mark.parametrize(
+    "obs, match",
+    [
+        (np.zeros(5), "shape"),
+        (np.zeros((2, 3)), "shape"),
+        (np.zeros((2, 2, 4)), "shape"),
+        (np.array([0.0, np.nan, 0.0, 0.0]), "non-finite"),
+        (np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, np.inf, 0.0]]), "non-finite"),
+        ([[0.0, 1.0], [0.0]], "numeric array"),
+        ("four", "numeric array"),
+    ],
+)
+def test_bad_observations_raise_value_error(obs, match):
+    model = gac.GAC("InvertedPendulum-v5", **SMALL)
+    with pytest.raises(ValueError, match=match):
+        model.predict(obs)
+
+
+def test_unknown_env_id_raises_gymnasiums_own_error():
+    with pytest.raises(gym.error.NameNotFound, match="NoSuchEnv"):
+        gac.GAC("NoSuchEnv-v0")
+    with pytest.raises(gym.error.VersionNotFound):
+        gac.GAC("Hopper-v99")
+
+
+def test_discrete_env_is_refused_clearly():
+    with pytest.raises(ValueError, match=r"Discrete.*Box"):
+        gac.GAC("CartPole-v1")
+    with pytest.raises(ValueError, match="Box"):
+        gac.TD3(gym.make("CartPole-v1"))
+    with pytest.raises(TypeError, match="gymnasium"):
+        gac.GAC(42)
+
+
+def test_config_overrides_and_their_errors():
+    model = gac.GAC("Pendulum-v1", seed=5, batch_size=32, actor_lr=1e-4, warmup_steps=7, target="uniform", **{"td3.batch_size": 99})
+    c = model.config
+    assert c["gac"]["batch_size"] == 32 and c["gac"]["actor_lr"] == 1e-4 and c["gac"]["target"] == {"kind": "uniform"}
+    assert c["train"]["warmup_steps"] == 7 and c["train"]["seed"] == 5 and c["td3"]["batch_size"] == 99
+    assert c["gac"]["samples"] == 8, "the fast preset's K"
+    assert gac.GAC("Pendulum-v1", preset="paper").config["gac"]["samples"] == 32
+    assert gac.TD3("Pendulum-v1", batch_size=16).config["td3"]["batch_size"] == 16
+    with pytest.raises(ValueError, match=r"unknown config field `bacth_size`.*valid names: .*batch_size.*warmup_steps"):
+        gac.GAC("Pendulum-v1", bacth_size=32)
+    with pytest.raises(ValueError, match="policy_delay"):
+        gac.GAC("Pendulum-v1", policy_delay=2)  # a TD3 field, not GAC's
+    with pytest.raises(ValueError, match=r"gac\.batch_size"):
+        gac.GAC("Pendulum-v1", batch_size=1.5)
+    with pytest.raises(ValueError, match=r"gac\.gamma"):
+        gac.GAC("Pendulum-v1", gamma=1.5)
+    with pytest.raises(ValueError, match="unknown preset"):
+        gac.GAC("Pendulum-v1", preset="slow")
+
+
+def test_missing_gymnasium_is_an_import_error_naming_the_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "gymnasium", None)
+    with pytest.raises(ImportError, match=r'pip install "gymnasium\[mujoco\]==1\.4\.0"'):
+        gac.GAC("Hopper-v5")
+    # The pure-Rust envs need no Python packages.
+    assert gac.GAC("Pendulum-v1", **SMALL).predict(np.zeros(3)).shape == (1,)
+
+
+@pytest.mark.parametrize("cls", [gac.GAC, gac.TD3])
+def test_save_load_and_pickle_round_trips_continue_identically(cls, tmp_path):
+    model = cls("InvertedPendulum-v5", seed=2, **SMALL).learn(250)  # mid-episode at 250 steps or not, either works
+    obs = np.random.default_rng(3).normal(size=(16, 4))
+    path = tmp_path / "model.safetensors"
+    model.save(path)
+    loaded = cls.load(path)
+    unpickled = pickle.loads(pickle.dumps(model))
+    for other in (loaded, unpickled):
+        assert type(other) is cls and other.num_timesteps == 250 and other.env_id == "InvertedPendulum-v5"
+        np.testing.assert_array_equal(other.predict(obs), model.predict(obs))
+    # Training on from the copies gives exactly what training on from the original gives.
+    for m in (model, loaded, unpickled):
+        m.learn(150)
+    np.testing.assert_array_equal(loaded.predict(obs), model.predict(obs))
+    np.testing.assert_array_equal(unpickled.predict(obs), model.predict(obs))
+    assert model.num_timesteps == 400
+    # An explicit env (an id or an object of the same id) works too; another algorithm does not.
+    assert cls.load(path, env=gym.make("InvertedPendulum-v5")).num_timesteps == 250
+    other = gac.TD3 if cls is gac.GAC else gac.GAC
+    with pytest.raises(ValueError, match=f"load it with gac.{cls.__name__}.load"):
+        other.load(path)
+    with pytest.raises(FileNotFoundError):
+        cls.load(tmp_path / "missing.safetensors")
+    (tmp_path / "junk.safetensors").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="junk"):
+        cls.load(tmp_path / "junk.safetensors")
+
+
+def test_same_seed_learns_the_same_and_another_seed_does_not():
+    obs = np.random.default_rng(4).normal(size=(32, 4))
+    runs = [gac.GAC("InvertedPendulum-v5", seed=s, **SMALL).learn(150).learn(100) for s in (7, 7, 8)]
+    a, b, c = (m.predict(obs) for m in runs)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    # Two calls of 150 and 100 steps are one of 250.
+    np.testing.assert_array_equal(gac.GAC("InvertedPendulum-v5", seed=7, **SMALL).learn(250).predict(obs), a)

@@ -1,0 +1,124 @@
+"""gac.run: the example's training program, its files, resume, and both front ends' checkpoints."""
+
+import csv
+import pathlib
+import subprocess
+
+import numpy as np
+import pytest
+
+import gac
+from conftest import example_binary
+
+PENDULUM = dict(env="InvertedPendulum-v5", seed=3, warmup=200, eval_every=250, eval_episodes=2, threads=1)
+
+
+def rows(out: pathlib.Path):
+    """progress.csv without its timing columns (wall_clock_s, steps_per_s)."""
+    with open(out / "progress.csv") as f:
+        return [[c for i, c in enumerate(r) if i not in (1, 2)] for r in csv.reader(f)]
+
+
+def same_state(a: pathlib.Path, b: pathlib.Path, obs_dim: int):
+    """The two runs' checkpoints hold the same agent, and their logs the same rows."""
+    ma, mb = gac.GAC.load(a / "checkpoint.safetensors"), gac.GAC.load(b / "checkpoint.safetensors")
+    assert ma.num_timesteps == mb.num_timesteps
+    obs = np.random.default_rng(0).normal(size=(64, obs_dim))
+    np.testing.assert_array_equal(ma.predict(obs), mb.predict(obs))
+    np.testing.assert_array_equal(ma.predict(obs, deterministic=False), mb.predict(obs, deterministic=False))
+    assert rows(a) == rows(b)
+
+
+def test_run_writes_the_examples_files_and_resumes_bit_identically(tmp_path):
+    evals = []
+    report = gac.run(steps=600, out=tmp_path / "straight", callback=evals.append, **PENDULUM)
+    assert report["outcome"] == "finished" and report["step"] == 600
+    assert pathlib.Path(report["out"]) == tmp_path / "straight"
+    assert [e["step"] for e in evals] == [250, 500] and [s for s, _ in report["evaluations"]] == [250, 500]
+    assert report["eval_return"] == evals[-1]["eval_return"] and len(evals[0]["returns"]) == 2
+    for name in ("config.toml", "progress.csv", "curve.png", "checkpoint.safetensors"):
+        assert (tmp_path / "straight" / name).stat().st_size > 0, name
+    header = rows(tmp_path / "straight")[0]
+    assert header[:5] == ["step", "episode", "episode_return", "episode_length", "eval_return"]
+
+    # Stopped part-way (410 falls inside an episode, so resume replays it through gymnasium).
+    assert gac.run(steps=410, out=tmp_path / "split", **PENDULUM)["step"] == 410
+    with pytest.raises(ValueError, match="resume"):
+        gac.run(steps=600, out=tmp_path / "split", **PENDULUM)
+    with pytest.raises(ValueError, match="warmup"):
+        gac.run(resume=True, out=tmp_path / "split", warmup=5)
+    with pytest.raises(ValueError, match="--seed"):
+        gac.run(resume=True, out=tmp_path / "split", seed=4)
+    report = gac.run(resume=True, steps=600, out=tmp_path / "split")
+    assert report["outcome"] == "finished" and report["step"] == 600
+    same_state(tmp_path / "straight", tmp_path / "split", 4)
+
+
+def test_run_config_dict_file_and_errors(tmp_path):
+    report = gac.run(env="Pendulum-v1", algo="td3", steps=300, warmup=100, eval_every=0, out=tmp_path / "a",
+                     config={"batch_size": 32, "gac.samples": 4})
+    assert report["step"] == 300 and report["eval_return"] is None
+    text = (tmp_path / "a" / "config.toml").read_text()
+    assert 'algorithm = "td3"' in text and "batch_size = 32" in text and "samples = 4" in text
+    # The written config.toml runs again as a config file.
+    assert gac.run(env="Pendulum-v1", steps=300, out=tmp_path / "b", config=tmp_path / "a" / "config.toml")["step"] == 300
+    with pytest.raises(ValueError, match="unknown config field"):
+        gac.run(env="Pendulum-v1", steps=10, out=tmp_path / "c", config={"nope": 1})
+    with pytest.raises(ValueError, match="not both"):
+        gac.run(env="Pendulum-v1", preset="fast", config=tmp_path / "a" / "config.toml", out=tmp_path / "d")
+    with pytest.raises(ValueError, match="algo"):
+        gac.run(env="Pendulum-v1", algo="ppo", out=tmp_path / "e")
+    with pytest.raises(ValueError, match="no checkpoint"):
+        gac.run(resume=True, out=tmp_path / "missing")
+    import gymnasium as gym
+
+    with pytest.raises(gym.error.NameNotFound):
+        gac.run(env="NoSuchEnv-v0", steps=10, out=tmp_path / "f")
+
+
+def test_a_callback_error_stops_the_run_with_a_checkpoint(tmp_path):
+    class Stop(Exception):
+        pass
+
+    def stop(report):
+        raise Stop(report["step"])
+
+    with pytest.raises(Stop):
+        gac.run(env="Pendulum-v1", steps=2000, warmup=100, eval_every=300, eval_episodes=1, out=tmp_path, callback=stop)
+    assert gac.GAC.load(tmp_path / "checkpoint.safetensors").num_timesteps == 300
+    assert gac.run(resume=True, steps=600, out=tmp_path)["step"] == 600
+
+
+def test_ctrl_c_saves_and_resume_finishes(tmp_path):
+    import os
+    import signal
+    import threading
+
+    timer = threading.Timer(1.0, lambda: os.kill(os.getpid(), signal.SIGINT))
+    timer.start()
+    report = gac.run(env="Pendulum-v1", steps=1_000_000, warmup=100, eval_every=0, out=tmp_path, on_interrupt="return")
+    timer.join()
+    assert report["outcome"] == "interrupted" and 0 < report["step"] < 1_000_000
+    assert report["step"] % 200 == 0, "one press stops at an episode end"
+    assert gac.GAC.load(tmp_path / "checkpoint.safetensors").num_timesteps == report["step"]
+    target = report["step"] + 300
+    assert gac.run(resume=True, steps=target, out=tmp_path) == {
+        "outcome": "finished", "step": target, "out": str(tmp_path), "eval_return": None, "evaluations": []}
+
+
+def test_checkpoints_cross_between_the_example_binary_and_gac_run(tmp_path):
+    binary = example_binary()
+    if binary is None:
+        pytest.skip("GAC_EXAMPLE_BIN is not set (.ci/run sets it to target/release/examples/hopper)")
+    # Pendulum-v1 is pure Rust, so the embedding binary needs no Python environment here.
+    flags = dict(env="Pendulum-v1", seed=1, warmup=100, eval_every=150, eval_episodes=1, threads=1)
+    cli = [str(binary)] + [f"--{k.replace('_', '-')}={v}" for k, v in flags.items()]
+    gac.run(steps=500, out=tmp_path / "straight", **flags)
+    # binary 230 steps (mid-episode) -> gac.run resume to 500
+    subprocess.run(cli + ["--steps=230", f"--out={tmp_path / 'a'}"], check=True)
+    assert gac.run(resume=True, steps=500, out=tmp_path / "a")["step"] == 500
+    same_state(tmp_path / "straight", tmp_path / "a", 3)
+    # gac.run 230 steps -> binary resume to 500
+    gac.run(steps=230, out=tmp_path / "b", **flags)
+    subprocess.run([str(binary), "--resume", "--steps=500", f"--out={tmp_path / 'b'}"], check=True)
+    same_state(tmp_path / "straight", tmp_path / "b", 3)
