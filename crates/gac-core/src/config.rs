@@ -9,6 +9,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+pub use gac_nn::kernel::Precision;
+
 /// Which algorithm a run trains.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -207,6 +209,11 @@ pub struct TrainConfig {
     pub eval_episodes: usize,
     /// Threads for products and the sampler (0: all cores).
     pub threads: usize,
+    /// Operands of the matrix products: `"f32"`, or `"bf16"` (rounded to bf16 and multiplied on
+    /// AMX tiles with f32 accumulation; weights, gradients and Adam stay f32). Process-wide: the
+    /// [`Trainer`](crate::trainer::Trainer) applies it through `gac_nn::kernel::set_precision`.
+    /// Where AMX is unavailable bf16 runs f32, with a one-line notice.
+    pub precision: Precision,
 }
 
 impl Default for TrainConfig {
@@ -220,6 +227,7 @@ impl Default for TrainConfig {
             eval_every: 5_000,
             eval_episodes: 10,
             threads: 0,
+            precision: Precision::F32,
         }
     }
 }

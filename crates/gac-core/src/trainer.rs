@@ -122,6 +122,7 @@ fn to_f32(x: &[f64]) -> Vec<f32> {
 impl<A: Agent> Trainer<A> {
     /// Checks that the agent and both envs agree on dimensions and that the action space is
     /// bounded (the `[-1, 1]` map needs finite bounds), and allocates the replay buffer.
+    /// Also applies `cfg.precision` to the products, process-wide (`gac_nn::kernel::set_precision`).
     pub fn new(agent: A, env: Box<dyn Env>, eval_env: Box<dyn Env>, cfg: TrainConfig) -> Result<Self, TrainError> {
         let (od, ad) = (agent.obs_dim(), agent.act_dim());
         for (what, e) in [("training", &env), ("evaluation", &eval_env)] {
@@ -150,6 +151,7 @@ impl<A: Agent> Trainer<A> {
         }
         let replay = ReplayBuffer::new(cfg.replay_capacity, od, ad)?;
         let action_space = env.action_space().clone();
+        gac_nn::kernel::set_precision(cfg.precision);
         Ok(Self {
             agent,
             env,
