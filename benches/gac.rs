@@ -1,8 +1,9 @@
 //! Criterion benches of gac-core at Hopper sizes (obs 11, action 3): a full GAC iteration of the
 //! `paper` and `fast` presets, a TD3 update, and actor sampling. Threads from `GAC_THREADS`
-//! (default 2). The GAC iterations keep half of each state's candidates (`bench_keep_fraction`),
-//! as `benches/reference/gac_iteration.py --keep-fraction 0.5` does, so both sides do the same
-//! actor work. Results and the PyTorch ratios are in BENCHMARKS.md.
+//! (default 2), product precision from `GAC_PRECISION` (`f32`, the default, or `bf16`). The GAC
+//! iterations keep half of each state's candidates (`bench_keep_fraction`), as
+//! `benches/reference/gac_iteration.py --keep-fraction 0.5` does, so both sides do the same actor
+//! work. Results and the PyTorch ratios are in BENCHMARKS.md.
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use gac::core::actor::{Actor, SampleScratch};
@@ -21,6 +22,16 @@ fn threads() -> usize {
     std::env::var("GAC_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(2)
 }
 
+/// `GAC_PRECISION=bf16` runs the products on AMX tiles (default f32).
+fn set_precision() {
+    let p = std::env::var("GAC_PRECISION").map_or(Ok(Default::default()), |v| v.parse());
+    let p: gac::nn::kernel::Precision = p.unwrap_or_else(|e| panic!("GAC_PRECISION: {e}"));
+    gac::nn::kernel::set_precision(p);
+    if p != gac::nn::kernel::effective_precision() {
+        panic!("GAC_PRECISION={p} requested but the products would run in f32 here");
+    }
+}
+
 fn replay() -> ReplayBuffer {
     let mut replay = ReplayBuffer::new(20_000, OBS, ACT).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
@@ -36,6 +47,7 @@ fn replay() -> ReplayBuffer {
 fn iterations(c: &mut Criterion) {
     let t = threads();
     gac::nn::kernel::set_threads(t);
+    set_precision();
     let replay = replay();
     let mut group = c.benchmark_group("iteration");
     group.sample_size(10);
@@ -57,6 +69,7 @@ fn iterations(c: &mut Criterion) {
 fn sampling(c: &mut Criterion) {
     let t = threads();
     gac::nn::kernel::set_threads(t);
+    set_precision();
     let mut group = c.benchmark_group("sampling");
     group.sample_size(10);
     for preset in ["paper", "fast"] {

@@ -84,14 +84,18 @@ pub struct GacConfig {
     pub actor_lr: f64,
     pub critic_lr: f64,
     pub value_lr: f64,
-    /// Gradient-norm clipping (None: no clipping).
+    /// Gradient-norm clipping (`"none"` in TOML: no clipping).
+    #[serde(with = "number_or_none")]
     pub actor_grad_clip: Option<f64>,
+    #[serde(with = "number_or_none")]
     pub critic_grad_clip: Option<f64>,
+    #[serde(with = "number_or_none")]
     pub value_grad_clip: Option<f64>,
     /// Target distribution over kept candidates.
     pub target: TargetDistribution,
     pub weight_normalization: WeightNormalization,
-    /// Value target: per-critic mean of the top fraction of the K target-Q values (None: all K).
+    /// Value target: per-critic mean of the top fraction of the K target-Q values (`"none"`: all K).
+    #[serde(with = "number_or_none")]
     pub value_top_fraction: Option<f64>,
     /// Std of the Gaussian noise added to delayed-actor candidates.
     pub candidate_noise: f64,
@@ -408,9 +412,55 @@ impl Config {
     }
 }
 
+/// `Option<f64>` fields whose default is `Some`: TOML has no null, and a field left out takes
+/// its default, so `None` is written as the string `"none"` (and read back from it, from a JSON
+/// null, or from a number); otherwise a saved `None` would come back as the default.
+mod number_or_none {
+    use serde::de::Error;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<f64>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            Some(x) => s.serialize_f64(*x),
+            None => s.serialize_str("none"),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Value {
+            Number(f64),
+            Text(String),
+        }
+        match Option::<Value>::deserialize(d)? {
+            None => Ok(None),
+            Some(Value::Number(x)) => Ok(Some(x)),
+            Some(Value::Text(t)) if t.eq_ignore_ascii_case("none") => Ok(None),
+            Some(Value::Text(t)) => Err(D::Error::custom(format!("expected a number or \"none\", got {t:?}"))),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn none_survives_toml_and_json_round_trips() {
+        let mut c = Config::paper();
+        c.gac.actor_grad_clip = None;
+        c.gac.value_top_fraction = None;
+        let toml = c.to_toml();
+        assert!(toml.contains("actor_grad_clip = \"none\""), "{toml}");
+        assert_eq!(Config::from_toml(&toml).unwrap(), c);
+        let json = serde_json::to_string(&c).unwrap();
+        assert_eq!(serde_json::from_str::<Config>(&json).unwrap(), c);
+        let c = Config::from_toml("[gac]\ncritic_grad_clip = 2\nvalue_grad_clip = \"None\"\n").unwrap();
+        assert_eq!((c.gac.critic_grad_clip, c.gac.value_grad_clip), (Some(2.0), None));
+        let err = Config::from_toml("[gac]\nactor_grad_clip = \"off\"\n").unwrap_err();
+        assert!(err.0.contains("number or \"none\""), "{}", err.0);
+    }
 
     #[test]
     fn presets_validate_and_round_trip_through_toml() {
