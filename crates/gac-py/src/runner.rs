@@ -36,7 +36,7 @@ use std::time::{Duration, Instant};
 use clap::{Parser, ValueEnum};
 use gac_core::agent::Agent;
 use gac_core::checkpoint::{self, Checkpoint};
-use gac_core::config::{Algorithm, Config};
+use gac_core::config::{Algorithm, Config, Precision};
 use gac_core::env::Env;
 use gac_core::gac::Gac;
 use gac_core::replay::ReplayBuffer;
@@ -75,6 +75,10 @@ pub struct Args {
     /// Threads for products and the sampler (0: all cores) [default: the config's, 0]
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Operands of the matrix products: f32, or bf16 on AMX tiles (f32 where the CPU has none,
+    /// with a notice) [default: the config's train.precision, f32]
+    #[arg(long)]
+    pub precision: Option<Precision>,
     /// Output folder [default: runs/<env>-<algo>-<seed>]
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -259,6 +263,10 @@ fn plan(args: &Args) -> Result<Plan, String> {
         if args.seed.is_some_and(|s| s != config.train.seed) {
             return mismatch("--seed", args.seed.unwrap_or(0).to_string(), config.train.seed.to_string());
         }
+        // Unlike threads, precision changes the numbers: a resumed run keeps the checkpoint's.
+        if let Some(p) = args.precision.filter(|&p| p != config.train.precision) {
+            return mismatch("--precision", p.to_string(), format!("precision {}", config.train.precision));
+        }
         // Threads change how fast, not what: products split into fixed blocks. (A different
         // count may still change float rounding of threaded products; keep it for exactness.)
         if let Some(n) = args.threads {
@@ -285,6 +293,9 @@ fn plan(args: &Args) -> Result<Plan, String> {
     }
     if let Some(n) = args.threads {
         t.threads = n;
+    }
+    if let Some(p) = args.precision {
+        t.precision = p;
     }
     if let Some(n) = args.eval_every {
         t.eval_every = n;
@@ -364,6 +375,7 @@ pub fn run_with(args: &Args, frontend: &mut dyn Frontend) -> Result<Outcome, Run
     let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
     let c = &plan.config;
     gac_nn::kernel::set_threads(c.train.threads);
+    gac_nn::kernel::set_precision(c.train.precision);
     match c.algorithm {
         Algorithm::Gac => {
             let new = || Gac::new(od, ad, &c.gac, c.train.seed, c.train.threads);

@@ -95,6 +95,7 @@ def run(
     progress_bar: bool = False,
     callback: Callable[[EvalReport], Any] | None = None,
     on_interrupt: Literal["raise", "return"] = "raise",
+    precision: Literal["f32", "bf16"] | None = None,
 ) -> RunReport:
     """Runs exactly the program of `cargo run --release --example hopper`, once.
 
@@ -105,6 +106,9 @@ def run(
     written to <out>/config.toml) or a dict of config fields as in GAC(**overrides).
     Writes config.toml, progress.csv, curve.png and checkpoint.safetensors under out, exactly
     as the example does, so either can resume the other's runs bit-identically.
+
+    precision: the products' operands, "f32" or "bf16" (AMX tiles; f32 with a notice where the CPU
+    has none); with resume=True it must match the checkpoint's.
 
     callback is called after every evaluation (and its checkpoint) with an EvalReport; an
     exception from it stops the run, which is saved, and is raised. Ctrl-C: once, stop at the end

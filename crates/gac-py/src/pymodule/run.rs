@@ -93,7 +93,7 @@ impl Frontend for PythonFrontend {
 #[pyo3(signature = (
     env = None, algo = None, preset = None, steps = None, seed = None, threads = None, out = None, resume = false,
     eval_every = None, eval_episodes = None, warmup = None, config = None, progress_bar = false, callback = None,
-    on_interrupt = "raise"
+    on_interrupt = "raise", precision = None
 ))]
 pub(crate) fn run<'py>(
     py: Python<'py>,
@@ -112,7 +112,9 @@ pub(crate) fn run<'py>(
     progress_bar: bool,
     callback: Option<Py<PyAny>>,
     on_interrupt: &str,
+    precision: Option<&str>,
 ) -> PyResult<Bound<'py, PyDict>> {
+    let precision = precision.map(str::parse).transpose().map_err(PyValueError::new_err)?;
     let return_on_interrupt = match on_interrupt {
         "raise" => false,
         "return" => true,
@@ -157,6 +159,7 @@ pub(crate) fn run<'py>(
         eval_episodes,
         warmup,
         overrides,
+        precision,
     };
 
     let guard = SigintGuard::install(py)?;

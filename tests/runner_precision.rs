@@ -1,0 +1,41 @@
+//! The runner's `--precision`: it reaches the run's config and the kernel, and a resumed run keeps
+//! the checkpoint's precision (it changes the numbers, unlike `--threads`). A binary of its own:
+//! precision is process-wide, and the bridge tests compare runs bit for bit.
+
+use gac::core::config::{Config, Precision};
+use gac_py::runner::{self, Args, Outcome};
+
+#[test]
+fn precision_flag_is_stored_and_kept_on_resume() {
+    let root = std::env::temp_dir().join(format!("gac-runner-precision-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let out = root.join("bf16");
+    let args = Args {
+        env: Some("Pendulum-v1".into()),
+        steps: Some(300),
+        warmup: Some(100),
+        eval_every: Some(150),
+        eval_episodes: Some(1),
+        precision: Some(Precision::Bf16),
+        out: Some(out.clone()),
+        ..Args::default()
+    };
+    assert_eq!(runner::run(&args), Ok(Outcome::Finished { step: 300 }));
+    let saved = Config::load(&out.join("config.toml")).unwrap();
+    assert_eq!(saved.train.precision, Precision::Bf16);
+    assert_eq!(gac::nn::kernel::precision(), Precision::Bf16);
+
+    let resume = |p: Option<Precision>| Args {
+        resume: true,
+        steps: Some(400),
+        precision: p,
+        out: Some(out.clone()),
+        ..Args::default()
+    };
+    let err = runner::run(&resume(Some(Precision::F32))).unwrap_err();
+    assert!(err.contains("--precision f32") && err.contains("bf16"), "{err}");
+    gac::nn::kernel::set_precision(Precision::F32);
+    assert_eq!(runner::run(&resume(None)), Ok(Outcome::Finished { step: 400 }));
+    assert_eq!(gac::nn::kernel::precision(), Precision::Bf16, "the resumed run set the checkpoint's precision");
+    let _ = std::fs::remove_dir_all(&root);
+}
