@@ -83,7 +83,10 @@ pub fn round_to_bf16(x: f32) -> f32 {
 }
 
 /// Inner-dimension chunk (a multiple of 32): see the module notes on blocking.
-pub const KC: usize = 512;
+pub const KC: usize = 256;
+
+/// The part of a core's 2 MiB L2 that one chunk of B and a group of output rows may fill.
+const L2_BUDGET: usize = 1280 * 1024;
 
 /// Whether the AMX kernel can run in this process: the CPU has AMX-TILE and AMX-BF16, the OS
 /// enabled the tile state in XCR0 and granted this process the tile data. Asks the kernel once;
@@ -106,6 +109,9 @@ pub fn status() -> Result<(), &'static str> {
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) use imp::matmul;
+#[cfg(target_arch = "x86_64")]
+#[doc(hidden)]
+pub use imp::Prepacked;
 
 #[cfg(target_arch = "x86_64")]
 mod imp {
@@ -114,7 +120,7 @@ mod imp {
 
     use rayon::prelude::*;
 
-    use super::{f32_to_bf16, KC};
+    use super::{f32_to_bf16, KC, L2_BUDGET};
     use crate::kernel::{MatMut, MatRef};
 
     const ARCH_GET_XCOMP_PERM: usize = 0x1022;
@@ -209,23 +215,60 @@ mod imp {
     // SAFETY: as above.
     unsafe impl Sync for OutPtr {}
 
+    /// One 64-byte line of bf16: packed buffers are made of these so that every tile row
+    /// `tileloadd` reads is one cache line (a misaligned row would touch two).
+    #[derive(Clone, Copy)]
+    #[repr(C, align(64))]
+    struct Line([u16; 32]);
+
+    /// A 64-byte-aligned bf16 buffer (a whole number of lines).
+    #[derive(Default)]
+    pub(super) struct Buf(Vec<Line>);
+
+    impl Buf {
+        fn zeros(len: usize) -> Self {
+            Buf(vec![Line([0; 32]); len.div_ceil(32)])
+        }
+        fn grow(&mut self, len: usize) {
+            if self.0.len() * 32 < len {
+                self.0.resize(len.div_ceil(32), Line([0; 32]));
+            }
+        }
+    }
+
+    impl std::ops::Deref for Buf {
+        type Target = [u16];
+        fn deref(&self) -> &[u16] {
+            // SAFETY: `Line` is `repr(C)` around `[u16; 32]`: the lines are 32 u16 each, contiguous.
+            unsafe { std::slice::from_raw_parts(self.0.as_ptr().cast(), self.0.len() * 32) }
+        }
+    }
+
+    impl std::ops::DerefMut for Buf {
+        fn deref_mut(&mut self) -> &mut [u16] {
+            // SAFETY: as in `deref`.
+            unsafe { std::slice::from_raw_parts_mut(self.0.as_mut_ptr().cast(), self.0.len() * 32) }
+        }
+    }
+
     thread_local! {
         // Taken out for the duration of a call (not borrowed), so that a product started by a
         // rayon job that this thread picks up while waiting gets a fresh buffer instead of a
         // RefCell panic; in the steady state nothing allocates.
-        static B_PACK: Cell<Vec<u16>> = const { Cell::new(Vec::new()) };
-        static A_PACK: Cell<Vec<u16>> = const { Cell::new(Vec::new()) };
+        static B_PACK: Cell<Buf> = const { Cell::new(Buf(Vec::new())) };
+        static A_PACK: Cell<Buf> = const { Cell::new(Buf(Vec::new())) };
+        // The f32 partial sums of a row group between chunks of k (as pairs of u16: the buffer
+        // only provides the 64-byte alignment).
+        static C_SCRATCH: Cell<Buf> = const { Cell::new(Buf(Vec::new())) };
     }
 
-    fn take(key: &'static std::thread::LocalKey<Cell<Vec<u16>>>, len: usize) -> Vec<u16> {
+    fn take(key: &'static std::thread::LocalKey<Cell<Buf>>, len: usize) -> Buf {
         let mut v = key.with(|c| c.take());
-        if v.len() < len {
-            v.resize(len, 0);
-        }
+        v.grow(len);
         v
     }
 
-    fn give_back(key: &'static std::thread::LocalKey<Cell<Vec<u16>>>, v: Vec<u16>) {
+    fn give_back(key: &'static std::thread::LocalKey<Cell<Buf>>, v: Buf) {
         key.with(|c| {
             let other = c.take();
             c.set(if other.len() > v.len() { other } else { v });
@@ -246,6 +289,9 @@ mod imp {
         chunk_steps: usize,
         accumulate: bool,
         b_pack: &'a [u16],
+        /// All of A packed in advance (benches only): per 32-row block `2 * steps` tiles, chunk by
+        /// chunk in the layout [`pack_a`] writes.
+        a_pre: Option<&'a [u16]>,
     }
 
     /// `c (+)= a * b` on AMX; the caller checked shapes, [`super::available`] and that nothing is
@@ -262,8 +308,6 @@ mod imp {
         let chunks = steps.div_ceil(KC / 32);
         let chunk_steps = steps.div_ceil(chunks);
         let n16 = n.div_ceil(32) * 2;
-        let m32 = m.div_ceil(32);
-        let n32 = n16 / 2;
 
         let mut b_pack = take(&B_PACK, n16 * steps * TILE);
         {
@@ -295,19 +339,83 @@ mod imp {
             chunk_steps,
             accumulate,
             b_pack: &b_pack,
+            a_pre: None,
         };
+        run_plan(&plan, threads);
+        give_back(&B_PACK, b_pack);
+    }
+
+    fn run_plan(plan: &Plan<'_>, threads: usize) {
+        let (m32, n32) = (plan.m.div_ceil(32), plan.n.div_ceil(32));
         // A fixed partition of the 32 x 32 blocks: by rows where there are enough of them (each
         // worker then packs only its own A panels), else by columns.
         if threads <= 1 || m32 * n32 < 2 {
-            worker(&plan, 0..m32, 0..n32);
+            worker(plan, 0..m32, 0..n32);
         } else if m32 >= 2 * threads || m32 >= n32 {
             let t = threads.min(m32);
-            (0..t).into_par_iter().for_each(|i| worker(&plan, i * m32 / t..(i + 1) * m32 / t, 0..n32));
+            (0..t).into_par_iter().for_each(|i| worker(plan, i * m32 / t..(i + 1) * m32 / t, 0..n32));
         } else {
             let t = threads.min(n32);
-            (0..t).into_par_iter().for_each(|i| worker(&plan, 0..m32, i * n32 / t..(i + 1) * n32 / t));
+            (0..t).into_par_iter().for_each(|i| worker(plan, 0..m32, i * n32 / t..(i + 1) * n32 / t));
         }
-        give_back(&B_PACK, b_pack);
+    }
+
+    /// A product with both operands packed once, up front: the tile loops alone, for the benches'
+    /// "without packing" rows.
+    pub struct Prepacked {
+        m: usize,
+        n: usize,
+        steps: usize,
+        chunk_steps: usize,
+        a_pack: Buf,
+        b_pack: Buf,
+        a_dummy: Vec<f32>,
+        pub c: Vec<f32>,
+    }
+
+    impl Prepacked {
+        /// Packs `a` and `b`; panics unless [`super::available`].
+        pub fn new(a: MatRef<'_, f32>, b: MatRef<'_, f32>) -> Self {
+            super::status().expect("AMX");
+            let (m, n, k) = (a.rows(), b.cols(), a.cols());
+            assert_eq!(k, b.rows());
+            let steps = k.div_ceil(32);
+            let chunk_steps = steps.div_ceil(steps.div_ceil(KC / 32));
+            let n16 = n.div_ceil(32) * 2;
+            let mut b_pack = Buf::zeros(n16 * steps * TILE);
+            for (j, block) in b_pack.chunks_mut(steps * TILE).enumerate() {
+                pack_b(b, j, steps, block);
+            }
+            let m32 = m.div_ceil(32);
+            let mut a_pack = Buf::zeros(m32 * 2 * steps * TILE);
+            for mb in 0..m32 {
+                let mut s0 = 0;
+                while s0 < steps {
+                    let ns = chunk_steps.min(steps - s0);
+                    pack_a(a, mb * 32, s0 * 32, ns, &mut a_pack[(mb * 2 * steps + 2 * s0) * TILE..][..2 * ns * TILE]);
+                    s0 += ns;
+                }
+            }
+            Self { m, n, steps, chunk_steps, a_pack, b_pack, a_dummy: vec![0.0], c: vec![0.0; m * n] }
+        }
+
+        /// `c = a b` (row-major c) on `threads` threads.
+        pub fn run(&mut self, threads: usize) {
+            let plan = Plan {
+                a: MatRef::row_major(&self.a_dummy, 1, 1),
+                c_ptr: OutPtr(self.c.as_mut_ptr()),
+                c_rs: self.n,
+                c_cs: 1,
+                m: self.m,
+                n: self.n,
+                steps: self.steps,
+                chunk_steps: self.chunk_steps,
+                accumulate: false,
+                b_pack: &self.b_pack,
+                a_pre: Some(&self.a_pack),
+            };
+            run_plan(&plan, threads);
+        }
     }
 
     fn worker(plan: &Plan<'_>, rows: std::ops::Range<usize>, cols: std::ops::Range<usize>) {
@@ -320,28 +428,56 @@ mod imp {
         // SAFETY: `available()` was checked by the caller (CPU support and the process's
         // permission); the config is 64 bytes, 64-byte aligned, palette 1.
         unsafe { asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly)) };
-        let mut s0 = 0;
-        while s0 < plan.steps {
-            let ns = plan.chunk_steps.min(plan.steps - s0);
-            let load = s0 > 0 || plan.accumulate;
-            for mb in rows.clone() {
-                pack_a(plan.a, mb * 32, s0 * 32, ns, &mut a_pack[..2 * ns * TILE]);
-                for nb in cols.clone() {
-                    block(plan, &a_pack, mb, nb, s0, ns, load, &mut stage);
+        // Row groups whose output (group x n f32) stays in L2 next to one chunk of B
+        // (KC x n bf16), so that the C tiles reloaded and stored at every chunk of k hit L2.
+        let b_chunk = 32 * plan.chunk_steps * plan.n.div_ceil(32) * 32 * 2;
+        let c_band = 32 * plan.n.div_ceil(32) * 32 * 4;
+        let group = (L2_BUDGET.saturating_sub(b_chunk) / c_band).max(1).min(rows.len());
+        let chunked = plan.steps > plan.chunk_steps;
+        let width = cols.len() * 32;
+        let mut scratch = take(&C_SCRATCH, if chunked { 2 * group * 32 * width } else { 0 });
+        let scratch_ptr = scratch.as_mut_ptr().cast::<f32>();
+        let mut g0 = rows.start;
+        while g0 < rows.end {
+            let g1 = (g0 + group).min(rows.end);
+            let mut s0 = 0;
+            while s0 < plan.steps {
+                let ns = plan.chunk_steps.min(plan.steps - s0);
+                let (first, last) = (s0 == 0, s0 + ns == plan.steps);
+                for mb in g0..g1 {
+                    let panel = match plan.a_pre {
+                        Some(pre) => &pre[(mb * 2 * plan.steps + 2 * s0) * TILE..][..2 * ns * TILE],
+                        None => {
+                            pack_a(plan.a, mb * 32, s0 * 32, ns, &mut a_pack[..2 * ns * TILE]);
+                            &a_pack[..2 * ns * TILE]
+                        }
+                    };
+                    for nb in cols.clone() {
+                        // SAFETY: block (mb - g0, nb - cols.start) of the scratch, which holds
+                        // group x cols.len() blocks of 32 x 32 f32 when chunked.
+                        let part = chunked
+                            .then(|| unsafe { scratch_ptr.add((mb - g0) * 32 * width + (nb - cols.start) * 32) });
+                        block(plan, panel, mb, nb, s0, ns, (first, last), part, width * 4, &mut stage);
+                    }
                 }
+                s0 += ns;
             }
-            s0 += ns;
+            g0 = g1;
         }
         // SAFETY: tilerelease returns the tile state to its initial state (cheaper context
         // switches); no tile is used after it until the next ldtilecfg.
         unsafe { asm!("tilerelease", options(nostack, nomem)) };
         give_back(&A_PACK, a_pack);
+        give_back(&C_SCRATCH, scratch);
     }
 
     #[repr(C, align(64))]
     struct Stage([f32; 1024]);
 
-    /// One 32 x 32 output block over the k steps `s0..s0 + ns`.
+    /// One 32 x 32 output block over the k steps `s0..s0 + ns`. With several chunks of k the
+    /// partial sums live in the thread's aligned scratch (`part`, `part_stride` bytes a row)
+    /// between chunks; the output itself is read (when accumulating) only at the first chunk and
+    /// written only at the last, each element once.
     #[inline(always)]
     fn block(
         plan: &Plan<'_>,
@@ -350,7 +486,9 @@ mod imp {
         nb: usize,
         s0: usize,
         ns: usize,
-        load: bool,
+        (first, last): (bool, bool),
+        part: Option<*mut f32>,
+        part_stride: usize,
         stage: &mut Stage,
     ) {
         let (r0, c0) = (mb * 32, nb * 32);
@@ -366,36 +504,49 @@ mod imp {
                 plan.b_pack.as_ptr().add((2 * nb + 1) * per + s0 * TILE),
             )
         };
-        if full {
-            // SAFETY: the block lies inside c (full block, unit column stride), the views were
-            // checked against their slices, and this worker owns the block.
-            unsafe {
-                let c = plan.c_ptr.0.add(r0 * plan.c_rs + c0);
-                tile_loop(a0, a1, b0, b1, ns, c, plan.c_rs * 4, load);
-            }
-            return;
-        }
         let rows = (plan.m - r0).min(32);
         let cols = (plan.n - c0).min(32);
-        // SAFETY (both loops): element (r0 + i, c0 + j) with i < rows, j < cols lies inside c.
-        if load {
+        let stage_ptr = stage.0.as_mut_ptr();
+        // SAFETY: the block lies inside c when `full` (unit column stride); the views were
+        // checked against their slices, and this worker owns the block.
+        let c_direct = unsafe { plan.c_ptr.0.add(r0 * plan.c_rs + c0) };
+        let load = !first || plan.accumulate;
+        let (src, src_stride) = match (first, part) {
+            (false, Some(p)) => (p as *const f32, part_stride),
+            _ if full => (c_direct as *const f32, plan.c_rs * 4),
+            _ => {
+                if load {
+                    for i in 0..rows {
+                        for j in 0..cols {
+                            // SAFETY: element (r0 + i, c0 + j), i < rows, j < cols, is inside c.
+                            stage.0[i * 32 + j] =
+                                unsafe { *plan.c_ptr.0.add((r0 + i) * plan.c_rs + (c0 + j) * plan.c_cs) };
+                        }
+                    }
+                }
+                (stage_ptr as *const f32, 128)
+            }
+        };
+        let (dst, dst_stride) = match (last, part) {
+            (false, Some(p)) => (p, part_stride),
+            _ if full => (c_direct, plan.c_rs * 4),
+            _ => (stage_ptr, 128),
+        };
+        // SAFETY: source and destination are 32 x 32 f32 blocks with the strides given (c, the
+        // scratch block or the staging block).
+        unsafe { tile_loop(a0, a1, b0, b1, ns, src, src_stride, dst, dst_stride, load) };
+        if dst == stage_ptr {
             for i in 0..rows {
                 for j in 0..cols {
-                    stage.0[i * 32 + j] = unsafe { *plan.c_ptr.0.add((r0 + i) * plan.c_rs + (c0 + j) * plan.c_cs) };
+                    // SAFETY: as above.
+                    unsafe { *plan.c_ptr.0.add((r0 + i) * plan.c_rs + (c0 + j) * plan.c_cs) = stage.0[i * 32 + j] };
                 }
-            }
-        }
-        // SAFETY: the staging block is 32 x 32 f32 with a 128-byte row stride.
-        unsafe { tile_loop(a0, a1, b0, b1, ns, stage.0.as_mut_ptr(), 128, load) };
-        for i in 0..rows {
-            for j in 0..cols {
-                unsafe { *plan.c_ptr.0.add((r0 + i) * plan.c_rs + (c0 + j) * plan.c_cs) = stage.0[i * 32 + j] };
             }
         }
     }
 
-    /// The 2 x 2-tile kernel: C (32 x 32 f32 at `c`, `c_stride` bytes a row) = (C if `load`, else
-    /// 0) + A B, with A's two row tiles at `a0`, `a1` and B's two column tiles at `b0`, `b1`, each
+    /// The 2 x 2-tile kernel: `dst` (32 x 32 f32, `dst_stride` bytes a row) = (`src`, likewise, if
+    /// `load`, else 0) + A B, with A's two row tiles at `a0`, `a1` and B's two column tiles at `b0`, `b1`, each
     /// `steps` tiles of 1 KiB one after the other.
     ///
     /// # Safety
@@ -408,22 +559,25 @@ mod imp {
         b0: *const u16,
         b1: *const u16,
         steps: usize,
-        c: *mut f32,
-        c_stride: usize,
+        src: *const f32,
+        src_stride: usize,
+        dst: *mut f32,
+        dst_stride: usize,
         load: bool,
     ) {
         // tmm0..3: the C tiles (00, 01, 10, 11); tmm4, tmm5: A; tmm6, tmm7: B. The tile registers
         // are not known to the compiler, which never uses them in this crate's code.
         // SAFETY: as documented on the function.
         unsafe {
-            let c16 = c.cast::<u8>().add(16 * c_stride);
+            let s16 = src.cast::<u8>().add(16 * src_stride);
+            let d16 = dst.cast::<u8>().add(16 * dst_stride);
             asm!(
                 "test {load:e}, {load:e}",
                 "jz 3f",
-                "tileloadd tmm0, [{c} + {cs}*1]",
-                "tileloadd tmm1, [{c} + {cs}*1 + 64]",
-                "tileloadd tmm2, [{c16} + {cs}*1]",
-                "tileloadd tmm3, [{c16} + {cs}*1 + 64]",
+                "tileloadd tmm0, [{s} + {ss}*1]",
+                "tileloadd tmm1, [{s} + {ss}*1 + 64]",
+                "tileloadd tmm2, [{s16} + {ss}*1]",
+                "tileloadd tmm3, [{s16} + {ss}*1 + 64]",
                 "jmp 4f",
                 "3:",
                 "tilezero tmm0",
@@ -445,14 +599,17 @@ mod imp {
                 "add {b1}, 1024",
                 "dec {n}",
                 "jnz 4b",
-                "tilestored [{c} + {cs}*1], tmm0",
-                "tilestored [{c} + {cs}*1 + 64], tmm1",
-                "tilestored [{c16} + {cs}*1], tmm2",
-                "tilestored [{c16} + {cs}*1 + 64], tmm3",
+                "tilestored [{d} + {ds}*1], tmm0",
+                "tilestored [{d} + {ds}*1 + 64], tmm1",
+                "tilestored [{d16} + {ds}*1], tmm2",
+                "tilestored [{d16} + {ds}*1 + 64], tmm3",
                 load = in(reg) load as u32,
-                c = in(reg) c,
-                c16 = in(reg) c16,
-                cs = in(reg) c_stride,
+                s = in(reg) src,
+                s16 = in(reg) s16,
+                ss = in(reg) src_stride,
+                d = in(reg) dst,
+                d16 = in(reg) d16,
+                ds = in(reg) dst_stride,
                 s64 = in(reg) 64usize,
                 a0 = inout(reg) a0 => _,
                 a1 = inout(reg) a1 => _,
@@ -467,117 +624,229 @@ mod imp {
     /// Packs rows `r0..r0 + 32` of `a`, k from `k0` over `ns` steps, as two row tiles per step:
     /// `out[(rt * ns + s) * 512 + i * 32 + kk] = a[r0 + 16 rt + i][k0 + 32 s + kk]`, zero outside a.
     fn pack_a(a: MatRef<'_, f32>, r0: usize, k0: usize, ns: usize, out: &mut [u16]) {
-        // SAFETY: AVX-512F/BW were detected in `available()`, which the caller checked.
-        unsafe { pack_a_avx512(a, r0, k0, ns, out) }
-    }
-
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    unsafe fn pack_a_avx512(a: MatRef<'_, f32>, r0: usize, k0: usize, ns: usize, out: &mut [u16]) {
-        let (m, k, rs, cs, data) = (a.rows(), a.cols(), a.row_stride(), a.col_stride(), a.data());
         assert!(out.len() >= 2 * ns * TILE);
-        // Steps whose 32 k lie inside a; the rest (the padded tail of k) take the checked path.
-        let full = if r0 + 32 <= m { ns.min(k.saturating_sub(k0) / 32) } else { 0 };
-        if full > 0 && cs == 1 {
-            for rt in 0..2 {
-                for i in 0..16 {
-                    let row = &data[(r0 + 16 * rt + i) * rs + k0..][..32 * full];
-                    for s in 0..full {
-                        let dst = &mut out[(rt * ns + s) * TILE + i * 32..][..32];
-                        for (d, &x) in dst.iter_mut().zip(&row[32 * s..32 * s + 32]) {
-                            *d = f32_to_bf16(x);
-                        }
-                    }
-                }
-            }
-        } else if full > 0 && rs == 1 {
-            // a = d^T with d row-major: k runs along d's rows; read 16 consecutive rows of a per
-            // k (one 64-byte line of d) and scatter them into the tile's column kk.
-            for s in 0..full {
-                for kk in 0..32 {
-                    let line = (k0 + 32 * s + kk) * cs + r0;
-                    for rt in 0..2 {
-                        let src = &data[line + 16 * rt..][..16];
-                        let dst = &mut out[(rt * ns + s) * TILE + kk..];
-                        for (i, &x) in src.iter().enumerate() {
-                            dst[i * 32] = f32_to_bf16(x);
-                        }
-                    }
-                }
-            }
-        }
-        let from = if cs == 1 || rs == 1 { full } else { 0 };
-        for rt in 0..2 {
-            for s in from..ns {
-                let dst = &mut out[(rt * ns + s) * TILE..][..TILE];
-                for i in 0..16 {
-                    let r = r0 + 16 * rt + i;
-                    for kk in 0..32 {
-                        let kx = k0 + 32 * s + kk;
-                        dst[i * 32 + kk] = if r < m && kx < k { f32_to_bf16(data[r * rs + kx * cs]) } else { 0 };
-                    }
-                }
-            }
-        }
+        // SAFETY: AVX-512F/BW were detected in `available()`, which the caller checked; `out`
+        // holds the 2 * ns tiles written.
+        unsafe { pack_a_avx512(a, r0, k0, ns, out) }
     }
 
     /// Packs the 16 columns `16 j..16 j + 16` of `b` over all `steps` steps of k in the pair
     /// layout: `out[s * 512 + r * 32 + 2 jj + p] = b[32 s + 2 r + p][16 j + jj]`, zero outside b.
     fn pack_b(b: MatRef<'_, f32>, j: usize, steps: usize, out: &mut [u16]) {
-        // SAFETY: AVX-512F/BW were detected in `available()`, which the caller checked.
+        assert!(out.len() >= steps * TILE);
+        // SAFETY: as in `pack_a`.
         unsafe { pack_b_avx512(b, j, steps, out) }
+    }
+
+    use std::arch::x86_64::*;
+
+    /// f32 lanes rounded to bf16 in their upper 16 bits (the lower 16 are garbage): round to
+    /// nearest even, NaN quieted (truncating a NaN whose payload is only in the low bits would
+    /// make it infinite). The same rule as [`super::f32_to_bf16`].
+    #[inline(always)]
+    unsafe fn round_lanes(x: __m512i) -> __m512i {
+        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(x), _mm512_set1_epi32(1));
+        let rounded = _mm512_add_epi32(x, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7fff)));
+        let abs = _mm512_and_si512(x, _mm512_set1_epi32(0x7fff_ffff));
+        let nan = _mm512_cmpgt_epu32_mask(abs, _mm512_set1_epi32(0x7f80_0000));
+        _mm512_mask_or_epi32(rounded, nan, x, _mm512_set1_epi32(0x0040_0000))
+    }
+
+    /// `valid` (<= 16) f32 from `p`, the rest zero; nothing is read past them.
+    #[inline(always)]
+    unsafe fn load16(p: *const f32, valid: usize) -> __m512i {
+        if valid >= 16 {
+            _mm512_castps_si512(unsafe { _mm512_loadu_ps(p) })
+        } else if valid == 0 {
+            _mm512_setzero_si512()
+        } else {
+            _mm512_castps_si512(unsafe { _mm512_maskz_loadu_ps(((1u32 << valid) - 1) as u16, p) })
+        }
+    }
+
+    /// 32 consecutive f32 (`valid` of them, zeros after) as 32 bf16 in order: one 64-byte row.
+    #[inline(always)]
+    unsafe fn row32(p: *const f32, valid: usize) -> __m512i {
+        unsafe {
+            let lo = round_lanes(load16(p, valid.min(16)));
+            let hi = if valid > 16 { round_lanes(load16(p.add(16), valid - 16)) } else { _mm512_setzero_si512() };
+            // The upper 16-bit halves of the 32 lanes, in order (word 2t + 1 of lo:hi).
+            let idx = _mm512_set_epi16(
+                63, 61, 59, 57, 55, 53, 51, 49, 47, 45, 43, 41, 39, 37, 35, 33, 31, 29, 27, 25, 23, 21, 19, 17, 15, 13,
+                11, 9, 7, 5, 3, 1,
+            );
+            _mm512_permutex2var_epi16(lo, idx, hi)
+        }
+    }
+
+    /// 16 pairs `(even[jj], odd[jj])` as bf16 pairs in 32-bit lanes: one row of a B tile.
+    #[inline(always)]
+    unsafe fn pairs16(even: __m512i, odd: __m512i) -> __m512i {
+        unsafe {
+            let e = _mm512_srli_epi32::<16>(round_lanes(even));
+            let o = _mm512_and_si512(round_lanes(odd), _mm512_set1_epi32(0xffff_0000u32 as i32));
+            _mm512_or_si512(e, o)
+        }
+    }
+
+    /// Transposes a 16 x 16 matrix of 32-bit lanes in place.
+    #[inline(always)]
+    unsafe fn transpose16(r: &mut [__m512i; 16]) {
+        unsafe {
+            let mut t = [_mm512_setzero_si512(); 16];
+            for i in 0..8 {
+                t[2 * i] = _mm512_unpacklo_epi32(r[2 * i], r[2 * i + 1]);
+                t[2 * i + 1] = _mm512_unpackhi_epi32(r[2 * i], r[2 * i + 1]);
+            }
+            for i in 0..4 {
+                r[4 * i] = _mm512_unpacklo_epi64(t[4 * i], t[4 * i + 2]);
+                r[4 * i + 1] = _mm512_unpackhi_epi64(t[4 * i], t[4 * i + 2]);
+                r[4 * i + 2] = _mm512_unpacklo_epi64(t[4 * i + 1], t[4 * i + 3]);
+                r[4 * i + 3] = _mm512_unpackhi_epi64(t[4 * i + 1], t[4 * i + 3]);
+            }
+            // Now r[4g + q] holds, for each 128-bit lane L (rows 4L..4L+3 of the source group
+            // g), column 4L... : combine 128-bit lanes across the four groups.
+            for q in 0..4 {
+                let (a, b, c, d) = (r[q], r[4 + q], r[8 + q], r[12 + q]);
+                let ab_lo = _mm512_shuffle_i32x4::<0x88>(a, b); // lanes a0 a2 b0 b2
+                let ab_hi = _mm512_shuffle_i32x4::<0xdd>(a, b); // lanes a1 a3 b1 b3
+                let cd_lo = _mm512_shuffle_i32x4::<0x88>(c, d);
+                let cd_hi = _mm512_shuffle_i32x4::<0xdd>(c, d);
+                t[q] = _mm512_shuffle_i32x4::<0x88>(ab_lo, cd_lo); // a0 b0 c0 d0
+                t[8 + q] = _mm512_shuffle_i32x4::<0xdd>(ab_lo, cd_lo); // a2 b2 c2 d2
+                t[4 + q] = _mm512_shuffle_i32x4::<0x88>(ab_hi, cd_hi); // a1 b1 c1 d1
+                t[12 + q] = _mm512_shuffle_i32x4::<0xdd>(ab_hi, cd_hi); // a3 b3 c3 d3
+            }
+            *r = t;
+        }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    unsafe fn pack_a_avx512(a: MatRef<'_, f32>, r0: usize, k0: usize, ns: usize, out: &mut [u16]) {
+        let (m, k, rs, cs, data) = (a.rows(), a.cols(), a.row_stride(), a.col_stride(), a.data());
+        let dst = out.as_mut_ptr().cast::<__m512i>();
+        // SAFETY (whole function): every load starts at an element inside `a` and reads at most
+        // the elements that the row or column holds from there (masked loads read nothing past
+        // `valid`); every store is one 64-byte row of the 2 * ns tiles of `out`.
+        unsafe {
+            if cs == 1 {
+                for rt in 0..2 {
+                    for i in 0..16 {
+                        let r = r0 + 16 * rt + i;
+                        for s in 0..ns {
+                            let kx = k0 + 32 * s;
+                            let valid = if r < m { k.saturating_sub(kx).min(32) } else { 0 };
+                            let v = if valid > 0 {
+                                row32(data.as_ptr().add(r * rs + kx), valid)
+                            } else {
+                                _mm512_setzero_si512()
+                            };
+                            _mm512_storeu_si512(dst.add((rt * ns + s) * 16 + i), v);
+                        }
+                    }
+                }
+            } else if rs == 1 {
+                // a = d^T with d row-major: pair rows 2r, 2r + 1 of d as B-tile rows (k pairs over
+                // 16 columns of a's rows), then transpose the 16 x 16 pairs into A-tile rows.
+                for rt in 0..2 {
+                    let c0 = r0 + 16 * rt;
+                    let cols = m.saturating_sub(c0).min(16);
+                    for s in 0..ns {
+                        let mut rows = [_mm512_setzero_si512(); 16];
+                        if cols > 0 {
+                            for (r, row) in rows.iter_mut().enumerate() {
+                                let ke = k0 + 32 * s + 2 * r;
+                                let even = if ke < k {
+                                    load16(data.as_ptr().add(ke * cs + c0), cols)
+                                } else {
+                                    _mm512_setzero_si512()
+                                };
+                                let odd = if ke + 1 < k {
+                                    load16(data.as_ptr().add((ke + 1) * cs + c0), cols)
+                                } else {
+                                    _mm512_setzero_si512()
+                                };
+                                *row = pairs16(even, odd);
+                            }
+                            transpose16(&mut rows);
+                        }
+                        for (i, row) in rows.iter().enumerate() {
+                            _mm512_storeu_si512(dst.add((rt * ns + s) * 16 + i), *row);
+                        }
+                    }
+                }
+            } else {
+                for rt in 0..2 {
+                    for s in 0..ns {
+                        let tile = &mut out[(rt * ns + s) * TILE..][..TILE];
+                        for i in 0..16 {
+                            let r = r0 + 16 * rt + i;
+                            for kk in 0..32 {
+                                let kx = k0 + 32 * s + kk;
+                                tile[i * 32 + kk] =
+                                    if r < m && kx < k { f32_to_bf16(data[r * rs + kx * cs]) } else { 0 };
+                            }
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     unsafe fn pack_b_avx512(b: MatRef<'_, f32>, j: usize, steps: usize, out: &mut [u16]) {
         let (k, n, rs, cs, data) = (b.rows(), b.cols(), b.row_stride(), b.col_stride(), b.data());
         let n0 = 16 * j;
-        assert!(out.len() >= steps * TILE);
-        let full_k = k / 32;
-        if n0 + 16 <= n && cs == 1 {
-            // Row-major b: interleave pairs of rows, 16 columns at a time.
-            for s in 0..full_k {
-                for r in 0..16 {
-                    let even = &data[(32 * s + 2 * r) * rs + n0..][..16];
-                    let odd = &data[(32 * s + 2 * r + 1) * rs + n0..][..16];
-                    let dst = &mut out[s * TILE + r * 32..][..32];
-                    for jj in 0..16 {
-                        dst[2 * jj] = f32_to_bf16(even[jj]);
-                        dst[2 * jj + 1] = f32_to_bf16(odd[jj]);
-                    }
+        let cols = n.saturating_sub(n0).min(16);
+        let dst = out.as_mut_ptr().cast::<__m512i>();
+        // SAFETY (whole function): as in `pack_a_avx512`; `out` holds `steps` tiles.
+        unsafe {
+            if cols == 0 {
+                for t in 0..steps * 16 {
+                    _mm512_storeu_si512(dst.add(t), _mm512_setzero_si512());
                 }
-            }
-            pack_b_generic(b, n0, full_k, steps, out);
-        } else if n0 + 16 <= n && rs == 1 {
-            // b = w^T with w row-major (x W^T): the pairs along k are already adjacent in w.
-            for jj in 0..16 {
-                let col = &data[(n0 + jj) * cs..][..32 * full_k];
-                for s in 0..full_k {
-                    let dst = &mut out[s * TILE + 2 * jj..];
+            } else if cs == 1 {
+                // Row-major b: rows 2r and 2r + 1 interleaved, 16 columns at a time.
+                for s in 0..steps {
                     for r in 0..16 {
-                        dst[r * 32] = f32_to_bf16(col[32 * s + 2 * r]);
-                        dst[r * 32 + 1] = f32_to_bf16(col[32 * s + 2 * r + 1]);
+                        let ke = 32 * s + 2 * r;
+                        let even =
+                            if ke < k { load16(data.as_ptr().add(ke * rs + n0), cols) } else { _mm512_setzero_si512() };
+                        let odd = if ke + 1 < k {
+                            load16(data.as_ptr().add((ke + 1) * rs + n0), cols)
+                        } else {
+                            _mm512_setzero_si512()
+                        };
+                        _mm512_storeu_si512(dst.add(s * 16 + r), pairs16(even, odd));
                     }
                 }
-            }
-            pack_b_generic(b, n0, full_k, steps, out);
-        } else {
-            pack_b_generic(b, n0, 0, steps, out);
-        }
-    }
-
-    /// The bounds-checked path of [`pack_b_avx512`] for steps `from..steps`.
-    #[inline(always)]
-    fn pack_b_generic(b: MatRef<'_, f32>, n0: usize, from: usize, steps: usize, out: &mut [u16]) {
-        let (k, n, rs, cs, data) = (b.rows(), b.cols(), b.row_stride(), b.col_stride(), b.data());
-        for s in from..steps {
-            let dst = &mut out[s * TILE..][..TILE];
-            for r in 0..16 {
-                for p in 0..2 {
-                    let kx = 32 * s + 2 * r + p;
-                    for jj in 0..16 {
-                        let nx = n0 + jj;
-                        dst[r * 32 + 2 * jj + p] =
-                            if kx < k && nx < n { f32_to_bf16(data[kx * rs + nx * cs]) } else { 0 };
+            } else if rs == 1 {
+                // b = w^T with w row-major (x W^T): 32 consecutive k of a row of w are 16 pairs,
+                // one column of the tile; transpose 16 of them into tile rows.
+                for s in 0..steps {
+                    let kx = 32 * s;
+                    let valid = k.saturating_sub(kx).min(32);
+                    let mut rows = [_mm512_setzero_si512(); 16];
+                    for (jj, row) in rows.iter_mut().enumerate().take(cols) {
+                        *row = row32(data.as_ptr().add((n0 + jj) * cs + kx), valid);
+                    }
+                    transpose16(&mut rows);
+                    for (r, row) in rows.iter().enumerate() {
+                        _mm512_storeu_si512(dst.add(s * 16 + r), *row);
+                    }
+                }
+            } else {
+                for s in 0..steps {
+                    let tile = &mut out[s * TILE..][..TILE];
+                    for r in 0..16 {
+                        for p in 0..2 {
+                            let kx = 32 * s + 2 * r + p;
+                            for jj in 0..16 {
+                                let nx = n0 + jj;
+                                tile[r * 32 + 2 * jj + p] =
+                                    if kx < k && nx < n { f32_to_bf16(data[kx * rs + nx * cs]) } else { 0 };
+                            }
+                        }
                     }
                 }
             }

@@ -286,11 +286,24 @@ static BF16_MIN_WORK: AtomicUsize = AtomicUsize::new(DEFAULT_BF16_MIN_WORK);
 static BF16_MIN_K: AtomicUsize = AtomicUsize::new(DEFAULT_BF16_MIN_K);
 static BF16_CALLS: AtomicUsize = AtomicUsize::new(0);
 
-/// Default for [`set_bf16_min_work`]: see BENCHMARKS.md, "bf16 on AMX (issue 6)".
+/// Default for [`set_bf16_min_work`]: 0, every product. BENCHMARKS.md, "bf16 on AMX (issue 6)":
+/// on one thread the AMX kernel, packing included, was faster than both f32 kernels on every
+/// small shape measured, the tiny ones too (64 x 256 x 14: 3.6 against 4.6 us; 128 x 400 x 14:
+/// 8.3 against 13.7 us; 32 x 32 x 32: 0.5 against 0.6 us), although k is padded to 32.
 pub const DEFAULT_BF16_MIN_WORK: usize = 0;
-/// Default smallest inner dimension for which bf16 products run on AMX (BENCHMARKS.md, "bf16 on
-/// AMX (issue 6)"): the tiles consume k in steps of 32, so a smaller k is mostly zero padding.
-pub const DEFAULT_BF16_MIN_K: usize = 32;
+/// Default smallest inner dimension for bf16 products: 0, likewise.
+pub const DEFAULT_BF16_MIN_K: usize = 0;
+/// Work below which AMX products run on the calling thread ([`set_bf16_parallel_threshold`]):
+/// the tile kernel finishes a product several times sooner than the f32 kernels, so splitting
+/// pays later. BENCHMARKS.md: 128 x 1200 x 400 (61M) took 341 us on one thread and 667 us on
+/// two; 1024 x 300 x 400 (123M) broke even (on a machine with about one core of other load).
+pub const DEFAULT_BF16_PARALLEL_THRESHOLD: usize = 2 * 1024 * 300 * 400;
+static BF16_PARALLEL_THRESHOLD: AtomicUsize = AtomicUsize::new(DEFAULT_BF16_PARALLEL_THRESHOLD);
+
+/// AMX products with `m * n * k` below this run single-threaded.
+pub fn set_bf16_parallel_threshold(work: usize) {
+    BF16_PARALLEL_THRESHOLD.store(work, Ordering::Relaxed);
+}
 
 thread_local! {
     static PRECISION_OVERRIDE: std::cell::Cell<Option<Precision>> = const { std::cell::Cell::new(None) };
@@ -384,7 +397,8 @@ pub fn matmul_bf16(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, a
 }
 
 fn run_amx(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
-    let threads = thread_count_for(c.rows, c.cols, a.cols);
+    let threads =
+        if work(c.rows, c.cols, a.cols) < BF16_PARALLEL_THRESHOLD.load(Ordering::Relaxed) { 1 } else { threads() };
     BF16_CALLS.fetch_add(1, Ordering::Relaxed);
     crate::amx::matmul(c, a, b, accumulate, threads)
 }

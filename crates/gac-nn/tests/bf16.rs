@@ -21,17 +21,27 @@ use rand::SeedableRng;
 struct Counting;
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    // Per thread, since the other tests of this binary allocate concurrently.
+    static LOCAL_ALLOCATIONS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+fn count() {
+    ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+    let _ = LOCAL_ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+}
+
 // SAFETY: forwards to the system allocator; only counts.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        count();
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        count();
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
@@ -41,6 +51,11 @@ static GLOBAL: Counting = Counting;
 
 /// Whether this machine must run the AMX path (not the fallback).
 fn expect_amx() -> bool {
+    static EXPECT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *EXPECT.get_or_init(expect_amx_uncached)
+}
+
+fn expect_amx_uncached() -> bool {
     if std::env::var("GAC_NO_AMX").is_ok_and(|v| !v.is_empty() && v != "0") {
         return false;
     }
@@ -368,6 +383,31 @@ fn sweep(round: bool, rel: f64, what: &str) {
 }
 
 #[test]
+fn general_strides_take_the_checked_path() {
+    // Neither stride 1 (every other element of a wider matrix) for a, b and c: the packing's
+    // scalar path and the staged output.
+    let (m, n, k) = (37, 45, 70);
+    let a_store = values(2 * m * 2 * k, 41);
+    let b_store = values(3 * k * 2 * n, 42);
+    let a = MatRef::strided(&a_store, m, k, 4 * k, 2);
+    let b = MatRef::strided(&b_store, k, n, 6 * n, 2);
+    let mut c_store = vec![0.0f32; 2 * m * 3 * n];
+    let len = c_store.len();
+    bf16_product(MatMut::strided(&mut c_store[..len], m, n, 3 * n, 2), a, b, false);
+    for i in 0..m {
+        for j in 0..n {
+            let exact: f64 =
+                (0..k).map(|p| round_to_bf16(*a.at(i, p)) as f64 * round_to_bf16(*b.at(p, j)) as f64).sum();
+            let mag: f64 = (0..k).map(|p| (*a.at(i, p) as f64 * *b.at(p, j) as f64).abs()).sum();
+            let got = c_store[i * 3 * n + 2 * j] as f64;
+            let tol = if kernel::bf16_available() { 1e-5 } else { 2.01 * 2f64.powi(-8) };
+            assert!((got - exact).abs() <= tol * mag, "c[{i}][{j}] = {got} vs {exact}");
+        }
+    }
+    assert!(c_store.iter().enumerate().all(|(x, v)| (x % (3 * n)) % 2 == 0 || *v == 0.0), "wrote between elements");
+}
+
+#[test]
 fn bf16_inputs_give_the_exact_product_within_f32_accumulation() {
     // With operands already bf16 the products are exact; only the f32 accumulation rounds.
     sweep(true, 1e-5, "bf16 inputs");
@@ -405,10 +445,11 @@ fn rounding_is_unbiased_on_positive_data() {
 
 #[test]
 fn results_are_deterministic_and_independent_of_the_thread_count() {
-    // 1024 x 300 x 400 splits by rows; 64 x 2048 x 512 by columns (few row blocks). Both are
-    // above the default parallel threshold, so 2 threads really split them.
+    // 1024 x 300 x 400 splits by rows; 64 x 2048 x 512 by columns (few row blocks); 96 x 1200 x
+    // 1100 has several chunks of k. With the AMX parallel threshold at 0, 2 threads really split
+    // them (no other test of this binary depends on that threshold).
+    kernel::set_bf16_parallel_threshold(0);
     for (m, n, k) in [(1024, 300, 400), (64, 2048, 512), (96, 1200, 1100)] {
-        assert!(m * n * k >= kernel::DEFAULT_PARALLEL_THRESHOLD);
         let case = Case::new(m, n, k, false, true, 0, 9, false);
         let run = |threads: usize| {
             let mut c = vec![0.0f32; m * n];
@@ -436,13 +477,14 @@ fn warm_bf16_products_do_not_allocate() {
             let mut run = || bf16_product(MatMut::row_major(&mut c, 300, 301), case.a(), case.b(), true);
             run();
             run();
+            let local = LOCAL_ALLOCATIONS.with(|c| c.get());
             let before = ALLOCATIONS.load(Ordering::SeqCst);
             run();
             run();
             let after = ALLOCATIONS.load(Ordering::SeqCst);
-            // Other tests of this binary run concurrently and allocate: this counts everyone's,
-            // so it can only be asserted where this test is alone (`--test-threads 1`), or
-            // approximately: a per-call allocation here would add at least 2.
+            let local = LOCAL_ALLOCATIONS.with(|c| c.get()) - local;
+            assert_eq!(local, 0, "{threads} thread(s): warm bf16 products allocated on the calling thread");
+            // The whole process (rayon's workers included) only where this test runs alone.
             if std::env::var("RUST_TEST_THREADS").as_deref() == Ok("1") {
                 assert_eq!(after - before, 0, "{threads} thread(s): warm bf16 products allocated");
             }
