@@ -4,7 +4,7 @@
 Each trial is one run of the hopper example's training program (`gac.run` from the wheel, or the
 example's binary with `--via binary`), writing its CSV, curve and checkpoints under
     <root>/<env>/<algo>-<preset>-s<seed>/
-and a file DONE holding the step count once it has finished. Running the same grid again resumes
+(`<algo>-<preset>-bf16-s<seed>` for --precision bf16) and a file DONE holding the step count once it has finished. Running the same grid again resumes
 it trial by trial: finished trials are skipped, interrupted ones continue bit-identically from
 their last checkpoint (written at every evaluation), new ones start. So a grid longer than one
 session is run by starting this script again in the next.
@@ -40,7 +40,9 @@ REPO = HERE.parent
 
 
 def trial_dir(root: Path, t: dict) -> Path:
-    return root / t["env"] / f"{t['algo']}-{t['preset']}-s{t['seed']}"
+    # f32 trials carry no precision in their name (the runs made before the knob existed).
+    precision = "" if t.get("precision", "f32") == "f32" else f"-{t['precision']}"
+    return root / t["env"] / f"{t['algo']}-{t['preset']}{precision}-s{t['seed']}"
 
 
 def finished(out: Path, steps: int) -> bool:
@@ -53,7 +55,7 @@ def finished(out: Path, steps: int) -> bool:
 
 def run_trial(t: dict) -> dict:
     """Runs (or resumes, or skips) one trial; returns what it reached."""
-    out = Path(t["root"]) / t["env"] / f"{t['algo']}-{t['preset']}-s{t['seed']}"
+    out = trial_dir(Path(t["root"]), t)
     steps = int(t["steps"])
     if finished(out, steps):
         return {"outcome": "already finished", "step": steps, "out": str(out)}
@@ -82,7 +84,7 @@ def _run_locked(t: dict, out: Path, steps: int) -> dict:
 
         kwargs = dict(steps=steps, threads=int(t["threads"]), out=str(out), resume=resume)
         if not resume:
-            kwargs.update(env=t["env"], algo=t["algo"], preset=t["preset"], seed=int(t["seed"]))
+            kwargs.update(env=t["env"], algo=t["algo"], preset=t["preset"], seed=int(t["seed"]), precision=t["precision"])
             kwargs.update({k: t[k] for k in ("eval_every", "eval_episodes") if t.get(k) is not None})
         result = dict(gac.run(**kwargs))
     else:
@@ -91,6 +93,8 @@ def _run_locked(t: dict, out: Path, steps: int) -> dict:
             cmd.append("--resume")
         else:
             cmd += ["--env", t["env"], "--algo", t["algo"], "--preset", t["preset"], "--seed", str(t["seed"])]
+            if t["precision"] != "f32":
+                cmd += ["--precision", t["precision"]]
             cmd += [f"--{k.replace('_', '-')}={t[k]}" for k in ("eval_every", "eval_episodes") if t.get(k) is not None]
         rc = subprocess.call(cmd, cwd=REPO)
         if rc not in (0, 130):
@@ -118,6 +122,7 @@ def main() -> int:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--steps", type=int, default=100_000)
     ap.add_argument("--threads", type=int, default=1, help="threads per trial")
+    ap.add_argument("--precision", choices=["f32", "bf16"], default="f32", help="the products' operands")
     ap.add_argument("--eval-every", type=int, default=None)
     ap.add_argument("--eval-episodes", type=int, default=None)
     ap.add_argument("--root", type=Path, default=HERE / "runs", help="where trials write (shared storage on a cluster)")
@@ -139,7 +144,7 @@ def main() -> int:
     trials = [
         dict(env=env, algo=algo, preset=preset, seed=int(seed), steps=args.steps, threads=args.threads,
              eval_every=args.eval_every, eval_episodes=args.eval_episodes, root=str(args.root.resolve()),
-             via=args.via, binary=str(Path(args.binary).resolve()))
+             via=args.via, binary=str(Path(args.binary).resolve()), precision=args.precision)
         for env, preset, seed, algo in itertools.product(
             split(args.envs), split(args.presets), split(args.seeds), split(args.algos)
         )

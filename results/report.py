@@ -36,7 +36,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 BEGIN = "<!-- BEGIN GENERATED (results/report.py) -->"
 END = "<!-- END GENERATED -->"
-TRIAL_DIR = re.compile(r"^(?P<algo>[a-z0-9]+)-(?P<preset>[a-z0-9]+)-s(?P<seed>\d+)$")
+TRIAL_DIR = re.compile(r"^(?P<algo>[a-z0-9]+)-(?P<preset>[a-z0-9]+)(-(?P<precision>f32|bf16))?-s(?P<seed>\d+)$")
 
 
 @dataclass
@@ -44,6 +44,7 @@ class Trial:
     env: str
     algo: str
     preset: str
+    precision: str
     seed: int
     path: Path
     eval_steps: np.ndarray
@@ -54,7 +55,7 @@ class Trial:
 
     @property
     def label(self) -> str:
-        return f"{self.algo.upper()} {self.preset}"
+        return f"{self.algo.upper()} {self.preset}" + ("" if self.precision == "f32" else f" {self.precision}")
 
     @property
     def steps_per_s(self) -> float:
@@ -94,6 +95,7 @@ def read_trial(env: str, folder: Path) -> Trial | None:
         env=env,
         algo=m["algo"],
         preset=m["preset"],
+        precision=m["precision"] or "f32",
         seed=int(m["seed"]),
         path=folder,
         eval_steps=np.array(steps),
@@ -137,7 +139,7 @@ def fmt(x: float, digits: int = 0) -> str:
 
 def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) -> list[str]:
     groups: dict[str, list[Trial]] = {}
-    for t in sorted(trials, key=lambda t: (t.algo, t.preset, t.seed)):
+    for t in sorted(trials, key=lambda t: (t.algo, t.preset, t.precision, t.seed)):
         groups.setdefault(t.label, []).append(t)
     lines = [f"### {env}", ""]
     summary_rows = []
