@@ -140,6 +140,12 @@ const SMALL: &[Shape] = &[
     s(1024, 300, 400, false, true, "mid"),
 ];
 
+#[cfg(not(target_arch = "x86_64"))]
+fn main() {
+    eprintln!("benches/amx.rs: the AMX kernel exists only on x86_64");
+}
+
+#[cfg(target_arch = "x86_64")]
 fn main() {
     let rounds = env_f64("GAC_AMX_ROUNDS", 9.0) as usize;
     let min_time = env_f64("GAC_AMX_MIN_TIME", 0.1);

@@ -283,16 +283,21 @@ fn thread_count_for(m: usize, n: usize, k: usize) -> usize {
 
 static PRECISION: AtomicU8 = AtomicU8::new(Precision::F32 as u8);
 static BF16_MIN_WORK: AtomicUsize = AtomicUsize::new(DEFAULT_BF16_MIN_WORK);
-static BF16_MIN_K: AtomicUsize = AtomicUsize::new(DEFAULT_BF16_MIN_K);
+static BF16_MIN_DIM: AtomicUsize = AtomicUsize::new(DEFAULT_BF16_MIN_DIM);
 static BF16_CALLS: AtomicUsize = AtomicUsize::new(0);
 
-/// Default for [`set_bf16_min_work`]: 0, every product. BENCHMARKS.md, "bf16 on AMX (issue 6)":
-/// on one thread the AMX kernel, packing included, was faster than both f32 kernels on every
-/// small shape measured, the tiny ones too (64 x 256 x 14: 3.6 against 4.6 us; 128 x 400 x 14:
-/// 8.3 against 13.7 us; 32 x 32 x 32: 0.5 against 0.6 us), although k is padded to 32.
+/// Default for [`set_bf16_min_work`]'s work: 0. BENCHMARKS.md, "bf16 on AMX (issue 6)": on one
+/// thread the AMX kernel, packing included, was as fast as or faster than both f32 kernels on
+/// every small shape whose dimensions are all 14 or more (64 x 256 x 14: 4.4 against 4.9 us;
+/// 128 x 64 x 64: 5.2 against 8.6 us; 32 x 32 x 32: 0.5 against 0.6 us), although the tiles pad
+/// each dimension to 32.
 pub const DEFAULT_BF16_MIN_WORK: usize = 0;
-/// Default smallest inner dimension for bf16 products: 0, likewise.
-pub const DEFAULT_BF16_MIN_K: usize = 0;
+/// Default for [`set_bf16_min_work`]'s smallest dimension: products with m, n or k below 16 run
+/// in f32. With one dimension of 1 (the critic's 300 -> 1 layer and its gradients) the padding to
+/// 32 costs more than the tiles save: 128 x 300 x 1 took 8.5 us against 3.2 us in f32, 1 x 300 x
+/// 128 7.7 against 3.4 us, 128 x 1 x 300 12.9 against 2.1 us; at 14 it is about a tie
+/// (400 x 14 x 128: 18.1 against 17.8 us; 128 x 400 x 14: 13.1 against 14.2 us).
+pub const DEFAULT_BF16_MIN_DIM: usize = 16;
 /// Work below which AMX products run on the calling thread ([`set_bf16_parallel_threshold`]):
 /// the tile kernel finishes a product several times sooner than the f32 kernels, so splitting
 /// pays later. BENCHMARKS.md: 128 x 1200 x 400 (61M) took 341 us on one thread and 667 us on
@@ -348,17 +353,17 @@ pub fn effective_precision() -> Precision {
     }
 }
 
-/// Under `Bf16`, products whose work `m * n * k` is below `work` (or whose k is below `min_k`)
-/// run in f32 instead; see [`DEFAULT_BF16_MIN_WORK`] and [`DEFAULT_BF16_MIN_K`].
-pub fn set_bf16_min_work(work: usize, min_k: usize) {
+/// Under `Bf16`, products whose work `m * n * k` is below `work`, or with a dimension (m, n or k)
+/// below `min_dim`, run in f32 instead; see [`DEFAULT_BF16_MIN_WORK`] and [`DEFAULT_BF16_MIN_DIM`].
+pub fn set_bf16_min_work(work: usize, min_dim: usize) {
     BF16_MIN_WORK.store(work, Ordering::Relaxed);
-    BF16_MIN_K.store(min_k, Ordering::Relaxed);
+    BF16_MIN_DIM.store(min_dim, Ordering::Relaxed);
 }
 
 /// Whether a product of this shape would run on AMX now (precision, availability, size rule).
 pub fn uses_bf16(m: usize, n: usize, k: usize) -> bool {
     precision() == Precision::Bf16
-        && k >= BF16_MIN_K.load(Ordering::Relaxed)
+        && m.min(n).min(k) >= BF16_MIN_DIM.load(Ordering::Relaxed)
         && work(m, n, k) >= BF16_MIN_WORK.load(Ordering::Relaxed)
         && bf16_ready()
 }

@@ -562,7 +562,16 @@ const FIXTURE_TOL: f64 = 1.5e-2;
 
 #[test]
 fn pytorch_fixtures_in_bf16_agree_with_f32() {
-    // The fixtures' products are tiny (k <= 16), below the default size rule: route every
+    // The size rule at its defaults first (this is the one test of the binary that changes it).
+    if expect_amx() {
+        kernel::with_precision(Precision::Bf16, || {
+            assert!(kernel::uses_bf16(256, 256, 256));
+            assert!(!kernel::uses_bf16(128, 300, 1), "k = 1 runs in f32 by the default rule");
+            assert!(!kernel::uses_bf16(1, 300, 128), "m = 1 runs in f32 by the default rule");
+        });
+    }
+    assert!(!kernel::uses_bf16(256, 256, 256), "f32 precision never uses bf16");
+    // The fixtures' products are tiny (dimensions 3 to 24), below the default size rule: route every
     // product of this test through AMX. No other test of this binary goes through the rule.
     kernel::set_bf16_min_work(0, 0);
     let calls0 = kernel::bf16_calls();
@@ -596,7 +605,7 @@ fn pytorch_fixtures_in_bf16_agree_with_f32() {
         report.push(("gru grad.input".into(), scaled_diff(&dx, &get(&f, "grad.input"))));
         report.push(("gru grad.h0".into(), scaled_diff(&dh0, &get(&f, "grad.h0"))));
     });
-    kernel::set_bf16_min_work(kernel::DEFAULT_BF16_MIN_WORK, kernel::DEFAULT_BF16_MIN_K);
+    kernel::set_bf16_min_work(kernel::DEFAULT_BF16_MIN_WORK, kernel::DEFAULT_BF16_MIN_DIM);
     let worst = report.iter().map(|r| r.1).fold(0.0, f64::max);
     for (name, d) in &report {
         eprintln!("bf16 vs PyTorch f32: {name}: {d:.2e}");
