@@ -220,6 +220,26 @@ fn main() {
             bf16_case(2),
             tiles_case(2),
         ];
+        // `GAC_AMX_KC=a,b,...`: the tile loop alone with those chunk sizes, interleaved.
+        if let Ok(list) = std::env::var("GAC_AMX_KC") {
+            let kcs: Vec<usize> = list.split(',').map(|x| x.trim().parse().expect("GAC_AMX_KC: numbers")).collect();
+            let cells: Vec<_> =
+                kcs.iter().map(|&kc| std::cell::RefCell::new(gac::nn::amx::Prepacked::with_kc(av, bv, kc))).collect();
+            for threads in [1, 2] {
+                let mut fs: Vec<Box<dyn FnMut() + '_>> = cells
+                    .iter()
+                    .map(|p| Box::new(move || p.borrow_mut().run(threads)) as Box<dyn FnMut() + '_>)
+                    .collect();
+                let (t, load) = interleaved(&mut fs, rounds, min_time);
+                let g: Vec<String> = t
+                    .iter()
+                    .zip(&kcs)
+                    .map(|(t, kc)| format!("kc {kc}: {:.0}", 2.0 * (m * n * k) as f64 / t / 1e9))
+                    .collect();
+                println!("{m}x{n}x{k} tiles {threads}t: {} GFLOP/s (load {load:.2})", g.join(", "));
+            }
+            continue;
+        }
         // `GAC_AMX_CASE=i` runs only case i (0-7, in the table's order), for `perf record`.
         if let Ok(i) = std::env::var("GAC_AMX_CASE") {
             let i: usize = i.parse().expect("GAC_AMX_CASE: a case number");

@@ -7,10 +7,13 @@
 //! to multiples of 32 in the packed buffers, so the tile loop never sees an edge; partial output
 //! blocks (and outputs whose columns are not contiguous) go through a 32 x 32 staging block.
 //!
-//! Blocking for this CPU (48 KiB L1d, 2 MiB L2 per core): the inner dimension is cut into equal
-//! chunks of at most [`KC`] so that one 32-row A panel of a chunk (32 x 512 bf16 = 32 KiB) stays in
-//! L1 while the chunk's B (512 x n bf16, 1.2 MiB for n = 1200) streams from L2; each output block is
-//! 2 x 2 tiles (32 x 32 f32), which with two A and two B tiles uses all eight tile registers.
+//! Blocking for this CPU (48 KiB L1d, 2 MiB L2 per core): an inner dimension longer than
+//! [`KC_SINGLE`] is cut into equal chunks of at most [`KC`], so that one 32-row A panel of a chunk
+//! (32 x 256 bf16 = 16 KiB) stays in L1 while the chunk's B (256 x n bf16) streams from L2; the
+//! rows are taken in groups whose partial sums (kept in an aligned per-thread scratch between
+//! chunks) fit in L2 beside that chunk of B. Shorter inner dimensions run as one chunk, which
+//! measured faster. Each output block is 2 x 2 tiles (32 x 32 f32), which with two A and two B
+//! tiles uses all eight tile registers.
 //!
 //! Determinism: the chunks of k depend only on k, and every output element is accumulated over
 //! them in the same order whichever thread owns its block, so results do not depend on the thread
@@ -82,8 +85,26 @@ pub fn round_to_bf16(x: f32) -> f32 {
     bf16_to_f32(f32_to_bf16(x))
 }
 
-/// Inner-dimension chunk (a multiple of 32): see the module notes on blocking.
+/// Inner-dimension chunk (a multiple of 32) for long inner dimensions: see the module notes on
+/// blocking.
 pub const KC: usize = 256;
+
+/// Inner dimensions up to this run as one chunk: measured in one interleaved sitting
+/// (BENCHMARKS.md, "bf16 on AMX"), the tile loop on 8192 x 320 x 416 ran at 765-789 GFLOP/s
+/// unchunked against 489 in chunks of 256, and on 8192 x 1200 x 800 at 687 against 337; only
+/// the 8192-long inner dimension of the weight gradients gained from chunks of 256 (838 against
+/// 647 on 1200 x 800 x 8192).
+pub const KC_SINGLE: usize = 1024;
+
+/// The chunk of k in steps of 32, a function of k alone (so results do not depend on threads).
+pub(crate) fn chunk_steps(k: usize) -> usize {
+    let steps = k.div_ceil(32);
+    if k <= KC_SINGLE {
+        steps
+    } else {
+        steps.div_ceil(steps.div_ceil(KC / 32))
+    }
+}
 
 /// The part of a core's 2 MiB L2 that one chunk of B and a group of output rows may fill.
 const L2_BUDGET: usize = 1280 * 1024;
@@ -120,7 +141,7 @@ mod imp {
 
     use rayon::prelude::*;
 
-    use super::{f32_to_bf16, KC, L2_BUDGET};
+    use super::{f32_to_bf16, L2_BUDGET};
     use crate::kernel::{MatMut, MatRef};
 
     const ARCH_GET_XCOMP_PERM: usize = 0x1022;
@@ -305,8 +326,7 @@ mod imp {
     ) {
         let (m, n, k) = (c.rows(), c.cols(), a.cols());
         let steps = k.div_ceil(32);
-        let chunks = steps.div_ceil(KC / 32);
-        let chunk_steps = steps.div_ceil(chunks);
+        let chunk_steps = super::chunk_steps(k);
         let n16 = n.div_ceil(32) * 2;
 
         let mut b_pack = take(&B_PACK, n16 * steps * TILE);
@@ -376,11 +396,19 @@ mod imp {
     impl Prepacked {
         /// Packs `a` and `b`; panics unless [`super::available`].
         pub fn new(a: MatRef<'_, f32>, b: MatRef<'_, f32>) -> Self {
+            let kc = 32 * super::chunk_steps(a.cols().max(1));
+            Self::with_kc(a, b, kc)
+        }
+
+        /// As [`Prepacked::new`] with chunks of at most `kc` (a multiple of 32) along k instead of
+        /// the default rule ([`super::KC`], [`super::KC_SINGLE`]), to compare chunk sizes in one sitting.
+        pub fn with_kc(a: MatRef<'_, f32>, b: MatRef<'_, f32>, kc: usize) -> Self {
             super::status().expect("AMX");
+            assert!(kc >= 32 && kc.is_multiple_of(32), "kc {kc}: a positive multiple of 32");
             let (m, n, k) = (a.rows(), b.cols(), a.cols());
             assert_eq!(k, b.rows());
             let steps = k.div_ceil(32);
-            let chunk_steps = steps.div_ceil(steps.div_ceil(KC / 32));
+            let chunk_steps = steps.div_ceil(steps.div_ceil(kc / 32));
             let n16 = n.div_ceil(32) * 2;
             let mut b_pack = Buf::zeros(n16 * steps * TILE);
             for (j, block) in b_pack.chunks_mut(steps * TILE).enumerate() {

@@ -375,6 +375,10 @@ fn sweep(round: bool, rel: f64, what: &str) {
             worst = worst.max(check_case(&Case::new(m, n, k, ta, tb, pad, seed, round), rel, what));
         }
     }
+    // Inner dimensions past KC_SINGLE run in chunks, the partial sums kept in a scratch between
+    // them (and the output read once, written once): both a layouts, edges in every direction.
+    worst = worst.max(check_case(&Case::new(45, 37, 1500, true, false, 1, 5, round), rel, what));
+    worst = worst.max(check_case(&Case::new(70, 301, 2100, false, true, 2, 7, round), rel, what));
     // 8192 rows (the actor's batch) with modest n and k, both a layouts.
     for ta in [false, true] {
         worst = worst.max(check_case(&Case::new(8192, 33, 417, ta, !ta, 1, 3, round), rel, what));
