@@ -52,10 +52,13 @@ class Trial:
     last_step: int
     wall_clock_s: float
     warmup: int
+    learning_steps_per_s: float
 
     @property
     def label(self) -> str:
-        return f"{self.algo.upper()} {self.preset}" + ("" if self.precision == "f32" else f" {self.precision}")
+        # The presets differ only in GAC's section, so a TD3 trial is TD3 whichever was named.
+        name = "TD3" if self.algo == "td3" else f"{self.algo.upper()} {self.preset}"
+        return name + ("" if self.precision == "f32" else f" {self.precision}")
 
     @property
     def steps_per_s(self) -> float:
@@ -83,9 +86,13 @@ def read_trial(env: str, folder: Path) -> Trial | None:
         return None
     steps, returns = [], []
     last_step, wall = 0, 0.0
+    warmup = read_warmup(folder / "config.toml")
+    at_warmup = None  # (step, wall-clock) of the first row once learning has started
     with csv_path.open() as f:
         for row in csv.DictReader(f):
             last_step, wall = int(row["step"]), float(row["wall_clock_s"])
+            if at_warmup is None and last_step >= warmup:
+                at_warmup = (last_step, wall)
             if row.get("eval_return"):
                 steps.append(int(row["step"]))
                 returns.append(float(row["eval_return"]))
@@ -102,7 +109,10 @@ def read_trial(env: str, folder: Path) -> Trial | None:
         eval_returns=np.array(returns),
         last_step=last_step,
         wall_clock_s=wall,
-        warmup=read_warmup(folder / "config.toml"),
+        warmup=warmup,
+        learning_steps_per_s=(last_step - at_warmup[0]) / (wall - at_warmup[1])
+        if at_warmup and wall > at_warmup[1]
+        else float("nan"),
     )
 
 
@@ -145,7 +155,7 @@ def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) 
     summary_rows = []
     lines += [
         "| algorithm | trials (seeds) | steps reached | final return: mean +- sd | final IQM [95% CI] "
-        "| max-average return | per-trial max: IQM [95% CI] | steps/s | wall-clock per trial |",
+        "| max-average return | per-trial max: IQM [95% CI] | steps/s (learning phase) | wall-clock per trial |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     import matplotlib
@@ -163,6 +173,7 @@ def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) 
         iqm_lo, iqm_hi = bootstrap_ci(final, trim_mean)
         max_lo, max_hi = bootstrap_ci(per_trial_max, trim_mean)
         sps = np.median([t.steps_per_s for t in group])
+        learn_sps = np.median([t.learning_steps_per_s for t in group])
         wall = np.median([t.wall_clock_s for t in group])
         lines.append(
             f"| {label} | {len(group)} ({', '.join(str(t.seed) for t in group)}) | {steps[-1]:,} "
@@ -170,11 +181,12 @@ def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) 
             f"| {fmt(float(trim_mean(final)))} [{fmt(iqm_lo)}, {fmt(iqm_hi)}] "
             f"| {fmt(mean_curve.max())} (at {steps[int(mean_curve.argmax())]:,}) "
             f"| {fmt(float(trim_mean(per_trial_max)))} [{fmt(max_lo)}, {fmt(max_hi)}] "
-            f"| {fmt(sps, 1)} | {wall / 60:.1f} min |"
+            f"| {fmt(sps, 1)} ({fmt(learn_sps, 1)}) | {wall / 60:.1f} min |"
         )
         for t in group:
             summary_rows.append(
-                [t.algo, t.preset, t.seed, t.last_step, t.eval_returns[-1], t.eval_returns.max(), t.steps_per_s, t.wall_clock_s]
+                [t.algo, t.preset, t.precision, t.seed, t.last_step, t.eval_returns[-1], t.eval_returns.max(),
+                 t.steps_per_s, t.learning_steps_per_s, t.wall_clock_s]
             )
         # The band: a 95% bootstrap interval of the seed mean at each evaluation step.
         rng = np.random.default_rng(1)
@@ -204,7 +216,8 @@ def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) 
     summary = out_dir / f"{env}_summary.csv"
     with summary.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["algo", "preset", "seed", "steps", "final_return", "max_return", "steps_per_s", "wall_clock_s"])
+        w.writerow(["algo", "preset", "precision", "seed", "steps", "final_return", "max_return", "steps_per_s",
+                    "learning_steps_per_s", "wall_clock_s"])
         w.writerows(summary_rows)
     lines += ["", f"![{env} learning curves]({png.name})", "", f"Per trial: [{summary.name}]({summary.name})."]
     return lines + [""]
