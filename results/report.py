@@ -155,8 +155,9 @@ def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) 
     summary_rows = []
     lines += [
         "| algorithm | trials (seeds) | steps reached | final return: mean +- sd | final IQM [95% CI] "
-        "| max-average return | per-trial max: IQM [95% CI] | steps/s (learning phase) | wall-clock per trial |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| max-average return | per-trial max: IQM [95% CI] | steps/s (learning phase) | wall-clock per trial "
+        "| still running |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     import matplotlib
 
@@ -165,7 +166,11 @@ def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) 
 
     fig, ax = plt.subplots(figsize=(8, 4.8), dpi=110)
     for i, (label, group) in enumerate(groups.items()):
-        group = [t for t in group if t.eval_steps.max() >= min_step] or group
+        # Finished trials (a DONE file) make the row; trials still running are listed beside it,
+        # so that an interrupted grid does not cut every curve to its slowest trial.
+        done = [t for t in group if (t.path / "DONE").exists() and t.eval_steps.max() >= min_step]
+        running = [t for t in group if t not in done]
+        group = done or group
         steps, curves = common_curve(group)
         final = curves[:, -1]
         per_trial_max = curves.max(axis=1)
@@ -181,7 +186,8 @@ def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) 
             f"| {fmt(float(trim_mean(final)))} [{fmt(iqm_lo)}, {fmt(iqm_hi)}] "
             f"| {fmt(mean_curve.max())} (at {steps[int(mean_curve.argmax())]:,}) "
             f"| {fmt(float(trim_mean(per_trial_max)))} [{fmt(max_lo)}, {fmt(max_hi)}] "
-            f"| {fmt(sps, 1)} ({fmt(learn_sps, 1)}) | {wall / 60:.1f} min |"
+            f"| {fmt(sps, 1)} ({fmt(learn_sps, 1)}) | {wall / 60:.1f} min "
+            f"| {', '.join(f'seed {t.seed} at {t.last_step:,}' for t in running) if done else '-'} |"
         )
         for t in group:
             summary_rows.append(
