@@ -200,20 +200,20 @@ def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) 
         boot = curves[idx].mean(axis=1)
         lo, hi = np.quantile(boot, [0.025, 0.975], axis=0)
         colour = f"C{i}"
-        ax.plot(steps, mean_curve, color=colour, label=f"{label} ({len(group)} seeds)")
+        ax.plot(steps, mean_curve, color=colour, label=f"{label} ({len(group)} seed{'s' if len(group) > 1 else ''})")
         ax.fill_between(steps, lo, hi, color=colour, alpha=0.2, linewidth=0)
         for t in group:
             ax.plot(t.eval_steps, t.eval_returns, color=colour, alpha=0.25, linewidth=0.7)
     warmups = {t.warmup for t in trials}
     if len(warmups) == 1 and (w := warmups.pop()) > 0:
         ax.axvline(w, color="grey", linestyle=":", linewidth=1)
-        ax.text(w, ax.get_ylim()[1], " learning starts", color="grey", va="top", fontsize=8)
+        ax.text(w, ax.get_ylim()[0], " learning starts", color="grey", va="bottom", fontsize=8)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("evaluation return (mean of 10 episodes)")
     ax.set_title(f"{env}: evaluation return (mean over seeds, 95% bootstrap band; thin: single seeds)")
     ax.title.set_fontsize(9)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
     fig.tight_layout()
     png = out_dir / f"{env}_curves.png"
     fig.savefig(png)
