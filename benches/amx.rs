@@ -98,6 +98,22 @@ fn interleaved(cases: &mut [Box<dyn FnMut() + '_>], rounds: usize, min_time: f64
     (per_round.into_iter().map(median).collect(), others)
 }
 
+/// A case run on a pool thread while the calling thread waits for it.
+struct Caller<'a>(Box<dyn FnMut() + 'a>);
+// SAFETY: the closure runs on one thread at a time (the caller blocks in `install` meanwhile), and
+// what it captures (RefCells of the bench's buffers) is touched by no other thread then.
+unsafe impl Send for Caller<'_> {}
+
+/// The case `f` called from inside `pool` (a pool thread calls and takes part), as the GAC
+/// iteration calls its products, instead of from outside the pool.
+fn in_pool<'a>(pool: &'a rayon::ThreadPool, f: Box<dyn FnMut() + 'a>) -> Box<dyn FnMut() + 'a> {
+    let mut f = Caller(f);
+    Box::new(move || {
+        let f = &mut f;
+        pool.install(move || (f.0)())
+    })
+}
+
 struct Shape {
     m: usize,
     n: usize,
@@ -156,6 +172,19 @@ fn main() {
     kernel::set_parallel_threshold(0);
     kernel::set_bf16_parallel_threshold(0);
     let mut rng = StdRng::seed_from_u64(6);
+    // Probes of the 2-thread scaling (issue 6), each of them one shape or loop, then exit.
+    if std::env::var("GAC_AMX_PEAK").is_ok() {
+        probe_peak(rounds);
+        return;
+    }
+    if let Ok(shape) = std::env::var("GAC_AMX_PROBE") {
+        probe_calls(&shape, rounds, min_time, &mut rng);
+        return;
+    }
+    if let Ok(shape) = std::env::var("GAC_AMX_FREE") {
+        probe_free(&shape, rounds, &mut rng);
+        return;
+    }
     // `GAC_AMX_SHAPES=MxNxK` (row-major operands) times one shape.
     let custom: Vec<Shape> = which
         .split(',')
@@ -173,8 +202,9 @@ fn main() {
     println!(
         "GFLOP/s (median); bf16 includes packing and conversion, 'tiles' is the tile loop on prepacked operands.\n"
     );
-    println!("| M x N x K | layout | use | faer 1t | gemm 1t | bf16 1t | tiles 1t | faer 2t | gemm 2t | bf16 2t | tiles 2t | bf16 2t / best f32 2t | load |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| M x N x K | layout | use | faer 1t | gemm 1t | bf16 1t | tiles 1t | faer 2t | gemm 2t | bf16 2t | tiles 2t | bf16 2t / best f32 2t | bf16 2t in pool | tiles 2t in pool | load |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().expect("a pool");
     for sh in shapes {
         let (m, n, k) = (sh.m, sh.n, sh.k);
         let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -210,6 +240,8 @@ fn main() {
                 black_box(&p.borrow().c);
             }) as Box<dyn FnMut() + '_>
         };
+        // The same 2-thread bf16 cases called from inside a 2-thread pool (a pool thread calls
+        // and takes part), as the GAC iteration calls its products, instead of from outside.
         let mut cases: Vec<Box<dyn FnMut() + '_>> = vec![
             f32_case(Backend::Faer, 1),
             f32_case(Backend::Gemm, 1),
@@ -219,6 +251,8 @@ fn main() {
             f32_case(Backend::Gemm, 2),
             bf16_case(2),
             tiles_case(2),
+            in_pool(&pool, bf16_case(2)),
+            in_pool(&pool, tiles_case(2)),
         ];
         // `GAC_AMX_KC=a,b,...`: the tile loop alone with those chunk sizes, interleaved.
         if let Ok(list) = std::env::var("GAC_AMX_KC") {
@@ -240,7 +274,7 @@ fn main() {
             }
             continue;
         }
-        // `GAC_AMX_CASE=i` runs only case i (0-7, in the table's order), for `perf record`.
+        // `GAC_AMX_CASE=i` runs only case i (0-9, in the table's order), for `perf record`.
         if let Ok(i) = std::env::var("GAC_AMX_CASE") {
             let i: usize = i.parse().expect("GAC_AMX_CASE: a case number");
             let (t, _) = interleaved(&mut cases[i..=i], rounds, min_time);
@@ -258,7 +292,7 @@ fn main() {
             (true, true) => "a^T b^T",
         };
         println!(
-            "| {m}x{n}x{k} | {layout} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.2} | {load:.2} |",
+            "| {m}x{n}x{k} | {layout} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.2} | {:.0} | {:.0} | {load:.2} |",
             sh.what,
             g[0],
             g[1],
@@ -268,7 +302,9 @@ fn main() {
             g[5],
             g[6],
             g[7],
-            g[6] / g[4].max(g[5])
+            g[6] / g[4].max(g[5]),
+            g[8],
+            g[9]
         );
         if m * n * k <= 128 * 1200 * 400 {
             // Small shapes: the absolute times decide the size rule.
@@ -283,6 +319,129 @@ fn main() {
                 t[6] * 1e6,
                 t[7] * 1e6
             );
+        }
+    }
+}
+
+/// `GAC_AMX_PEAK=1`: the tile unit alone, 1 thread against 2 running at once: 4 `tdpbf16ps` a
+/// step on tiles in registers, then with 4 tile loads a step from a buffer of the given size
+/// (zeros or random bf16), then also storing the 4 C tiles every 13 steps.
+#[cfg(target_arch = "x86_64")]
+fn probe_peak(rounds: usize) {
+    let iters = 500_000;
+    let flops = 4.0 * 16384.0 * iters as f64;
+    let cases =
+        [(0, false, false), (16384, false, true), (262144, false, false), (262144, false, true), (262144, true, true)];
+    for round in 0..rounds {
+        for (bytes, store, random) in cases {
+            let one = gac::nn::amx::amx_peak(iters, bytes, store, random);
+            let two: Vec<f64> = std::thread::scope(|sc| {
+                let hs: Vec<_> =
+                    (0..2).map(|_| sc.spawn(move || gac::nn::amx::amx_peak(iters, bytes, store, random))).collect();
+                hs.into_iter().map(|h| h.join().expect("probe thread")).collect()
+            });
+            println!(
+                "round {round} loads over {} KiB (random {random}), stores {store}: 1 thread {:.0} GFLOP/s; 2 threads at once {:.0} + {:.0}",
+                bytes / 1024,
+                flops / one / 1e9,
+                flops / two[0] / 1e9,
+                flops / two[1] / 1e9
+            );
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn prepacked(shape: &str, rng: &mut StdRng) -> (gac::nn::amx::Prepacked, f64) {
+    let v: Vec<usize> = shape.split('x').map(|x| x.parse().expect("MxNxK")).collect();
+    let (m, n, k) = (v[0], v[1], v[2]);
+    let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let pre = gac::nn::amx::Prepacked::new(MatRef::row_major(&a, m, k), MatRef::row_major(&b, k, n));
+    (pre, 2.0 * (m * n * k) as f64)
+}
+
+/// `GAC_AMX_PROBE=MxNxK`: the tile loop on prepacked operands call by call, 1 thread, 2 threads
+/// called from outside the pool (as the bench's table does) and from inside a 2-thread pool (as
+/// the GAC iteration does): the spread of the per-call times, and per half of the 2-thread split
+/// its median time by CPU and by whether it ran on the same CPU as at the call before.
+#[cfg(target_arch = "x86_64")]
+fn probe_calls(shape: &str, rounds: usize, min_time: f64, rng: &mut StdRng) {
+    let (mut pre, flops) = prepacked(shape, rng);
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().expect("a pool");
+    for round in 0..rounds {
+        for (name, threads, inside) in
+            [("1t", 1, false), ("2t from outside", 2, false), ("2t inside the pool", 2, true)]
+        {
+            let mut times = Vec::new();
+            let mut spans = Vec::new();
+            let mut timed = || {
+                let t0 = Instant::now();
+                while t0.elapsed().as_secs_f64() < min_time {
+                    let t = Instant::now();
+                    let s = pre.run_spans(threads);
+                    times.push(t.elapsed().as_secs_f64());
+                    spans.push(s);
+                }
+            };
+            if inside {
+                pool.install(timed);
+            } else {
+                timed();
+            }
+            let mut sorted = times.clone();
+            sorted.sort_by(|a, b| a.partial_cmp(b).expect("no NaN"));
+            let q = |f: f64| flops / sorted[((sorted.len() - 1) as f64 * f) as usize] / 1e9;
+            println!(
+                "round {round} {name}: {} calls, GFLOP/s mean {:.0}, best {:.0}, median {:.0}, p90 {:.0}, worst {:.0}",
+                times.len(),
+                flops * times.len() as f64 / times.iter().sum::<f64>() / 1e9,
+                q(0.0),
+                q(0.5),
+                q(0.9),
+                q(1.0)
+            );
+            if threads == 2 {
+                let mut classes: std::collections::BTreeMap<(usize, u32, bool), Vec<f64>> = Default::default();
+                for c in 1..spans.len() {
+                    for h in 0..2 {
+                        let (cpu, prev) = (spans[c][h].0, spans[c - 1][h].0);
+                        classes.entry((h, cpu, cpu == prev)).or_default().push((spans[c][h].3 - spans[c][h].2) * 1e6);
+                    }
+                }
+                let late: Vec<f64> = spans.iter().map(|s| s[0].2.max(s[1].2) * 1e6).collect();
+                println!("    later half starts after {:.0} us (median)", median(late));
+                for ((h, cpu, same), v) in classes {
+                    println!(
+                        "    half {h} on cpu{cpu}, same cpu as before {same}: {} calls, median {:.0} us",
+                        v.len(),
+                        median(v)
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// `GAC_AMX_FREE=MxNxK`: 1 and 2 OS threads, each running its half of the row split 50 times
+/// with no synchronisation between calls.
+#[cfg(target_arch = "x86_64")]
+fn probe_free(shape: &str, rounds: usize, rng: &mut StdRng) {
+    let (mut pre, flops) = prepacked(shape, rng);
+    for round in 0..rounds {
+        let mut spin = pre.run_spin(100);
+        spin.sort_by(|a, b| a.partial_cmp(b).expect("no NaN"));
+        println!(
+            "round {round}: 2 threads, the helper spin-waiting between calls: 100 calls, GFLOP/s best {:.0}, median {:.0}, p90 {:.0}",
+            flops / spin[0] / 1e9,
+            flops / spin[50] / 1e9,
+            flops / spin[90] / 1e9
+        );
+        for t in [1, 2] {
+            let spans = pre.run_free(t, 50);
+            let g: Vec<String> =
+                spans.iter().map(|(s, e)| format!("{:.0}", 50.0 * flops / t as f64 / (e - s) / 1e9)).collect();
+            println!("round {round}: {t} free-running threads, 50 calls each: {} GFLOP/s", g.join(" + "));
         }
     }
 }

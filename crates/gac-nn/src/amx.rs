@@ -132,7 +132,7 @@ pub fn status() -> Result<(), &'static str> {
 pub(crate) use imp::matmul;
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
-pub use imp::Prepacked;
+pub use imp::{amx_peak, Prepacked};
 
 #[cfg(target_arch = "x86_64")]
 mod imp {
@@ -444,6 +444,190 @@ mod imp {
             };
             run_plan(&plan, threads);
         }
+
+        /// Probe (benches only): [`Prepacked::run`]'s row split on `threads` rayon jobs, timed
+        /// per part: (CPU at its start, CPU at its end, start, end), seconds from the call.
+        #[doc(hidden)]
+        pub fn run_spans(&mut self, threads: usize) -> Vec<(u32, u32, f64, f64)> {
+            let (m32, n32, t) = (self.m.div_ceil(32), self.n.div_ceil(32), threads.max(1));
+            let plan = self.plan();
+            let t0 = std::time::Instant::now();
+            let one = |i: usize| {
+                let (c0, s) = (cpu(), t0.elapsed().as_secs_f64());
+                worker(&plan, i * m32 / t..(i + 1) * m32 / t, 0..n32);
+                (c0, cpu(), s, t0.elapsed().as_secs_f64())
+            };
+            if t == 1 {
+                vec![one(0)]
+            } else {
+                (0..t).into_par_iter().map(one).collect()
+            }
+        }
+
+        /// Probe (benches only): `threads` OS threads each run their part of the row split
+        /// `calls` times with no synchronisation between calls; (start, end) per thread.
+        #[doc(hidden)]
+        pub fn run_free(&mut self, threads: usize, calls: usize) -> Vec<(f64, f64)> {
+            let (m32, n32, t) = (self.m.div_ceil(32), self.n.div_ceil(32), threads.max(1));
+            let plan = self.plan();
+            let plan = &plan;
+            let t0 = std::time::Instant::now();
+            std::thread::scope(|sc| {
+                let hs: Vec<_> = (0..t)
+                    .map(|i| {
+                        sc.spawn(move || {
+                            let s = t0.elapsed().as_secs_f64();
+                            for _ in 0..calls {
+                                worker(plan, i * m32 / t..(i + 1) * m32 / t, 0..n32);
+                            }
+                            (s, t0.elapsed().as_secs_f64())
+                        })
+                    })
+                    .collect();
+                hs.into_iter().map(|h| h.join().expect("probe thread")).collect()
+            })
+        }
+
+        /// Probe (benches only): `calls` calls of the 2-part row split, part 0 on this thread and
+        /// part 1 on one helper thread that spin-waits for the next call instead of sleeping (as
+        /// OpenMP's workers do for a while); the time of each call.
+        #[doc(hidden)]
+        pub fn run_spin(&mut self, calls: usize) -> Vec<f64> {
+            use std::sync::atomic::{AtomicUsize, Ordering};
+            let (m32, n32) = (self.m.div_ceil(32), self.n.div_ceil(32));
+            let plan = self.plan();
+            let plan = &plan;
+            let (go, done) = (AtomicUsize::new(0), AtomicUsize::new(0));
+            let (go, done) = (&go, &done);
+            std::thread::scope(|sc| {
+                sc.spawn(move || {
+                    for c in 1..=calls {
+                        while go.load(Ordering::Acquire) != c {
+                            std::hint::spin_loop();
+                        }
+                        worker(plan, m32 / 2..m32, 0..n32);
+                        done.store(c, Ordering::Release);
+                    }
+                });
+                (1..=calls)
+                    .map(|c| {
+                        let t = std::time::Instant::now();
+                        go.store(c, Ordering::Release);
+                        worker(plan, 0..m32 / 2, 0..n32);
+                        while done.load(Ordering::Acquire) != c {
+                            std::hint::spin_loop();
+                        }
+                        t.elapsed().as_secs_f64()
+                    })
+                    .collect()
+            })
+        }
+
+        fn plan(&mut self) -> Plan<'_> {
+            Plan {
+                a: MatRef::row_major(&self.a_dummy, 1, 1),
+                c_ptr: OutPtr(self.c.as_mut_ptr()),
+                c_rs: self.n,
+                c_cs: 1,
+                m: self.m,
+                n: self.n,
+                steps: self.steps,
+                chunk_steps: self.chunk_steps,
+                accumulate: false,
+                b_pack: &self.b_pack,
+                a_pre: Some(&self.a_pack),
+            }
+        }
+    }
+
+    /// The CPU this thread runs on (Linux keeps it in TSC_AUX, which `rdtscp` reads).
+    fn cpu() -> u32 {
+        let mut aux = 0u32;
+        // SAFETY: rdtscp exists on every CPU with AMX (checked by the callers' `Prepacked::new`).
+        unsafe { std::arch::x86_64::__rdtscp(&mut aux) };
+        aux & 0xfff
+    }
+
+    /// Probe (benches only): `iters` steps of 4 `tdpbf16ps`; with `bytes > 0` each step also loads
+    /// 4 tiles (4 KiB) walking a buffer of `bytes` (a multiple of 4096), and with `store` stores
+    /// the 4 C tiles every 13 steps into a second buffer of the same size; `random` fills the
+    /// buffer with random bf16 instead of zeros (the tile unit is faster on zeros); seconds.
+    #[doc(hidden)]
+    pub fn amx_peak(iters: usize, bytes: usize, store: bool, random: bool) -> f64 {
+        super::status().expect("AMX");
+        let cfg = TileConfig::all_16x64();
+        let mut buf = Buf::zeros(bytes.max(4096) / 2);
+        if random {
+            let mut x = 0x1234_5678u32;
+            for v in buf.iter_mut() {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                *v = f32_to_bf16((x >> 8) as f32 / 16_777_216.0 - 0.5);
+            }
+        }
+        let mut out = Buf::zeros(bytes.max(4096) / 2);
+        let wraps = bytes / 4096;
+        let t0 = std::time::Instant::now();
+        // SAFETY: AMX available (checked); the config is valid; tiles zeroed before use; the
+        // loads stay inside `buf`.
+        unsafe {
+            asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly));
+            asm!(
+                "tilezero tmm0",
+                "tilezero tmm1",
+                "tilezero tmm2",
+                "tilezero tmm3",
+                "tilezero tmm4",
+                "tilezero tmm5",
+                "tilezero tmm6",
+                "tilezero tmm7",
+                options(nostack, nomem)
+            );
+            let mut i = 0;
+            let mut w = 0;
+            let mut o = 0;
+            while i < iters {
+                let p = buf.as_ptr().cast::<u8>().add(w * 4096);
+                if wraps > 0 {
+                    asm!(
+                        "tileloadd tmm4, [{p} + {s}*1]",
+                        "tileloadd tmm6, [{p} + {s}*1 + 1024]",
+                        "tileloadd tmm5, [{p} + {s}*1 + 2048]",
+                        "tileloadd tmm7, [{p} + {s}*1 + 3072]",
+                        p = in(reg) p, s = in(reg) 64usize, options(nostack),
+                    );
+                    w += 1;
+                    if w == wraps {
+                        w = 0;
+                    }
+                }
+                asm!(
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    options(nostack, nomem),
+                );
+                if store && i % 13 == 12 {
+                    let d = out.as_mut_ptr().cast::<u8>().add(o * 4096);
+                    asm!(
+                        "tilestored [{d} + {s}*1], tmm0",
+                        "tilestored [{d} + {s}*1 + 1024], tmm1",
+                        "tilestored [{d} + {s}*1 + 2048], tmm2",
+                        "tilestored [{d} + {s}*1 + 3072], tmm3",
+                        d = in(reg) d, s = in(reg) 64usize, options(nostack),
+                    );
+                    o += 1;
+                    if o == wraps.max(1) {
+                        o = 0;
+                    }
+                }
+                i += 1;
+            }
+            asm!("tilerelease", options(nostack, nomem));
+        }
+        t0.elapsed().as_secs_f64()
     }
 
     fn worker(plan: &Plan<'_>, rows: std::ops::Range<usize>, cols: std::ops::Range<usize>) {
