@@ -340,7 +340,7 @@ impl Agent for Td3 {
 
         self.iterations += 1;
         let actor_loss =
-            if self.iterations % self.cfg.policy_delay as u64 == 0 { self.actor_step(n) } else { f64::NAN };
+            if self.iterations.is_multiple_of(self.cfg.policy_delay as u64) { self.actor_step(n) } else { f64::NAN };
         let mut stats = UpdateStats::default();
         stats.push("critic_loss", critic_loss);
         stats.push("actor_loss", actor_loss);

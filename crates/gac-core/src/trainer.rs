@@ -290,7 +290,7 @@ impl<A: Agent> Trainer<A> {
             self.current.obs = Some(next_obs);
         }
 
-        if self.cfg.eval_every > 0 && self.step % self.cfg.eval_every == 0 {
+        if self.cfg.eval_every > 0 && self.step.is_multiple_of(self.cfg.eval_every) {
             let result = self.evaluate(self.cfg.eval_episodes)?;
             stop |= on_event(&Event::Eval { step: self.step, result: &result }).is_break();
         }
