@@ -1,11 +1,25 @@
 import os
 import pathlib
+import signal
 
 import pytest
 
 # Two cores in CI: products on one thread keep the suite's timing predictable (results do not
 # depend on the thread count).
 FAST = dict(threads=1)
+
+
+@pytest.fixture(autouse=True)
+def python_sigint_handler():
+    """Python's own SIGINT handler for every test, whatever this process inherited.
+
+    A shell without job control starts background commands with SIGINT ignored, and Python then
+    keeps it ignored; gac's Ctrl-C guard rightly leaves an ignored SIGINT alone, so the Ctrl-C
+    tests would wait for a press that never arrives.
+    """
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
 
 
 @pytest.fixture

@@ -96,9 +96,9 @@ def test_ctrl_c_saves_and_resume_finishes(tmp_path):
 
     timer = threading.Timer(1.0, lambda: os.kill(os.getpid(), signal.SIGINT))
     timer.start()
-    report = gac.run(env="Pendulum-v1", steps=1_000_000, warmup=100, eval_every=0, out=tmp_path, on_interrupt="return")
+    report = gac.run(env="Pendulum-v1", steps=20_000, warmup=100, eval_every=0, out=tmp_path, on_interrupt="return")
     timer.join()
-    assert report["outcome"] == "interrupted" and 0 < report["step"] < 1_000_000
+    assert report["outcome"] == "interrupted" and 0 < report["step"] < 20_000
     assert report["step"] % 200 == 0, "one press stops at an episode end"
     assert gac.GAC.load(tmp_path / "checkpoint.safetensors").num_timesteps == report["step"]
     target = report["step"] + 300

@@ -51,10 +51,10 @@ def test_ctrl_c_stops_learn_cleanly_and_learn_continues(presses):
     model = gac.GAC("Pendulum-v1", warmup_steps=100, eval_every=0, threads=1)
     timer = _interrupt_after(0.5, presses)
     with pytest.raises(KeyboardInterrupt, match="learn stopped at step"):
-        model.learn(1_000_000)
+        model.learn(20_000)  # bounded, so that a missed interrupt fails instead of hanging
     timer.join()
     step = model.num_timesteps
-    assert 0 < step < 1_000_000
+    assert 0 < step < 20_000
     if presses == 1:
         assert step % 200 == 0, f"one press stops at an episode end, stopped at {step}"
     # Python's own handler is back, and the model trains on.
