@@ -375,7 +375,6 @@ pub fn run_with(args: &Args, frontend: &mut dyn Frontend) -> Result<Outcome, Run
     let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
     let c = &plan.config;
     gac_nn::kernel::set_threads(c.train.threads);
-    gac_nn::kernel::set_precision(c.train.precision);
     match c.algorithm {
         Algorithm::Gac => {
             let new = || Gac::new(od, ad, &c.gac, c.train.seed, c.train.threads);
