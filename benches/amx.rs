@@ -202,8 +202,8 @@ fn main() {
     println!(
         "GFLOP/s (median); bf16 includes packing and conversion, 'tiles' is the tile loop on prepacked operands.\n"
     );
-    println!("| M x N x K | layout | use | faer 1t | gemm 1t | bf16 1t | tiles 1t | faer 2t | gemm 2t | bf16 2t | tiles 2t | bf16 2t / best f32 2t | bf16 2t in pool | tiles 2t in pool | load |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| M x N x K | layout | use | faer 1t | gemm 1t | bf16 1t | tiles 1t | faer 2t | gemm 2t | bf16 2t | tiles 2t | bf16 2t / best f32 2t | bf16 2t in pool | tiles 2t in pool | bf16 2t rayon | tiles 2t rayon | load |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().expect("a pool");
     for sh in shapes {
         let (m, n, k) = (sh.m, sh.n, sh.k);
@@ -253,6 +253,8 @@ fn main() {
             tiles_case(2),
             in_pool(&pool, bf16_case(2)),
             in_pool(&pool, tiles_case(2)),
+            on_rayon(bf16_case(2)),
+            on_rayon(tiles_case(2)),
         ];
         // `GAC_AMX_KC=a,b,...`: the tile loop alone with those chunk sizes, interleaved.
         if let Ok(list) = std::env::var("GAC_AMX_KC") {
@@ -274,7 +276,7 @@ fn main() {
             }
             continue;
         }
-        // `GAC_AMX_CASE=i` runs only case i (0-9, in the table's order), for `perf record`.
+        // `GAC_AMX_CASE=i` runs only case i (0-11, in the table's order), for `perf record`.
         if let Ok(i) = std::env::var("GAC_AMX_CASE") {
             let i: usize = i.parse().expect("GAC_AMX_CASE: a case number");
             let (t, _) = interleaved(&mut cases[i..=i], rounds, min_time);
@@ -292,7 +294,7 @@ fn main() {
             (true, true) => "a^T b^T",
         };
         println!(
-            "| {m}x{n}x{k} | {layout} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.2} | {:.0} | {:.0} | {load:.2} |",
+            "| {m}x{n}x{k} | {layout} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.2} | {:.0} | {:.0} | {:.0} | {:.0} | {load:.2} |",
             sh.what,
             g[0],
             g[1],
@@ -304,7 +306,9 @@ fn main() {
             g[7],
             g[6] / g[4].max(g[5]),
             g[8],
-            g[9]
+            g[9],
+            g[10],
+            g[11]
         );
         if m * n * k <= 128 * 1200 * 400 {
             // Small shapes: the absolute times decide the size rule.
@@ -321,6 +325,15 @@ fn main() {
             );
         }
     }
+}
+
+/// The case with 2-part products split by rayon's fork-join instead of the AMX helper thread.
+fn on_rayon<'a>(mut f: Box<dyn FnMut() + 'a>) -> Box<dyn FnMut() + 'a> {
+    Box::new(move || {
+        gac::nn::amx::USE_HELPER.store(false, std::sync::atomic::Ordering::Relaxed);
+        f();
+        gac::nn::amx::USE_HELPER.store(true, std::sync::atomic::Ordering::Relaxed);
+    })
 }
 
 /// `GAC_AMX_PEAK=1`: the tile unit alone, 1 thread against 2 running at once: 4 `tdpbf16ps` a

@@ -132,12 +132,14 @@ pub fn status() -> Result<(), &'static str> {
 pub(crate) use imp::matmul;
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
-pub use imp::{amx_peak, Prepacked};
+pub use imp::{amx_peak, Prepacked, USE_HELPER};
 
 #[cfg(target_arch = "x86_64")]
 mod imp {
     use std::arch::asm;
     use std::cell::Cell;
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    use std::sync::{Mutex, OnceLock};
 
     use rayon::prelude::*;
 
@@ -235,6 +237,14 @@ mod imp {
     unsafe impl Send for OutPtr {}
     // SAFETY: as above.
     unsafe impl Sync for OutPtr {}
+
+    impl OutPtr {
+        /// The pointer, through a method so that closures capture the `Sync` wrapper rather
+        /// than its raw field.
+        fn get(self) -> *mut f32 {
+            self.0
+        }
+    }
 
     /// One 64-byte line of bf16: packed buffers are made of these so that every tile row
     /// `tileloadd` reads is one cache line (a misaligned row would touch two).
@@ -334,10 +344,16 @@ mod imp {
             let per_block = steps * TILE;
             let buf = &mut b_pack[..n16 * per_block];
             if threads > 1 && n16 >= 2 {
-                let per_task = n16.div_ceil(threads);
-                buf.par_chunks_mut(per_task * per_block).enumerate().for_each(|(t, out)| {
-                    for (i, block) in out.chunks_mut(per_block).enumerate() {
-                        pack_b(b, t * per_task + i, steps, block);
+                let t = threads.min(n16);
+                let out = OutPtr(buf.as_mut_ptr().cast());
+                fork(t, &|i| {
+                    for j in i * n16 / t..(i + 1) * n16 / t {
+                        // SAFETY: block j of the buffer (n16 blocks of `per_block`); the parts
+                        // take disjoint ranges of j.
+                        let block = unsafe {
+                            std::slice::from_raw_parts_mut(out.get().cast::<u16>().add(j * per_block), per_block)
+                        };
+                        pack_b(b, j, steps, block);
                     }
                 });
             } else {
@@ -373,11 +389,142 @@ mod imp {
             worker(plan, 0..m32, 0..n32);
         } else if m32 >= 2 * threads || m32 >= n32 {
             let t = threads.min(m32);
-            (0..t).into_par_iter().for_each(|i| worker(plan, i * m32 / t..(i + 1) * m32 / t, 0..n32));
+            fork(t, &|i| worker(plan, i * m32 / t..(i + 1) * m32 / t, 0..n32));
         } else {
             let t = threads.min(n32);
-            (0..t).into_par_iter().for_each(|i| worker(plan, 0..m32, i * n32 / t..(i + 1) * n32 / t));
+            fork(t, &|i| worker(plan, 0..m32, i * n32 / t..(i + 1) * n32 / t));
         }
+    }
+
+    /// How long the helper thread spin-waits for the next job before it parks.
+    const HELPER_SPIN: std::time::Duration = std::time::Duration::from_micros(500);
+
+    /// Whether 2-part products use the helper thread (else rayon); benches compare both.
+    #[doc(hidden)]
+    pub static USE_HELPER: AtomicBool = AtomicBool::new(true);
+
+    /// `USE_HELPER`, unless `GAC_AMX_FORK=rayon` was set when the first product split.
+    fn use_helper() -> bool {
+        static FROM_ENV: OnceLock<bool> = OnceLock::new();
+        *FROM_ENV.get_or_init(|| std::env::var("GAC_AMX_FORK").map_or(true, |v| v != "rayon"))
+            && USE_HELPER.load(Ordering::Relaxed)
+    }
+
+    /// One helper thread for the 2-part splits. Measured (BENCHMARKS.md, "bf16 on AMX, 2
+    /// threads"): with rayon's workers, which sleep between and at the end of calls, both halves
+    /// of a product ran at about half speed on this VM (the 2-thread tile loop no faster than one
+    /// thread), while a helper that spin-waits between calls, as OpenMP's workers do, ran them at
+    /// full speed (1.8-1.9x one thread).
+    struct Helper {
+        /// Held by the one caller that uses the helper at a time; others fall back to rayon.
+        busy: Mutex<()>,
+        /// Call number of the job posted, and of the job finished.
+        go: AtomicUsize,
+        done: AtomicUsize,
+        panicked: AtomicBool,
+        /// The job: the address of the caller's `Job` (a local of `fork`); valid while the caller
+        /// waits for `done` (it does, also when unwinding).
+        job: std::sync::atomic::AtomicPtr<()>,
+        thread: std::thread::Thread,
+    }
+
+    fn helper() -> &'static Helper {
+        static HELPER: OnceLock<&'static Helper> = OnceLock::new();
+        HELPER.get_or_init(|| {
+            let (tx, rx) = std::sync::mpsc::channel::<&'static Helper>();
+            let handle = std::thread::Builder::new()
+                .name("gac-amx-helper".into())
+                .spawn(move || helper_loop(rx.recv().expect("the helper's state")))
+                .expect("spawning the AMX helper thread");
+            let h: &'static Helper = Box::leak(Box::new(Helper {
+                busy: Mutex::new(()),
+                go: AtomicUsize::new(0),
+                done: AtomicUsize::new(0),
+                panicked: AtomicBool::new(false),
+                job: std::sync::atomic::AtomicPtr::new(std::ptr::null_mut()),
+                thread: handle.thread().clone(),
+            }));
+            tx.send(h).expect("the helper thread runs");
+            h
+        })
+    }
+
+    type Job<'a> = &'a (dyn Fn(usize) + Sync);
+
+    fn helper_loop(h: &'static Helper) {
+        let mut last = 0;
+        loop {
+            let start = std::time::Instant::now();
+            let mut spins = 0u32;
+            let call = loop {
+                let c = h.go.load(Ordering::Acquire);
+                if c != last {
+                    break c;
+                }
+                spins = spins.wrapping_add(1);
+                if spins.is_multiple_of(256) && start.elapsed() > HELPER_SPIN {
+                    std::thread::park_timeout(std::time::Duration::from_millis(100));
+                } else {
+                    std::hint::spin_loop();
+                }
+            };
+            last = call;
+            // SAFETY: the caller stored the address of a live `Job` before `go` (Release, read
+            // above with Acquire) and keeps it alive until `done` says `call`.
+            let job: Job<'_> = unsafe { *h.job.load(Ordering::Relaxed).cast::<Job<'_>>() };
+            if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(1))).is_err() {
+                h.panicked.store(true, Ordering::Relaxed);
+            }
+            h.done.store(call, Ordering::Release);
+        }
+    }
+
+    /// Waits (spinning, then yielding) until the helper finished call `call`.
+    struct WaitHelper(&'static Helper, usize);
+
+    impl Drop for WaitHelper {
+        fn drop(&mut self) {
+            let mut spins = 0u32;
+            while self.0.done.load(Ordering::Acquire) != self.1 {
+                spins = spins.wrapping_add(1);
+                if spins > 1 << 16 {
+                    std::thread::yield_now();
+                } else {
+                    std::hint::spin_loop();
+                }
+            }
+        }
+    }
+
+    /// Runs `f(0)`, ..., `f(t - 1)` in parallel: with t = 2 part 1 on the helper thread (when no
+    /// other product holds it) and part 0 here, else on rayon. The partition is the caller's, so
+    /// the results do not depend on which thread runs a part.
+    fn fork(t: usize, f: Job<'_>) {
+        if t <= 1 {
+            f(0);
+            return;
+        }
+        if t == 2 && use_helper() {
+            let h = helper();
+            if let Ok(_guard) = h.busy.try_lock() {
+                let call = h.go.load(Ordering::Relaxed) + 1;
+                // The helper reads `f` through this address only until `WaitHelper` below has
+                // seen `done == call`, before `f` and this local go out of scope.
+                let job: Job<'_> = f;
+                h.job.store((&job as *const Job<'_>).cast_mut().cast(), Ordering::Relaxed);
+                h.go.store(call, Ordering::Release);
+                h.thread.unpark();
+                {
+                    let _wait = WaitHelper(h, call);
+                    f(0);
+                }
+                if h.panicked.swap(false, Ordering::Relaxed) {
+                    panic!("an AMX product panicked on the helper thread");
+                }
+                return;
+            }
+        }
+        (0..t).into_par_iter().for_each(f);
     }
 
     /// A product with both operands packed once, up front: the tile loops alone, for the benches'

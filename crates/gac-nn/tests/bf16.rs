@@ -473,6 +473,33 @@ fn results_are_deterministic_and_independent_of_the_thread_count() {
 }
 
 #[test]
+fn split_products_agree_on_the_helper_thread_on_rayon_and_when_called_at_once() {
+    // A 2-part split runs its second part on the AMX helper thread, or on rayon when the helper is
+    // switched off or taken by another product at that moment; the bits must not depend on which.
+    kernel::set_bf16_parallel_threshold(0);
+    let (m, n, k) = (512, 300, 400);
+    let case = Case::new(m, n, k, false, true, 0, 11, false);
+    let run = |threads: usize| {
+        let mut c = vec![0.0f32; m * n];
+        kernel::with_threads(threads, || bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false));
+        c.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+    };
+    let one = run(1);
+    let helper = run(2);
+    gac_nn::amx::USE_HELPER.store(false, Ordering::SeqCst);
+    let rayon = run(2);
+    gac_nn::amx::USE_HELPER.store(true, Ordering::SeqCst);
+    assert_eq!(one, helper, "1 thread against the helper split");
+    assert_eq!(one, rayon, "1 thread against the rayon split");
+    // Four callers at once: at most one holds the helper, the others split on rayon.
+    let all: Vec<Vec<u32>> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..4).map(|_| s.spawn(|| (0..5).map(|_| run(2)).collect::<Vec<_>>())).collect();
+        hs.into_iter().flat_map(|h| h.join().expect("a caller")).collect()
+    });
+    assert!(all.iter().all(|c| *c == one), "concurrent 2-thread products differ from the 1-thread one");
+}
+
+#[test]
 fn warm_bf16_products_do_not_allocate() {
     let case = Case::new(300, 301, 417, true, false, 1, 4, false);
     let mut c = vec![0.0f32; 300 * 301];
