@@ -136,11 +136,20 @@ def bootstrap_ci(x: np.ndarray, stat, reps: int = 10_000, level: float = 0.95, s
     return float(lo), float(hi)
 
 
-def common_curve(trials: list[Trial]) -> tuple[np.ndarray, np.ndarray]:
-    """Evaluation returns on the evaluation steps every trial of the group has reached."""
-    steps = sorted(set.intersection(*(set(t.eval_steps.tolist()) for t in trials)))
-    curves = np.array([[t.eval_returns[list(t.eval_steps).index(s)] for s in steps] for t in trials])
-    return np.array(steps), curves
+def common_curve(trials: list[Trial]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Evaluation returns on the evaluation steps of the group, up to the step every trial has
+    reached. A step that a trial lacks inside its own range (a lost CSV row) is interpolated
+    linearly from the trial's neighbours and named in the third value, so one lost row does not
+    drop that step from every curve of the group."""
+    reached = min(int(t.eval_steps.max()) for t in trials)
+    steps = sorted({s for t in trials for s in t.eval_steps.tolist() if s <= reached})
+    filled = []
+    for t in trials:
+        missing = [s for s in steps if s not in set(t.eval_steps.tolist()) and s > t.eval_steps.min()]
+        filled += [f"seed {t.seed} at {s:,}" for s in missing]
+    steps = [s for s in steps if all(s >= t.eval_steps.min() for t in trials)]
+    curves = np.array([np.interp(steps, t.eval_steps, t.eval_returns) for t in trials])
+    return np.array(steps), curves, filled
 
 
 def fmt(x: float, digits: int = 0) -> str:
@@ -165,13 +174,15 @@ def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) 
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 4.8), dpi=110)
+    interpolated: list[str] = []
     for i, (label, group) in enumerate(groups.items()):
         # Finished trials (a DONE file) make the row; trials still running are listed beside it,
         # so that an interrupted grid does not cut every curve to its slowest trial.
         done = [t for t in group if (t.path / "DONE").exists() and t.eval_steps.max() >= min_step]
         running = [t for t in group if t not in done]
         group = done or group
-        steps, curves = common_curve(group)
+        steps, curves, filled = common_curve(group)
+        interpolated += [f"{label} {f}" for f in filled]
         final = curves[:, -1]
         per_trial_max = curves.max(axis=1)
         mean_curve = curves.mean(axis=0)
@@ -225,6 +236,9 @@ def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) 
         w.writerow(["algo", "preset", "precision", "seed", "steps", "final_return", "max_return", "steps_per_s",
                     "learning_steps_per_s", "wall_clock_s"])
         w.writerows(summary_rows)
+    if interpolated:
+        lines += ["", "Evaluations missing from a trial's CSV, interpolated from its neighbours for the "
+                  "table and the curves: " + "; ".join(interpolated) + "."]
     lines += ["", f"![{env} learning curves]({png.name})", "", f"Per trial: [{summary.name}]({summary.name})."]
     return lines + [""]
 
