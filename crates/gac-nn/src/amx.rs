@@ -323,17 +323,23 @@ mod imp {
         /// All of A packed in advance (benches only): per 32-row block `2 * steps` tiles, chunk by
         /// chunk in the layout [`pack_a`] writes.
         a_pre: Option<&'a [u16]>,
+        /// `c = a b + bias` (the bias added to every row, `n` values; `accumulate` is false):
+        /// the first chunk of k starts its C tiles from the bias instead of from zero.
+        bias: Option<&'a [f32]>,
     }
 
-    /// `c (+)= a * b` on AMX; the caller checked shapes, [`super::available`] and that nothing is
-    /// empty. `threads` is the thread count the kernel layer chose for this shape.
+    /// `c (+)= a * b`, or `c = a * b + bias` with `bias` (then `accumulate` is false), on AMX;
+    /// the caller checked shapes (`bias` holds c's column count), [`super::available`] and that
+    /// nothing is empty. `threads` is the thread count the kernel layer chose for this shape.
     pub(crate) fn matmul(
         mut c: MatMut<'_, f32>,
         a: MatRef<'_, f32>,
         b: MatRef<'_, f32>,
         accumulate: bool,
+        bias: Option<&[f32]>,
         threads: usize,
     ) {
+        debug_assert!(bias.is_none_or(|v| v.len() == c.cols() && !accumulate));
         let (m, n, k) = (c.rows(), c.cols(), a.cols());
         let steps = k.div_ceil(32);
         let chunk_steps = super::chunk_steps(k);
@@ -376,6 +382,7 @@ mod imp {
             accumulate,
             b_pack: &b_pack,
             a_pre: None,
+            bias,
         };
         run_plan(&plan, threads);
         give_back(&B_PACK, b_pack);
@@ -588,6 +595,7 @@ mod imp {
                 accumulate: false,
                 b_pack: &self.b_pack,
                 a_pre: Some(&self.a_pack),
+                bias: None,
             };
             run_plan(&plan, threads);
         }
@@ -683,6 +691,7 @@ mod imp {
                 accumulate: false,
                 b_pack: &self.b_pack,
                 a_pre: Some(&self.a_pack),
+                bias: None,
             }
         }
     }
@@ -869,12 +878,20 @@ mod imp {
         // SAFETY: the block lies inside c when `full` (unit column stride); the views were
         // checked against their slices, and this worker owns the block.
         let c_direct = unsafe { plan.c_ptr.0.add(r0 * plan.c_rs + c0) };
-        let load = !first || plan.accumulate;
+        let bias = if first { plan.bias } else { None };
+        let load = !first || plan.accumulate || bias.is_some();
         let (src, src_stride) = match (first, part) {
             (false, Some(p)) => (p as *const f32, part_stride),
+            // Stride 0: every row of the C tiles loads the same 32 bias values.
+            // SAFETY (of the add): c0 + 32 <= n = bias.len() when `full`.
+            _ if full && bias.is_some() => (unsafe { bias.unwrap_or_default().as_ptr().add(c0) }, 0),
             _ if full => (c_direct as *const f32, plan.c_rs * 4),
             _ => {
-                if load {
+                if let Some(bias) = bias {
+                    for i in 0..rows {
+                        stage.0[i * 32..i * 32 + cols].copy_from_slice(&bias[c0..c0 + cols]);
+                    }
+                } else if load {
                     for i in 0..rows {
                         for j in 0..cols {
                             // SAFETY: element (r0 + i, c0 + j), i < rows, j < cols, is inside c.
@@ -1227,6 +1244,7 @@ pub(crate) fn matmul(
     _a: crate::kernel::MatRef<'_, f32>,
     _b: crate::kernel::MatRef<'_, f32>,
     _accumulate: bool,
+    _bias: Option<&[f32]>,
     _threads: usize,
 ) {
     unreachable!("the AMX kernel exists only on x86_64")

@@ -15,7 +15,7 @@
 
 use rand::Rng;
 
-use crate::kernel::{matmul, MatMut, MatRef};
+use crate::kernel::{matmul, matmul_bias, MatMut, MatRef};
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
 use crate::{ensure_len, Mode};
@@ -112,14 +112,11 @@ impl<T: Scalar> Gru<T> {
             self.weight_ih.name,
             x.len()
         );
-        for row in gi[..n_rows * g].chunks_exact_mut(g) {
-            row.copy_from_slice(&self.bias_ih.value);
-        }
-        matmul(
+        matmul_bias(
             MatMut::row_major(&mut gi[..n_rows * g], n_rows, g),
             MatRef::row_major(&x[..n_rows * i], n_rows, i),
             MatRef::row_major(&self.weight_ih.value, g, i).t(),
-            true,
+            &self.bias_ih.value,
         );
     }
 
@@ -196,17 +193,18 @@ impl<T: Scalar> Gru<T> {
         }
         for t in 0..steps {
             // gh = h W_hh^T + b_hh; with h = 0 the product is skipped: gh is the bias.
-            for row in c.gh[..rows * g].chunks_exact_mut(g) {
-                row.copy_from_slice(&self.bias_hh.value);
-            }
             let (h_prev, h_next) = c.h.split_at_mut((t + 1) * bh);
             let h_prev = &h_prev[t * bh..];
-            if !(t == 0 && c.h0_zero) {
-                matmul(
+            if t == 0 && c.h0_zero {
+                for row in c.gh[..rows * g].chunks_exact_mut(g) {
+                    row.copy_from_slice(&self.bias_hh.value);
+                }
+            } else {
+                matmul_bias(
                     MatMut::row_major(&mut c.gh[..rows * g], rows, g),
                     MatRef::row_major(h_prev, rows, hd),
                     MatRef::row_major(&self.weight_hh.value, g, hd).t(),
-                    true,
+                    &self.bias_hh.value,
                 );
             }
             let gate_off = if c.cached { t * bh } else { 0 };

@@ -402,10 +402,58 @@ pub fn matmul_bf16(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, a
 }
 
 fn run_amx(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
+    run_amx_with(c, a, b, accumulate, None)
+}
+
+fn run_amx_with(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool, bias: Option<&[f32]>) {
     let threads =
         if work(c.rows, c.cols, a.cols) < BF16_PARALLEL_THRESHOLD.load(Ordering::Relaxed) { 1 } else { threads() };
     BF16_CALLS.fetch_add(1, Ordering::Relaxed);
-    crate::amx::matmul(c, a, b, accumulate, threads)
+    crate::amx::matmul(c, a, b, accumulate, bias, threads)
+}
+
+/// `c = a * b + bias`, the bias (one value per column of c) added to every row: the forward of a
+/// dense layer. On the AMX path the bias seeds the tiles (no copy of it into c first); elsewhere
+/// it is copied into c's rows and the product accumulated onto it. Panics as [`matmul`] does, and
+/// when `bias` does not hold one value per column.
+#[track_caller]
+pub fn matmul_bias<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<'_, T>, bias: &[T]) {
+    assert_eq!(bias.len(), c.cols, "matmul_bias: {} bias values for {} columns", bias.len(), c.cols);
+    if a.cols == 0 || c.rows == 0 {
+        // Shapes are checked by `matmul`; with nothing to multiply c is the bias.
+        let mut c = c;
+        fill_rows(&mut c, bias);
+        return matmul(c, a, b, true);
+    }
+    matmul_checked(c, a, b, false, |c, a, b, _| T::matmul_bias_dispatch(c, a, b, bias))
+}
+
+fn fill_rows<T: Copy>(c: &mut MatMut<'_, T>, bias: &[T]) {
+    for i in 0..c.rows {
+        for (j, &v) in bias.iter().enumerate() {
+            c.data[i * c.rs + j * c.cs] = v;
+        }
+    }
+}
+
+/// The portable `matmul_bias`: the bias copied into the rows, then `c += a b`.
+pub(crate) fn matmul_bias_by_rows<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<'_, T>, bias: &[T]) {
+    let mut c = c;
+    if c.cs == 1 && c.rs == c.cols {
+        for row in c.data[..c.rows * c.cols].chunks_exact_mut(c.cols) {
+            row.copy_from_slice(bias);
+        }
+    } else {
+        fill_rows(&mut c, bias);
+    }
+    T::matmul_dispatch(c, a, b, true)
+}
+
+pub(crate) fn matmul_bias_f32(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, bias: &[f32]) {
+    if uses_bf16(c.rows, c.cols, a.cols) {
+        return run_amx_with(c, a, b, false, Some(bias));
+    }
+    matmul_bias_by_rows(c, a, b, bias)
 }
 
 pub(crate) fn matmul_f32(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {

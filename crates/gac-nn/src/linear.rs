@@ -2,7 +2,7 @@
 
 use rand::Rng;
 
-use crate::kernel::{matmul, MatMut, MatRef};
+use crate::kernel::{matmul, matmul_bias, MatMut, MatRef};
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
 use crate::{ensure_len, Mode};
@@ -68,14 +68,11 @@ impl<T: Scalar> Linear<T> {
         let (i, o) = (self.in_features, self.out_features);
         assert!(x.len() >= rows * i, "Linear {}: input holds {} values, need {rows}x{i}", self.weight.name, x.len());
         assert!(y.len() >= rows * o, "Linear {}: output buffer too small", self.weight.name);
-        for row in y[..rows * o].chunks_exact_mut(o) {
-            row.copy_from_slice(&self.bias.value);
-        }
-        matmul(
+        matmul_bias(
             MatMut::row_major(&mut y[..rows * o], rows, o),
             MatRef::row_major(&x[..rows * i], rows, i),
             MatRef::row_major(&self.weight.value, o, i).t(),
-            true,
+            &self.bias.value,
         );
     }
 

@@ -27,6 +27,10 @@ pub trait Scalar:
 
     /// `c (+)= a * b` through the kernel selected for this type; see [`crate::kernel::matmul`].
     fn matmul_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, accumulate: bool);
+    /// `c = a * b + bias` per row, likewise; see [`crate::kernel::matmul_bias`].
+    fn matmul_bias_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, bias: &[Self]) {
+        crate::kernel::matmul_bias_by_rows(c, a, b, bias)
+    }
 }
 
 impl Scalar for f32 {
@@ -50,6 +54,9 @@ impl Scalar for f32 {
     }
     fn matmul_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, accumulate: bool) {
         crate::kernel::matmul_f32(c, a, b, accumulate)
+    }
+    fn matmul_bias_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, bias: &[Self]) {
+        crate::kernel::matmul_bias_f32(c, a, b, bias)
     }
 }
 

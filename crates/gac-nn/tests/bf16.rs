@@ -473,6 +473,82 @@ fn results_are_deterministic_and_independent_of_the_thread_count() {
 }
 
 #[test]
+fn bias_seeded_products_equal_the_product_accumulated_onto_bias_rows() {
+    // `matmul_bias` starts the AMX tiles from the bias (stride-0 tile loads, or the staging block
+    // at the edges) instead of copying it into c first; the sums are the same, in the same order,
+    // so the bits must be too. Shapes: edges in both dimensions, several chunks of k, 2-thread
+    // splits by rows and by columns.
+    kernel::set_bf16_parallel_threshold(0);
+    for (m, n, k, tb) in
+        [(16, 17, 31, true), (31, 33, 65, false), (128, 300, 400, true), (70, 1200, 1100, true), (512, 64, 48, false)]
+    {
+        let case = Case::new(m, n, k, false, tb, 0, 31, false);
+        let bias = values(n, 77);
+        for threads in [1, 2] {
+            let mut seeded = vec![f32::NAN; m * n];
+            let mut by_rows: Vec<f32> = bias.iter().copied().cycle().take(m * n).collect();
+            kernel::with_threads(threads, || {
+                kernel::with_precision(Precision::Bf16, || {
+                    kernel::matmul_bias(MatMut::row_major(&mut seeded, m, n), case.a(), case.b(), &bias)
+                });
+                bf16_product(MatMut::row_major(&mut by_rows, m, n), case.a(), case.b(), true);
+            });
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&seeded), bits(&by_rows), "{m}x{n}x{k}, {threads} thread(s)");
+            // And against the exact product: within bf16's bound.
+            let (exact, abs) = case.reference();
+            for i in 0..m * n {
+                let err = (seeded[i] as f64 - exact[i] - bias[i % n] as f64).abs();
+                assert!(
+                    err <= 2.01 * 2f64.powi(-8) * abs[i] + 1e-5 * (1.0 + abs[i]),
+                    "{m}x{n}x{k} at {i}: error {err}"
+                );
+            }
+        }
+    }
+    // f32 and f64: the bias copied into the rows, then the product accumulated.
+    let case = Case::new(33, 45, 29, false, true, 2, 5, false);
+    let bias = values(45, 9);
+    let mut via_bias = vec![0.0f32; 33 * 45];
+    let mut by_hand: Vec<f32> = bias.iter().copied().cycle().take(33 * 45).collect();
+    kernel::with_precision(Precision::F32, || {
+        kernel::matmul_bias(MatMut::row_major(&mut via_bias, 33, 45), case.a(), case.b(), &bias);
+        kernel::matmul(MatMut::row_major(&mut by_hand, 33, 45), case.a(), case.b(), true);
+    });
+    assert_eq!(via_bias, by_hand);
+    let (a64, b64, bias64) = ([1.0f64, 2.0, 3.0, 4.0], [0.5f64, -1.0], [10.0f64]);
+    let mut c64 = [0.0f64; 2];
+    kernel::matmul_bias(
+        MatMut::row_major(&mut c64, 2, 1),
+        MatRef::row_major(&a64, 2, 2),
+        MatRef::row_major(&b64, 2, 1),
+        &bias64,
+    );
+    assert_eq!(c64, [10.0 + 0.5 - 2.0, 10.0 + 1.5 - 4.0]);
+    // With an empty inner dimension c is the bias.
+    let mut c0 = [f32::NAN; 6];
+    kernel::matmul_bias(
+        MatMut::row_major(&mut c0, 2, 3),
+        MatRef::row_major(&[], 2, 0),
+        MatRef::row_major(&[], 0, 3),
+        &[1.0, 2.0, 3.0],
+    );
+    assert_eq!(c0, [1.0, 2.0, 3.0, 1.0, 2.0, 3.0]);
+}
+
+#[test]
+#[should_panic(expected = "bias values for")]
+fn bias_of_the_wrong_length_is_refused() {
+    let mut c = [0.0f32; 4];
+    kernel::matmul_bias(
+        MatMut::row_major(&mut c, 2, 2),
+        MatRef::row_major(&[1.0; 4], 2, 2),
+        MatRef::row_major(&[1.0; 4], 2, 2),
+        &[0.0; 3],
+    );
+}
+
+#[test]
 fn split_products_agree_on_the_helper_thread_on_rayon_and_when_called_at_once() {
     // A 2-part split runs its second part on the AMX helper thread, or on rayon when the helper is
     // switched off or taken by another product at that moment; the bits must not depend on which.
