@@ -26,6 +26,7 @@ told so (`resources={"cpu": threads}`), so trials never share a core unless aske
 from __future__ import annotations
 
 import argparse
+import functools
 import fcntl
 import itertools
 import os
@@ -43,6 +44,13 @@ def trial_dir(root: Path, t: dict) -> Path:
     # f32 trials carry no precision in their name (the runs made before the knob existed).
     precision = "" if t.get("precision", "f32") == "f32" else f"-{t['precision']}"
     return root / t["env"] / f"{t['algo']}-{t['preset']}{precision}-s{t['seed']}"
+
+
+@functools.cache
+def knows_precision(binary: str) -> bool:
+    """Whether the hopper binary has the --precision flag (its --help names it)."""
+    help_text = subprocess.run([binary, "--help"], capture_output=True, text=True, timeout=60).stdout
+    return "--precision" in help_text
 
 
 def finished(out: Path, steps: int) -> bool:
@@ -93,8 +101,12 @@ def _run_locked(t: dict, out: Path, steps: int) -> dict:
             cmd.append("--resume")
         else:
             cmd += ["--env", t["env"], "--algo", t["algo"], "--preset", t["preset"], "--seed", str(t["seed"])]
-            if t["precision"] != "f32":
+            # Always named, since the binary's default may differ from f32; binaries built before
+            # the flag existed ran everything in f32 and are only given f32 trials.
+            if knows_precision(t["binary"]):
                 cmd += ["--precision", t["precision"]]
+            elif t["precision"] != "f32":
+                raise RuntimeError(f"{t['binary']} has no --precision flag (it predates bf16)")
             cmd += [f"--{k.replace('_', '-')}={t[k]}" for k in ("eval_every", "eval_episodes") if t.get(k) is not None]
         rc = subprocess.call(cmd, cwd=REPO)
         if rc not in (0, 130):

@@ -65,18 +65,29 @@ class Trial:
         return self.last_step / self.wall_clock_s if self.wall_clock_s > 0 else float("nan")
 
 
-def read_warmup(config: Path) -> int:
-    """`train.warmup_steps` from the trial's config.toml (no TOML parser needed for one key)."""
+def read_train_key(config: Path, key: str) -> str | None:
+    """`train.<key>` from the trial's config.toml, as written (no TOML parser needed for one key)."""
     if not config.exists():
-        return 0
+        return None
     section = ""
     for line in config.read_text().splitlines():
         line = line.strip()
         if line.startswith("["):
             section = line.strip("[]")
-        elif section == "train" and line.startswith("warmup_steps"):
-            return int(line.split("=", 1)[1].strip().replace("_", ""))
-    return 0
+        elif section == "train" and line.split("=", 1)[0].strip() == key:
+            return line.split("=", 1)[1].strip().strip('"')
+    return None
+
+
+def read_warmup(config: Path) -> int:
+    value = read_train_key(config, "warmup_steps")
+    return int(value.replace("_", "")) if value else 0
+
+
+def read_precision(config: Path) -> str:
+    """The products' precision the trial ran with: config.toml's `train.precision`; configs
+    written before the field existed ran in f32."""
+    return read_train_key(config, "precision") or "f32"
 
 
 def read_trial(env: str, folder: Path) -> Trial | None:
@@ -98,11 +109,15 @@ def read_trial(env: str, folder: Path) -> Trial | None:
                 returns.append(float(row["eval_return"]))
     if not steps:
         return None
+    precision = read_precision(folder / "config.toml")
+    if precision != (m["precision"] or "f32"):
+        print(f"warning: {folder} is named {m['precision'] or 'f32'} but its config says {precision}; "
+              "reported as the config says", file=sys.stderr)
     return Trial(
         env=env,
         algo=m["algo"],
         preset=m["preset"],
-        precision=m["precision"] or "f32",
+        precision=precision,
         seed=int(m["seed"]),
         path=folder,
         eval_steps=np.array(steps),
