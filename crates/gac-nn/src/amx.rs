@@ -132,7 +132,16 @@ pub fn status() -> Result<(), &'static str> {
 pub(crate) use imp::matmul;
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
-pub use imp::{amx_peak, Prepacked, USE_HELPER};
+pub use imp::{amx_peak, Prepacked};
+
+/// Whether 2-part AMX products may use the helper thread (else rayon); benches and tests compare
+/// both. `GAC_AMX_FORK=rayon` in the environment also switches it off.
+#[doc(hidden)]
+pub static USE_HELPER: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// How many 2-part splits ran their second part on the helper thread (tests check it moves).
+#[doc(hidden)]
+pub static HELPER_CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 
 #[cfg(target_arch = "x86_64")]
 mod imp {
@@ -339,7 +348,8 @@ mod imp {
         bias: Option<&[f32]>,
         threads: usize,
     ) {
-        debug_assert!(bias.is_none_or(|v| v.len() == c.cols() && !accumulate));
+        // The stride-0 tile loads of the bias read 32 values from every full block's column.
+        assert!(bias.is_none_or(|v| v.len() == c.cols() && !accumulate), "bias: one value per column");
         let (m, n, k) = (c.rows(), c.cols(), a.cols());
         let steps = k.div_ceil(32);
         let chunk_steps = super::chunk_steps(k);
@@ -406,53 +416,59 @@ mod imp {
     /// How long the helper thread spin-waits for the next job before it parks.
     const HELPER_SPIN: std::time::Duration = std::time::Duration::from_micros(500);
 
-    /// Whether 2-part products use the helper thread (else rayon); benches compare both.
-    #[doc(hidden)]
-    pub static USE_HELPER: AtomicBool = AtomicBool::new(true);
-
     /// `USE_HELPER`, unless `GAC_AMX_FORK=rayon` was set when the first product split.
     fn use_helper() -> bool {
         static FROM_ENV: OnceLock<bool> = OnceLock::new();
         *FROM_ENV.get_or_init(|| std::env::var("GAC_AMX_FORK").map_or(true, |v| v != "rayon"))
-            && USE_HELPER.load(Ordering::Relaxed)
+            && super::USE_HELPER.load(Ordering::Relaxed)
     }
 
     /// One helper thread for the 2-part splits. Measured (BENCHMARKS.md, "bf16 on AMX, 2
     /// threads"): with rayon's workers, which sleep between and at the end of calls, both halves
     /// of a product ran at about half speed on this VM (the 2-thread tile loop no faster than one
     /// thread), while a helper that spin-waits between calls, as OpenMP's workers do, ran them at
-    /// full speed (1.8-1.9x one thread).
+    /// full speed (1.7-1.9x one thread).
     struct Helper {
-        /// Held by the one caller that uses the helper at a time; others fall back to rayon.
-        busy: Mutex<()>,
+        /// Taken by the one caller that uses the helper at a time (others fall back to rayon);
+        /// an atomic flag rather than a mutex, so that a panicking part cannot poison it.
+        busy: AtomicBool,
         /// Call number of the job posted, and of the job finished.
         go: AtomicUsize,
         done: AtomicUsize,
-        panicked: AtomicBool,
+        /// The payload of a panic in the helper's part, handed to the caller.
+        panic: Mutex<Option<Box<dyn std::any::Any + Send>>>,
         /// The job: the address of the caller's `Job` (a local of `fork`); valid while the caller
         /// waits for `done` (it does, also when unwinding).
         job: std::sync::atomic::AtomicPtr<()>,
         thread: std::thread::Thread,
+        /// The process that started the thread: a child made by fork(2) has no helper thread.
+        pid: u32,
     }
 
-    fn helper() -> &'static Helper {
-        static HELPER: OnceLock<&'static Helper> = OnceLock::new();
-        HELPER.get_or_init(|| {
+    /// The helper, started on first use; None if the thread could not be started.
+    fn helper() -> Option<&'static Helper> {
+        static HELPER: OnceLock<Option<&'static Helper>> = OnceLock::new();
+        *HELPER.get_or_init(|| {
             let (tx, rx) = std::sync::mpsc::channel::<&'static Helper>();
             let handle = std::thread::Builder::new()
                 .name("gac-amx-helper".into())
-                .spawn(move || helper_loop(rx.recv().expect("the helper's state")))
-                .expect("spawning the AMX helper thread");
+                .spawn(move || {
+                    if let Ok(h) = rx.recv() {
+                        helper_loop(h)
+                    }
+                })
+                .ok()?;
             let h: &'static Helper = Box::leak(Box::new(Helper {
-                busy: Mutex::new(()),
+                busy: AtomicBool::new(false),
                 go: AtomicUsize::new(0),
                 done: AtomicUsize::new(0),
-                panicked: AtomicBool::new(false),
+                panic: Mutex::new(None),
                 job: std::sync::atomic::AtomicPtr::new(std::ptr::null_mut()),
                 thread: handle.thread().clone(),
+                pid: std::process::id(),
             }));
-            tx.send(h).expect("the helper thread runs");
-            h
+            tx.send(h).ok()?;
+            Some(h)
         })
     }
 
@@ -479,27 +495,32 @@ mod imp {
             // SAFETY: the caller stored the address of a live `Job` before `go` (Release, read
             // above with Acquire) and keeps it alive until `done` says `call`.
             let job: Job<'_> = unsafe { *h.job.load(Ordering::Relaxed).cast::<Job<'_>>() };
-            if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(1))).is_err() {
-                h.panicked.store(true, Ordering::Relaxed);
+            if let Err(payload) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(1))) {
+                *h.panic.lock().unwrap_or_else(|e| e.into_inner()) = Some(payload);
             }
             h.done.store(call, Ordering::Release);
         }
     }
 
-    /// Waits (spinning, then yielding) until the helper finished call `call`.
+    /// How long a caller spins for the helper's part before it yields between checks.
+    const CALLER_SPIN: std::time::Duration = std::time::Duration::from_micros(100);
+
+    /// Waits (spinning, then yielding) until the helper finished call `call`, then frees it.
     struct WaitHelper(&'static Helper, usize);
 
     impl Drop for WaitHelper {
         fn drop(&mut self) {
+            let start = std::time::Instant::now();
             let mut spins = 0u32;
             while self.0.done.load(Ordering::Acquire) != self.1 {
                 spins = spins.wrapping_add(1);
-                if spins > 1 << 16 {
+                if spins.is_multiple_of(64) && start.elapsed() > CALLER_SPIN {
                     std::thread::yield_now();
                 } else {
                     std::hint::spin_loop();
                 }
             }
+            self.0.busy.store(false, Ordering::Release);
         }
     }
 
@@ -512,23 +533,33 @@ mod imp {
             return;
         }
         if t == 2 && use_helper() {
-            let h = helper();
-            if let Ok(_guard) = h.busy.try_lock() {
-                let call = h.go.load(Ordering::Relaxed) + 1;
-                // The helper reads `f` through this address only until `WaitHelper` below has
-                // seen `done == call`, before `f` and this local go out of scope.
-                let job: Job<'_> = f;
-                h.job.store((&job as *const Job<'_>).cast_mut().cast(), Ordering::Relaxed);
-                h.go.store(call, Ordering::Release);
-                h.thread.unpark();
-                {
-                    let _wait = WaitHelper(h, call);
+            if let Some(h) = helper() {
+                if h.pid != std::process::id() {
+                    // A child of fork(2): neither the helper nor rayon's workers exist here.
                     f(0);
+                    f(1);
+                    return;
                 }
-                if h.panicked.swap(false, Ordering::Relaxed) {
-                    panic!("an AMX product panicked on the helper thread");
+                if h.busy.compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed).is_ok() {
+                    let call = h.go.load(Ordering::Relaxed) + 1;
+                    // A payload left by a call whose own part panicked too is not this call's.
+                    h.panic.lock().unwrap_or_else(|e| e.into_inner()).take();
+                    // The helper reads `f` through this address only until `WaitHelper` below
+                    // has seen `done == call`, before `f` and this local go out of scope.
+                    let job: Job<'_> = f;
+                    h.job.store((&job as *const Job<'_>).cast_mut().cast(), Ordering::Relaxed);
+                    h.go.store(call, Ordering::Release);
+                    h.thread.unpark();
+                    super::HELPER_CALLS.fetch_add(1, Ordering::Relaxed);
+                    {
+                        let _wait = WaitHelper(h, call);
+                        f(0);
+                    }
+                    if let Some(payload) = h.panic.lock().unwrap_or_else(|e| e.into_inner()).take() {
+                        std::panic::resume_unwind(payload);
+                    }
+                    return;
                 }
-                return;
             }
         }
         (0..t).into_par_iter().for_each(f);

@@ -239,16 +239,7 @@ fn matmul_checked<T: Scalar>(
     accumulate: bool,
     run: impl FnOnce(MatMut<'_, T>, MatRef<'_, T>, MatRef<'_, T>, bool),
 ) {
-    assert!(
-        c.rows == a.rows && c.cols == b.cols && a.cols == b.rows,
-        "matmul shapes: c {}x{} = a {}x{} * b {}x{}",
-        c.rows,
-        c.cols,
-        a.rows,
-        a.cols,
-        b.rows,
-        b.cols
-    );
+    check_shapes(&c, &a, &b);
     if c.rows == 0 || c.cols == 0 {
         return;
     }
@@ -259,6 +250,20 @@ fn matmul_checked<T: Scalar>(
         return;
     }
     run(c, a, b, accumulate)
+}
+
+#[track_caller]
+fn check_shapes<T>(c: &MatMut<'_, T>, a: &MatRef<'_, T>, b: &MatRef<'_, T>) {
+    assert!(
+        c.rows == a.rows && c.cols == b.cols && a.cols == b.rows,
+        "matmul shapes: c {}x{} = a {}x{} * b {}x{}",
+        c.rows,
+        c.cols,
+        a.rows,
+        a.cols,
+        b.rows,
+        b.cols
+    );
 }
 
 fn fill_view<T: Copy>(c: MatMut<'_, T>, value: T) {
@@ -419,11 +424,11 @@ fn run_amx_with(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accu
 #[track_caller]
 pub fn matmul_bias<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<'_, T>, bias: &[T]) {
     assert_eq!(bias.len(), c.cols, "matmul_bias: {} bias values for {} columns", bias.len(), c.cols);
-    if a.cols == 0 || c.rows == 0 {
-        // Shapes are checked by `matmul`; with nothing to multiply c is the bias.
+    check_shapes(&c, &a, &b);
+    if a.cols == 0 {
+        // Nothing to multiply: c is the bias.
         let mut c = c;
-        fill_rows(&mut c, bias);
-        return matmul(c, a, b, true);
+        return fill_rows(&mut c, bias);
     }
     matmul_checked(c, a, b, false, |c, a, b, _| T::matmul_bias_dispatch(c, a, b, bias))
 }

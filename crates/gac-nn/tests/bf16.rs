@@ -561,7 +561,18 @@ fn split_products_agree_on_the_helper_thread_on_rayon_and_when_called_at_once() 
         c.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
     };
     let one = run(1);
+    let calls = gac_nn::amx::HELPER_CALLS.load(Ordering::SeqCst);
     let helper = run(2);
+    if kernel::bf16_available() && std::env::var("GAC_AMX_FORK").map_or(true, |v| v != "rayon") {
+        // Another test's product may hold the helper at that moment: then try again.
+        for _ in 0..50 {
+            if gac_nn::amx::HELPER_CALLS.load(Ordering::SeqCst) > calls {
+                break;
+            }
+            assert_eq!(run(2), helper);
+        }
+        assert!(gac_nn::amx::HELPER_CALLS.load(Ordering::SeqCst) > calls, "no split ran on the helper thread");
+    }
     gac_nn::amx::USE_HELPER.store(false, Ordering::SeqCst);
     let rayon = run(2);
     gac_nn::amx::USE_HELPER.store(true, Ordering::SeqCst);
