@@ -130,8 +130,8 @@ impl Checkpoint {
             None => return Err(invalid("no `format` metadata: a safetensors file, but not a gac checkpoint".into())),
         }
         let text = file.meta("config").ok_or_else(|| invalid("no `config` metadata".into()))?;
-        let config = Config::from_toml(text)
-            .map_err(|source| CheckpointError::Config { path: file.path().to_string(), source })?;
+        let config =
+            stored_config(text).map_err(|source| CheckpointError::Config { path: file.path().to_string(), source })?;
         Ok(Self { file, config })
     }
 
@@ -357,9 +357,39 @@ fn replay_next_slot(replay: &ReplayBuffer) -> usize {
     replay.next_slot()
 }
 
+/// The config stored in a checkpoint. A `train` section without `precision` was written before
+/// the field existed, when every product ran in f32: such a run resumes in f32, not in today's
+/// default, so that its numbers go on as they started.
+fn stored_config(text: &str) -> Result<Config, ConfigError> {
+    let mut config = Config::from_toml(text)?;
+    let has_precision = text
+        .parse::<toml::Table>()
+        .ok()
+        .is_some_and(|t| t.get("train").and_then(|s| s.get("precision")).is_some());
+    if !has_precision {
+        config.train.precision = crate::config::Precision::F32;
+    }
+    Ok(config)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn checkpoints_written_before_the_precision_field_resume_in_f32() {
+        use crate::config::{Precision, TrainConfig};
+        let mut c = Config::fast();
+        c.train.precision = Precision::Bf16;
+        let with = c.to_toml();
+        assert_eq!(stored_config(&with).unwrap().train.precision, Precision::Bf16);
+        c.train.precision = Precision::F32;
+        assert_eq!(stored_config(&c.to_toml()).unwrap().train.precision, Precision::F32);
+        let without: String = with.lines().filter(|l| !l.starts_with("precision")).map(|l| format!("{l}\n")).collect();
+        assert_ne!(without, with, "the test removed the field");
+        assert_eq!(TrainConfig::default().precision, Precision::Bf16, "today's default differs, so the rule is seen");
+        assert_eq!(stored_config(&without).unwrap().train.precision, Precision::F32);
+    }
 
     #[test]
     fn next_slot_and_slots_round_trip() {

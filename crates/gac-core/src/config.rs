@@ -213,10 +213,12 @@ pub struct TrainConfig {
     pub eval_episodes: usize,
     /// Threads for products and the sampler (0: all cores).
     pub threads: usize,
-    /// Operands of the matrix products: `"f32"`, or `"bf16"` (rounded to bf16 and multiplied on
-    /// AMX tiles with f32 accumulation; weights, gradients and Adam stay f32). Process-wide: the
-    /// [`Trainer`](crate::trainer::Trainer) applies it through `gac_nn::kernel::set_precision`.
-    /// Where AMX is unavailable bf16 runs f32, with a one-line notice.
+    /// Operands of the matrix products: `"bf16"` (the default: rounded to bf16 and multiplied on
+    /// AMX tiles with f32 accumulation; weights, gradients and Adam stay f32), or `"f32"`.
+    /// Process-wide: the [`Trainer`](crate::trainer::Trainer) applies it through
+    /// `gac_nn::kernel::set_precision`. Where AMX is unavailable bf16 runs f32, with a one-line
+    /// notice. The default was chosen by measurement (results/RESULTS.md, "bf16 against f32").
+    /// Checkpoints written before the field existed resume in f32 (`checkpoint::Checkpoint`).
     pub precision: Precision,
 }
 
@@ -231,7 +233,7 @@ impl Default for TrainConfig {
             eval_every: 5_000,
             eval_episodes: 10,
             threads: 0,
-            precision: Precision::F32,
+            precision: Precision::Bf16,
         }
     }
 }

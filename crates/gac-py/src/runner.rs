@@ -76,7 +76,7 @@ pub struct Args {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Operands of the matrix products: f32, or bf16 on AMX tiles (f32 where the CPU has none,
-    /// with a notice) [default: the config's train.precision, f32]
+    /// with a notice) [default: the config's train.precision, bf16]
     #[arg(long)]
     pub precision: Option<Precision>,
     /// Output folder [default: runs/<env>-<algo>-<seed>]

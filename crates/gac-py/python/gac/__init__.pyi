@@ -107,8 +107,8 @@ def run(
     Writes config.toml, progress.csv, curve.png and checkpoint.safetensors under out, exactly
     as the example does, so either can resume the other's runs bit-identically.
 
-    precision: the products' operands, "f32" or "bf16" (AMX tiles; f32 with a notice where the CPU
-    has none); with resume=True it must match the checkpoint's.
+    precision: the products' operands, "bf16" (the config's default: AMX tiles; f32 with a notice
+    where the CPU has none) or "f32"; with resume=True it must match the checkpoint's.
 
     callback is called after every evaluation (and its checkpoint) with an EvalReport; an
     exception from it stops the run, which is saved, and is raised. Ctrl-C: once, stop at the end
