@@ -1,5 +1,6 @@
 //! The runner's `--precision`: it reaches the run's config and the kernel, and a resumed run keeps
-//! the checkpoint's precision (it changes the numbers, unlike `--threads`). A binary of its own:
+//! the checkpoint's precision (it changes the numbers, unlike `--threads`). The run asks for f32,
+//! which is not the default (bf16), so that each step tells the two apart. A binary of its own:
 //! precision is process-wide, and the bridge tests compare runs bit for bit.
 
 use gac::core::config::{Config, Precision};
@@ -9,21 +10,23 @@ use gac_py::runner::{self, Args, Outcome};
 fn precision_flag_is_stored_and_kept_on_resume() {
     let root = std::env::temp_dir().join(format!("gac-runner-precision-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
-    let out = root.join("bf16");
+    let out = root.join("f32");
     let args = Args {
         env: Some("Pendulum-v1".into()),
         steps: Some(300),
         warmup: Some(100),
         eval_every: Some(150),
         eval_episodes: Some(1),
-        precision: Some(Precision::Bf16),
+        precision: Some(Precision::F32),
         out: Some(out.clone()),
         ..Args::default()
     };
+    assert_ne!(Config::default().train.precision, Precision::F32, "the test needs a non-default precision");
+    gac::nn::kernel::set_precision(Precision::Bf16);
     assert_eq!(runner::run(&args), Ok(Outcome::Finished { step: 300 }));
     let saved = Config::load(&out.join("config.toml")).unwrap();
-    assert_eq!(saved.train.precision, Precision::Bf16);
-    assert_eq!(gac::nn::kernel::precision(), Precision::Bf16);
+    assert_eq!(saved.train.precision, Precision::F32);
+    assert_eq!(gac::nn::kernel::precision(), Precision::F32);
 
     let resume = |p: Option<Precision>| Args {
         resume: true,
@@ -32,10 +35,10 @@ fn precision_flag_is_stored_and_kept_on_resume() {
         out: Some(out.clone()),
         ..Args::default()
     };
-    let err = runner::run(&resume(Some(Precision::F32))).unwrap_err();
-    assert!(err.contains("--precision f32") && err.contains("bf16"), "{err}");
-    gac::nn::kernel::set_precision(Precision::F32);
+    let err = runner::run(&resume(Some(Precision::Bf16))).unwrap_err();
+    assert!(err.contains("--precision bf16") && err.contains("f32"), "{err}");
+    gac::nn::kernel::set_precision(Precision::Bf16);
     assert_eq!(runner::run(&resume(None)), Ok(Outcome::Finished { step: 400 }));
-    assert_eq!(gac::nn::kernel::precision(), Precision::Bf16, "the resumed run set the checkpoint's precision");
+    assert_eq!(gac::nn::kernel::precision(), Precision::F32, "the resumed run set the checkpoint's precision");
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -28,6 +28,9 @@ use std::str::FromStr;
 
 /// The operand precision of the products. Master weights, gradients and optimiser state stay f32
 /// either way; `Bf16` only rounds the two operands of each (large enough) product to bf16.
+/// `Default` and the kernel's process-wide setting until someone sets it are `F32`: this crate
+/// multiplies exactly as asked. The training configuration of gac-core chooses its own default
+/// (`TrainConfig::precision`) and applies it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 #[repr(u8)]
