@@ -362,10 +362,8 @@ fn replay_next_slot(replay: &ReplayBuffer) -> usize {
 /// default, so that its numbers go on as they started.
 fn stored_config(text: &str) -> Result<Config, ConfigError> {
     let mut config = Config::from_toml(text)?;
-    let has_precision = text
-        .parse::<toml::Table>()
-        .ok()
-        .is_some_and(|t| t.get("train").and_then(|s| s.get("precision")).is_some());
+    let has_precision =
+        text.parse::<toml::Table>().ok().is_some_and(|t| t.get("train").and_then(|s| s.get("precision")).is_some());
     if !has_precision {
         config.train.precision = crate::config::Precision::F32;
     }
