@@ -617,21 +617,7 @@ mod imp {
 
         /// `c = a b` (row-major c) on `threads` threads.
         pub fn run(&mut self, threads: usize) {
-            let plan = Plan {
-                a: MatRef::row_major(&self.a_dummy, 1, 1),
-                c_ptr: OutPtr(self.c.as_mut_ptr()),
-                c_rs: self.n,
-                c_cs: 1,
-                m: self.m,
-                n: self.n,
-                steps: self.steps,
-                chunk_steps: self.chunk_steps,
-                accumulate: false,
-                b_pack: &self.b_pack,
-                a_pre: Some(&self.a_pack),
-                bias: None,
-            };
-            run_plan(&plan, threads);
+            run_plan(&self.plan(), threads);
         }
 
         /// Probe (benches only): [`Prepacked::run`]'s row split on `threads` rayon jobs, timed

@@ -425,15 +425,24 @@ fn run_amx_with(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accu
 pub fn matmul_bias<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<'_, T>, bias: &[T]) {
     assert_eq!(bias.len(), c.cols, "matmul_bias: {} bias values for {} columns", bias.len(), c.cols);
     check_shapes(&c, &a, &b);
+    if c.rows == 0 || c.cols == 0 {
+        return;
+    }
+    let mut c = c;
     if a.cols == 0 {
         // Nothing to multiply: c is the bias.
-        let mut c = c;
         return fill_rows(&mut c, bias);
     }
-    matmul_checked(c, a, b, false, |c, a, b, _| T::matmul_bias_dispatch(c, a, b, bias))
+    T::matmul_bias_dispatch(c, a, b, bias)
 }
 
 fn fill_rows<T: Copy>(c: &mut MatMut<'_, T>, bias: &[T]) {
+    if c.cs == 1 && c.rs == c.cols {
+        for row in c.data[..c.rows * c.cols].chunks_exact_mut(c.cols) {
+            row.copy_from_slice(bias);
+        }
+        return;
+    }
     for i in 0..c.rows {
         for (j, &v) in bias.iter().enumerate() {
             c.data[i * c.rs + j * c.cs] = v;
@@ -444,13 +453,7 @@ fn fill_rows<T: Copy>(c: &mut MatMut<'_, T>, bias: &[T]) {
 /// The portable `matmul_bias`: the bias copied into the rows, then `c += a b`.
 pub(crate) fn matmul_bias_by_rows<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<'_, T>, bias: &[T]) {
     let mut c = c;
-    if c.cs == 1 && c.rs == c.cols {
-        for row in c.data[..c.rows * c.cols].chunks_exact_mut(c.cols) {
-            row.copy_from_slice(bias);
-        }
-    } else {
-        fill_rows(&mut c, bias);
-    }
+    fill_rows(&mut c, bias);
     T::matmul_dispatch(c, a, b, true)
 }
 
