@@ -146,6 +146,19 @@ pub static USE_HELPER: std::sync::atomic::AtomicBool = std::sync::atomic::Atomic
 #[doc(hidden)]
 pub static HELPER_CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 
+/// Runs `f(0)`, ..., `f(parts - 1)` in parallel: 2 parts on the helper thread where it is free
+/// (x86_64), otherwise on rayon. For [`crate::par`]: the products and the element-wise loops
+/// between them then share one spinning thread, which stays warm instead of parking.
+pub(crate) fn run_parts(parts: usize, f: &(dyn Fn(usize) + Sync)) {
+    #[cfg(target_arch = "x86_64")]
+    imp::fork(parts, f);
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        use rayon::prelude::*;
+        (0..parts).into_par_iter().for_each(f);
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod imp {
     use std::arch::asm;
@@ -408,8 +421,20 @@ mod imp {
         if threads <= 1 || m32 * n32 < 2 {
             worker(plan, 0..m32, 0..n32);
         } else if m32 >= 2 * threads || m32 >= n32 {
+            // The parts claim runs of row blocks from a counter until none is left, rather than
+            // a fixed half each: measured (BENCHMARKS.md), the caller otherwise waited 5-7% of
+            // the paper iteration for a helper that had been descheduled or was still waking.
+            // Which thread computes a block does not change its bits (see the module docs).
             let t = threads.min(m32);
-            fork(t, &|i| worker(plan, i * m32 / t..(i + 1) * m32 / t, 0..n32));
+            let run = m32.div_ceil(8 * t).max(1);
+            let next = AtomicUsize::new(0);
+            fork(t, &|_| loop {
+                let start = next.fetch_add(run, Ordering::Relaxed);
+                if start >= m32 {
+                    break;
+                }
+                worker(plan, start..(start + run).min(m32), 0..n32);
+            });
         } else {
             let t = threads.min(n32);
             fork(t, &|i| worker(plan, 0..m32, i * n32 / t..(i + 1) * n32 / t));
@@ -530,7 +555,7 @@ mod imp {
     /// Runs `f(0)`, ..., `f(t - 1)` in parallel: with t = 2 part 1 on the helper thread (when no
     /// other product holds it) and part 0 here, else on rayon. The partition is the caller's, so
     /// the results do not depend on which thread runs a part.
-    fn fork(t: usize, f: Job<'_>) {
+    pub(super) fn fork(t: usize, f: Job<'_>) {
         if t <= 1 {
             f(0);
             return;

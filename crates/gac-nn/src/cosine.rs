@@ -7,6 +7,8 @@ use crate::{ensure_len, Mode};
 #[derive(Clone, Debug)]
 pub struct CosineEmbedding<T> {
     pub n: usize,
+    /// 1, 2, ..., n.
+    freq: Vec<T>,
     input: Vec<T>,
     output: Vec<T>,
     rows: usize,
@@ -16,18 +18,27 @@ pub struct CosineEmbedding<T> {
 impl<T: Scalar> CosineEmbedding<T> {
     pub fn new(n: usize) -> Self {
         assert!(n > 0, "CosineEmbedding needs at least one feature");
-        Self { n, input: Vec::new(), output: Vec::new(), rows: 0, cached: false }
+        Self {
+            n,
+            freq: (1..=n).map(|i| T::of(i as f64)).collect(),
+            input: Vec::new(),
+            output: Vec::new(),
+            rows: 0,
+            cached: false,
+        }
     }
 
     /// Writes `[x.len(), n]` features into `out`, caching nothing.
+    /// Large batches are split over the product threads ([`crate::par`]; the same bits).
     pub fn forward_into(&self, x: &[T], out: &mut [T]) {
         let n = self.n;
-        let pi = T::of(std::f64::consts::PI);
-        for (row, &x) in out[..x.len() * n].chunks_exact_mut(n).zip(x) {
-            for (i, o) in row.iter_mut().enumerate() {
-                *o = (pi * T::of((i + 1) as f64) * x).cos();
+        crate::par::for_rows(out, n, x.len(), 2 * n, |rows, out| {
+            for (row, &x) in out.chunks_exact_mut(n).zip(&x[rows]) {
+                for (o, &f) in row.iter_mut().zip(&self.freq) {
+                    *o = (f * x).cos_pi();
+                }
             }
-        }
+        });
     }
 
     pub fn forward(&mut self, x: &[T], mode: Mode) -> &[T] {

@@ -16,6 +16,7 @@
 use rand::Rng;
 
 use crate::kernel::{matmul, matmul_bias, MatMut, MatRef};
+use crate::par;
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
 use crate::{ensure_len, Mode};
@@ -209,18 +210,18 @@ impl<T: Scalar> Gru<T> {
             }
             let gate_off = if c.cached { t * bh } else { 0 };
             let gi_t = &c.gi[t * rows * g..(t + 1) * rows * g];
-            let h_next = &mut h_next[..bh];
-            for b in 0..rows {
-                let (gi_r, rest) = gi_t[b * g..(b + 1) * g].split_at(hd);
-                let (gi_z, gi_n) = rest.split_at(hd);
-                let (gh_r, rest) = c.gh[b * g..(b + 1) * g].split_at(hd);
-                let (gh_z, gh_n) = rest.split_at(hd);
-                let o = gate_off + b * hd;
-                let (rs, zs, ns, ghns) =
-                    (&mut c.r[o..o + hd], &mut c.z[o..o + hd], &mut c.n[o..o + hd], &mut c.ghn[o..o + hd]);
-                let (hp, hn) = (&h_prev[b * hd..(b + 1) * hd], &mut h_next[b * hd..(b + 1) * hd]);
-                gate_row(gi_r, gi_z, gi_n, gh_r, gh_z, gh_n, hp, rs, zs, ns, ghns, hn);
-            }
+            let gh = &c.gh[..rows * g];
+            let parts = par::parts(rows, 12 * hd);
+            let [r, z, n, ghn] = [&mut c.r, &mut c.z, &mut c.n, &mut c.ghn]
+                .map(|buf| par::split_rows(&mut buf[gate_off..gate_off + bh], hd, rows, parts));
+            let states = r
+                .zip(z)
+                .zip(n)
+                .zip(ghn)
+                .zip(par::split_rows(h_next, hd, rows, parts))
+                .enumerate()
+                .map(|(i, ((((r, z), n), ghn), hn))| (par::part_rows(rows, parts, i), [r, z, n, ghn, hn]));
+            par::run(states, |(range, out)| gate_rows(hd, range, gi_t, gh, h_prev, out));
         }
     }
 
@@ -288,25 +289,18 @@ impl<T: Scalar> Gru<T> {
             let h_prev = &c.h[t * bh..(t + 1) * bh];
             let dout_t = &dout[t * bh..(t + 1) * bh];
             let (o, go) = (t * bh, t * rows * g);
-            for b in 0..rows {
-                for j in 0..hd {
-                    let k = b * hd + j;
-                    let dh = c.dh[k] + dout_t[k];
-                    let (r, z, n, ghn) = (c.r[o + k], c.z[o + k], c.n[o + k], c.ghn[o + k]);
-                    let dn_pre = dh * (T::one() - z) * (T::one() - n * n);
-                    let dz_pre = dh * (h_prev[k] - n) * z * (T::one() - z);
-                    let dr_pre = dn_pre * ghn * r * (T::one() - r);
-                    let row = go + b * g;
-                    c.dgi[row + j] = dr_pre;
-                    c.dgi[row + hd + j] = dz_pre;
-                    c.dgi[row + 2 * hd + j] = dn_pre;
-                    c.dgh[row + j] = dr_pre;
-                    c.dgh[row + hd + j] = dz_pre;
-                    c.dgh[row + 2 * hd + j] = dn_pre * r;
-                    // The direct path through h' = ... + z * h; the path through W_hh is added below.
-                    c.dh[k] = dh * z;
-                }
-            }
+            let gates = [&c.r[o..o + bh], &c.z[o..o + bh], &c.n[o..o + bh], &c.ghn[o..o + bh]];
+            let parts = par::parts(rows, 16 * hd);
+            let states = par::split_rows(&mut c.dgi[go..go + rows * g], g, rows, parts)
+                .zip(par::split_rows(&mut c.dgh[go..go + rows * g], g, rows, parts))
+                .zip(par::split_rows(&mut c.dh[..bh], hd, rows, parts))
+                .enumerate()
+                .map(|(i, ((dgi, dgh), dh))| (par::part_rows(rows, parts, i), dgi, dgh, dh));
+            par::run(states, |(range, dgi, dgh, dh)| {
+                let k = range.start * hd..range.end * hd;
+                let [r, z, n, ghn] = gates.map(|v| &v[k.clone()]);
+                gate_grad_rows(hd, [r, z, n, ghn], &h_prev[k.clone()], &dout_t[k], dgi, dgh, dh)
+            });
             let needs_carry = t > 0 || (dh0.is_some() && !c.h0_zero);
             if needs_carry {
                 matmul(
@@ -341,6 +335,88 @@ impl<T: Scalar> Gru<T> {
             );
         }
         add_column_sums(&mut self.bias_hh.grad, &c.dgh[..steps * rows * g]);
+    }
+}
+
+/// The gradients of some rows of one step's gates: given the cached gates and `d loss / d h'`
+/// (`dh`, the carry from the later step, plus `dout`), writes `dgi`, `dgh` (`3H` a row) and the
+/// direct part of `d loss / d h` (`dh`, overwritten; the path through `W_hh` is the caller's).
+fn gate_grad_rows<T: Scalar>(
+    hd: usize,
+    gates: [&[T]; 4],
+    h_prev: &[T],
+    dout: &[T],
+    dgi: &mut [T],
+    dgh: &mut [T],
+    dh: &mut [T],
+) {
+    let g = 3 * hd;
+    let [r, z, n, ghn] = gates;
+    for (b, (dgi, dgh)) in dgi.chunks_exact_mut(g).zip(dgh.chunks_exact_mut(g)).enumerate() {
+        let k = b * hd..(b + 1) * hd;
+        let (r, z, n, ghn, hp, dout, dh) = (
+            &r[k.clone()],
+            &z[k.clone()],
+            &n[k.clone()],
+            &ghn[k.clone()],
+            &h_prev[k.clone()],
+            &dout[k.clone()],
+            &mut dh[k],
+        );
+        let (dgi_r, rest) = dgi.split_at_mut(hd);
+        let (dgi_z, dgi_n) = rest.split_at_mut(hd);
+        let (dgh_r, rest) = dgh.split_at_mut(hd);
+        let (dgh_z, dgh_n) = rest.split_at_mut(hd);
+        for j in 0..hd {
+            let d = dh[j] + dout[j];
+            let (r, z, n) = (r[j], z[j], n[j]);
+            let dn_pre = d * (T::one() - z) * (T::one() - n * n);
+            let dz_pre = d * (hp[j] - n) * z * (T::one() - z);
+            let dr_pre = dn_pre * ghn[j] * r * (T::one() - r);
+            dgi_r[j] = dr_pre;
+            dgi_z[j] = dz_pre;
+            dgi_n[j] = dn_pre;
+            dgh_r[j] = dr_pre;
+            dgh_z[j] = dz_pre;
+            dgh_n[j] = dn_pre * r;
+            // The direct path through h' = ... + z * h; the path through W_hh is added later.
+            dh[j] = d * z;
+        }
+    }
+}
+
+/// The gates of rows `range` of one step; `out` holds those rows of r, z, n, gh_n and h'.
+fn gate_rows<T: Scalar>(
+    hd: usize,
+    range: std::ops::Range<usize>,
+    gi: &[T],
+    gh: &[T],
+    h_prev: &[T],
+    out: [&mut [T]; 5],
+) {
+    let g = 3 * hd;
+    let [rs, zs, ns, ghns, hn] = out;
+    for (i, b) in range.enumerate() {
+        let (gi_r, rest) = gi[b * g..(b + 1) * g].split_at(hd);
+        let (gi_z, gi_n) = rest.split_at(hd);
+        let (gh_r, rest) = gh[b * g..(b + 1) * g].split_at(hd);
+        let (gh_z, gh_n) = rest.split_at(hd);
+        let o = i * hd..(i + 1) * hd;
+        let hp = &h_prev[b * hd..(b + 1) * hd];
+        gate_row(
+            gi_r,
+            gi_z,
+            gi_n,
+            gh_r,
+            gh_z,
+            gh_n,
+            hp,
+            &mut rs[o.clone()],
+            &mut zs[o.clone()],
+            &mut ns[o.clone()],
+            &mut ghns[o.clone()],
+            &mut hn[o],
+        );
     }
 }
 

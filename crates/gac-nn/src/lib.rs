@@ -21,6 +21,7 @@ pub mod kernel;
 pub mod linear;
 pub mod math;
 pub mod mlp;
+pub mod par;
 pub mod param;
 pub mod scalar;
 

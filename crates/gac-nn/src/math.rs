@@ -60,6 +60,30 @@ pub fn tanh_f32(x: f32) -> f32 {
     p / q
 }
 
+/// cos(pi y) for f32, as the cosine embeddings use it (`y = i x`): y = n + r with n the nearest
+/// integer and |r| <= 1/2, so cos(pi y) = (-1)^n cos(pi r), a polynomial in r^2 (Taylor to
+/// degree 14; the first term left out is below 1e-10). The argument is reduced exactly, where
+/// libm's `cos(pi * i * x)` first rounds `pi * i * x`; straight-line code, so loops over it
+/// vectorise (libm's `cosf` took 3% of the paper-preset iteration). For |y| < 2^22.
+#[inline(always)]
+pub fn cos_pi_f32(y: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0;
+    let t = y + MAGIC;
+    let n = t - MAGIC;
+    let r = y - n;
+    let u = r * r;
+    let mut p = -1.046_381_049_248_456_5e-4f32;
+    p = p * u + 1.929_574_309_403_922e-3;
+    p = p * u - 2.580_689_139_001_405e-2;
+    p = p * u + 2.353_306_303_588_931_2e-1;
+    p = p * u - 1.335_262_768_854_589_3;
+    p = p * u + 4.058_712_126_416_768;
+    p = p * u - 4.934_802_200_544_679;
+    p = p * u + 1.0;
+    // The parity of n is the lowest bit of t's mantissa; it flips the sign.
+    f32::from_bits(p.to_bits() ^ (t.to_bits() << 31))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -91,5 +115,22 @@ mod tests {
         }
         assert_eq!(tanh_f32(50.0), 1.0f32.min(tanh_f32(50.0)));
         assert!((tanh_f32(-50.0) + 1.0).abs() < 1e-6 && tanh_f32(f32::MAX) <= 1.0);
+    }
+
+    #[test]
+    fn cos_pi_is_accurate() {
+        // The embeddings' arguments: i x with i up to a few hundred and x in [-1, 1] (or [0, 1]).
+        let ys = grid()
+            .map(|x| x * 1e-2)
+            .chain((-300_000..=300_000).map(|i| i as f32 * 1e-3))
+            .chain([0.5, -0.5, 1.0, 2.0, 3.0, 63.5, 64.0, 127.999]);
+        for y in ys {
+            let want = (std::f64::consts::PI * y as f64).cos();
+            let err = (cos_pi_f32(y) as f64 - want).abs();
+            assert!(err < 2e-7, "cos(pi {y}): got {}, want {want}, error {err}", cos_pi_f32(y));
+        }
+        assert_eq!(cos_pi_f32(0.0), 1.0);
+        assert_eq!(cos_pi_f32(1.0), -1.0);
+        assert_eq!(cos_pi_f32(-3.0), -1.0);
     }
 }

@@ -24,6 +24,8 @@ pub trait Scalar:
     fn tanh_act(self) -> Self;
     /// 1 / (1 + e^-x), likewise.
     fn sigmoid(self) -> Self;
+    /// cos(pi x), likewise (see [`crate::math::cos_pi_f32`]).
+    fn cos_pi(self) -> Self;
 
     /// `c (+)= a * b` through the kernel selected for this type; see [`crate::kernel::matmul`].
     fn matmul_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, accumulate: bool);
@@ -52,6 +54,10 @@ impl Scalar for f32 {
     fn sigmoid(self) -> Self {
         crate::math::sigmoid_f32(self)
     }
+    #[inline(always)]
+    fn cos_pi(self) -> Self {
+        crate::math::cos_pi_f32(self)
+    }
     fn matmul_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, accumulate: bool) {
         crate::kernel::matmul_f32(c, a, b, accumulate)
     }
@@ -78,6 +84,10 @@ impl Scalar for f64 {
     #[inline]
     fn sigmoid(self) -> Self {
         1.0 / (1.0 + (-self).exp())
+    }
+    #[inline]
+    fn cos_pi(self) -> Self {
+        (std::f64::consts::PI * self).cos()
     }
     fn matmul_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, accumulate: bool) {
         crate::kernel::matmul_generic(c, a, b, accumulate)

@@ -1,0 +1,143 @@
+//! Element-wise loops over rows, split over the product threads.
+//!
+//! Measured in the paper-preset iteration (BENCHMARKS.md, "The paper iteration in bf16"): once
+//! the products ran on both cores, the GRU gates, their backward, the cosine embeddings and the
+//! actor's gathers still ran on one and took about a fifth of the time. The rows of such a loop
+//! do not depend on one another, so a part computes exactly the bits the whole loop would: the
+//! results are the same for every thread count (tested here and in tests/bf16.rs).
+//!
+//! Two parts go to the AMX helper thread when it is free (as the products' two parts do), so the
+//! one thread that spins between products also takes the loops between them and stays warm.
+
+use std::ops::Range;
+use std::sync::Mutex;
+
+use crate::kernel;
+
+/// Elements (rows x row work) below which a loop stays on the calling thread: handing a part to
+/// another thread costs some microseconds, about what 20-30k simple element updates take.
+pub const MIN_PART_WORK: usize = 32 * 1024;
+
+/// How many parts to cut `rows` rows of about `row_work` element updates each into: one below
+/// 2 x [`MIN_PART_WORK`], else up to [`kernel::threads`].
+pub fn parts(rows: usize, row_work: usize) -> usize {
+    let work = rows.saturating_mul(row_work);
+    let t = kernel::threads();
+    if t <= 1 || work < 2 * MIN_PART_WORK {
+        return 1;
+    }
+    t.min(rows).min(work / MIN_PART_WORK).max(1)
+}
+
+/// The rows of part `i` of `parts` over `rows` rows: contiguous, in order, sizes differing by at
+/// most one.
+pub fn part_rows(rows: usize, parts: usize, i: usize) -> Range<usize> {
+    i * rows / parts..(i + 1) * rows / parts
+}
+
+/// `buf` (rows of `row_len`) cut into the row ranges of [`part_rows`], in order; `buf` may be
+/// longer than `rows * row_len` (the rest is left out). Allocates nothing.
+pub fn split_rows<T>(buf: &mut [T], row_len: usize, rows: usize, parts: usize) -> impl Iterator<Item = &mut [T]> {
+    assert!(buf.len() >= rows * row_len, "split_rows: {} values for {rows} rows of {row_len}", buf.len());
+    let mut rest = &mut buf[..rows * row_len];
+    (0..parts).map(move |i| {
+        let (head, tail) = std::mem::take(&mut rest).split_at_mut(part_rows(rows, parts, i).len() * row_len);
+        rest = tail;
+        head
+    })
+}
+
+/// Runs `f` on every state, in parallel where there are several: the states are the parts' own
+/// data (their row range and the output rows they write), built by the caller with
+/// [`part_rows`] and [`split_rows`]. One state runs here without allocating.
+pub fn run<S: Send>(states: impl IntoIterator<Item = S>, f: impl Fn(S) + Sync) {
+    let mut states = states.into_iter();
+    let Some(first) = states.next() else { return };
+    let Some(second) = states.next() else { return f(first) };
+    let cells: Vec<Mutex<Option<S>>> = [first, second].into_iter().chain(states).map(|s| Mutex::new(Some(s))).collect();
+    crate::amx::run_parts(cells.len(), &|i| {
+        let state = cells[i].lock().unwrap_or_else(|e| e.into_inner()).take();
+        f(state.expect("par::run: every part runs once"))
+    });
+}
+
+/// `f(rows, out_rows)` over the parts of `rows` rows, `out` holding `row_len` values per row:
+/// the common case of a loop with one output.
+pub fn for_rows<T: Send>(
+    out: &mut [T],
+    row_len: usize,
+    rows: usize,
+    row_work: usize,
+    f: impl Fn(Range<usize>, &mut [T]) + Sync,
+) {
+    let n = parts(rows, row_work);
+    run(split_rows(out, row_len, rows, n).enumerate(), |(i, o)| f(part_rows(rows, n, i), o));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_parts_cover_every_row_once_in_order() {
+        for rows in [1, 2, 3, 7, 100, 8193] {
+            for n in 1..=5usize.min(rows) {
+                let mut next = 0;
+                for i in 0..n {
+                    let r = part_rows(rows, n, i);
+                    assert_eq!(r.start, next);
+                    assert!(r.len() == rows / n || r.len() == rows / n + 1);
+                    next = r.end;
+                }
+                assert_eq!(next, rows);
+            }
+        }
+    }
+
+    #[test]
+    fn small_loops_stay_on_one_thread_and_large_ones_split() {
+        kernel::with_threads(2, || {
+            assert_eq!(parts(10, 10), 1);
+            assert_eq!(parts(1, 1 << 20), 1, "one row cannot be split");
+            assert_eq!(parts(8192, 400), 2);
+        });
+        kernel::with_threads(1, || assert_eq!(parts(8192, 400), 1));
+    }
+
+    #[test]
+    fn every_part_writes_its_own_rows() {
+        let (rows, w) = (1001, 97);
+        let mut out = vec![0.0f64; rows * w + 5];
+        kernel::with_threads(3, || {
+            for_rows(&mut out, w, rows, 1 << 10, |range, o| {
+                for (r, row) in range.zip(o.chunks_exact_mut(w)) {
+                    for (j, v) in row.iter_mut().enumerate() {
+                        *v += (r * w + j) as f64;
+                    }
+                }
+            })
+        });
+        for (i, v) in out[..rows * w].iter().enumerate() {
+            assert_eq!(*v, i as f64);
+        }
+        assert!(out[rows * w..].iter().all(|&v| v == 0.0), "past the rows nothing is written");
+    }
+
+    #[test]
+    fn a_panic_in_a_part_reaches_the_caller() {
+        let result = std::panic::catch_unwind(|| {
+            kernel::with_threads(2, || {
+                run(vec![0usize, 1], |i| {
+                    if i == 1 {
+                        panic!("part 1 failed");
+                    }
+                })
+            })
+        });
+        assert!(result.is_err());
+        // The helper is free again afterwards.
+        let mut out = vec![0u8; 2 * MIN_PART_WORK];
+        kernel::with_threads(2, || for_rows(&mut out, 1, 2 * MIN_PART_WORK, 1, |_, o| o.fill(1)));
+        assert!(out.iter().all(|&v| v == 1));
+    }
+}

@@ -1,0 +1,70 @@
+//! The element-wise loops split over threads (`gac_nn::par`) give the bits of one thread.
+//!
+//! The gradient checks (tests/gradients.rs) run on a few rows, where nothing splits; here the
+//! same layers run on enough rows that 2 threads cut the loops into parts, and every output and
+//! gradient must equal the 1-thread run bit for bit.
+
+use gac_nn::gradcheck::test_values;
+use gac_nn::param::Module;
+use gac_nn::{kernel, CosineEmbedding, Gru, Mode};
+use rand::SeedableRng;
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+/// Output, input gradient, initial-state gradient and parameter gradients of one GRU
+/// forward/backward over `rows` rows.
+fn gru_run(threads: usize, rows: usize, given_h0: bool) -> Vec<Vec<u32>> {
+    let (steps, input, hidden) = (3, 24, 40);
+    let x: Vec<f32> = test_values(steps * rows * input, 1, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    let h0: Vec<f32> = test_values(rows * hidden, 2, -0.8, 0.8).into_iter().map(|v| v as f32).collect();
+    let w: Vec<f32> = test_values(steps * rows * hidden, 3, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    let mut gru = Gru::<f32>::new("gru", input, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(4));
+    kernel::with_threads(threads, || {
+        let out = gru.forward(&x, steps, rows, given_h0.then_some(h0.as_slice()), Mode::Train).to_vec();
+        let mut dx = vec![0.0; x.len()];
+        let mut dh0 = vec![0.0; rows * hidden];
+        gru.backward(&w, Some(&mut dx), Some(&mut dh0));
+        let mut all = vec![bits(&out), bits(&dx), bits(&dh0)];
+        gru.visit_params(&mut |p| all.push(bits(&p.grad)));
+        all
+    })
+}
+
+#[test]
+fn gru_forward_and_backward_do_not_depend_on_the_thread_count() {
+    // 600 rows of 40 hidden units: about 290k gate updates a step, which 2 threads split.
+    assert!(kernel::with_threads(2, || gac_nn::par::parts(600, 12 * 40)) >= 2, "the test must split");
+    #[cfg(target_arch = "x86_64")]
+    let helper_before = gac_nn::amx::HELPER_CALLS.load(std::sync::atomic::Ordering::Relaxed);
+    for given_h0 in [false, true] {
+        let one = gru_run(1, 600, given_h0);
+        let two = gru_run(2, 600, given_h0);
+        assert!(one[0].iter().all(|&b| f32::from_bits(b).is_finite()));
+        for (i, (a, b)) in one.iter().zip(&two).enumerate() {
+            assert_eq!(a, b, "tensor {i} (h0 given: {given_h0}): 1 against 2 threads");
+        }
+    }
+    // The products here are f32 (not AMX), so only the split loops use the helper thread.
+    #[cfg(target_arch = "x86_64")]
+    assert!(gac_nn::amx::HELPER_CALLS.load(std::sync::atomic::Ordering::Relaxed) > helper_before);
+}
+
+#[test]
+fn cosine_embedding_does_not_depend_on_the_thread_count() {
+    let rows = 5000;
+    let x: Vec<f32> = test_values(rows, 5, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    let dy: Vec<f32> = test_values(rows * 64, 6, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    let cos = CosineEmbedding::<f32>::new(64);
+    let run = |threads| {
+        kernel::with_threads(threads, || {
+            let mut out = vec![0.0; rows * 64];
+            cos.forward_into(&x, &mut out);
+            let mut dx = vec![0.0; rows];
+            cos.backward_from(&x, &dy, &mut dx);
+            (bits(&out), bits(&dx))
+        })
+    };
+    assert_eq!(run(1), run(2));
+}
