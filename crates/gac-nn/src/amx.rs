@@ -142,6 +142,12 @@ pub use imp::{amx_peak, Prepacked};
 #[doc(hidden)]
 pub static USE_HELPER: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
+/// Whether the weight-gradient operands (k down the rows of a row-major matrix) are packed step
+/// by step across strips and row blocks (else strip by strip, panel by panel, as before); benches
+/// compare both in one process.
+#[doc(hidden)]
+pub static STEPWISE_PACKING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
 /// How many 2-part splits ran their second part on the helper thread (tests check it moves).
 #[doc(hidden)]
 pub static HELPER_CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
@@ -379,19 +385,19 @@ mod imp {
                 let t = threads.min(n16);
                 let out = OutPtr(buf.as_mut_ptr().cast());
                 fork(t, &|i| {
-                    for j in i * n16 / t..(i + 1) * n16 / t {
-                        // SAFETY: block j of the buffer (n16 blocks of `per_block`); the parts
-                        // take disjoint ranges of j.
-                        let block = unsafe {
-                            std::slice::from_raw_parts_mut(out.get().cast::<u16>().add(j * per_block), per_block)
-                        };
-                        pack_b(b, j, steps, block);
-                    }
+                    let js = i * n16 / t..(i + 1) * n16 / t;
+                    // SAFETY: blocks js of the buffer (n16 blocks of `per_block`); the parts take
+                    // disjoint ranges of j.
+                    let blocks = unsafe {
+                        std::slice::from_raw_parts_mut(
+                            out.get().cast::<u16>().add(js.start * per_block),
+                            js.len() * per_block,
+                        )
+                    };
+                    pack_b(b, js, steps, blocks);
                 });
             } else {
-                for (j, block) in buf.chunks_mut(per_block).enumerate() {
-                    pack_b(b, j, steps, block);
-                }
+                pack_b(b, 0..n16, steps, buf);
             }
         }
 
@@ -624,16 +630,21 @@ mod imp {
             let chunk_steps = steps.div_ceil(steps.div_ceil(kc / 32));
             let n16 = n.div_ceil(32) * 2;
             let mut b_pack = Buf::zeros(n16 * steps * TILE);
-            for (j, block) in b_pack.chunks_mut(steps * TILE).enumerate() {
-                pack_b(b, j, steps, block);
-            }
+            pack_b(b, 0..n16, steps, &mut b_pack[..n16 * steps * TILE]);
             let m32 = m.div_ceil(32);
             let mut a_pack = Buf::zeros(m32 * 2 * steps * TILE);
             for mb in 0..m32 {
                 let mut s0 = 0;
                 while s0 < steps {
                     let ns = chunk_steps.min(steps - s0);
-                    pack_a(a, mb * 32, s0 * 32, ns, &mut a_pack[(mb * 2 * steps + 2 * s0) * TILE..][..2 * ns * TILE]);
+                    pack_a(
+                        a,
+                        mb * 32,
+                        s0 * 32,
+                        ns,
+                        ns,
+                        &mut a_pack[(mb * 2 * steps + 2 * s0) * TILE..][..2 * ns * TILE],
+                    );
                     s0 += ns;
                 }
             }
@@ -835,7 +846,6 @@ mod imp {
         if rows.is_empty() || cols.is_empty() {
             return;
         }
-        let mut a_pack = take(&A_PACK, 2 * plan.chunk_steps * TILE);
         let mut stage = Stage([0.0; 1024]);
         let cfg = TileConfig::all_16x64();
         // SAFETY: `available()` was checked by the caller (CPU support and the process's
@@ -846,6 +856,16 @@ mod imp {
         let b_chunk = 32 * plan.chunk_steps * plan.n.div_ceil(32) * 32 * 2;
         let c_band = 32 * plan.n.div_ceil(32) * 32 * 4;
         let group = (L2_BUDGET.saturating_sub(b_chunk) / c_band).max(1).min(rows.len());
+        // a = d^T with d row-major (the weight gradients d^T x): k runs down d's columns, so one
+        // panel reads 64 bytes from each of 32 rows far apart. Packing the group's panels step
+        // by step instead reads those rows across all the group's columns, a few lines each,
+        // which the prefetchers follow. Measured (BENCHMARKS.md): ...
+        let by_steps = plan.a_pre.is_none()
+            && plan.a.row_stride() == 1
+            && plan.a.col_stride() != 1
+            && super::STEPWISE_PACKING.load(Ordering::Relaxed);
+        let panel_len = 2 * plan.chunk_steps * TILE;
+        let mut a_pack = take(&A_PACK, if by_steps { group * panel_len } else { panel_len });
         let chunked = plan.steps > plan.chunk_steps;
         let width = cols.len() * 32;
         let mut scratch = take(&C_SCRATCH, if chunked { 2 * group * 32 * width } else { 0 });
@@ -857,11 +877,20 @@ mod imp {
             while s0 < plan.steps {
                 let ns = plan.chunk_steps.min(plan.steps - s0);
                 let (first, last) = (s0 == 0, s0 + ns == plan.steps);
+                if by_steps {
+                    for s in 0..ns {
+                        for mb in g0..g1 {
+                            let panel = &mut a_pack[(mb - g0) * panel_len..][..2 * ns * TILE];
+                            pack_a(plan.a, mb * 32, (s0 + s) * 32, 1, ns, &mut panel[s * TILE..]);
+                        }
+                    }
+                }
                 for mb in g0..g1 {
                     let panel = match plan.a_pre {
                         Some(pre) => &pre[(mb * 2 * plan.steps + 2 * s0) * TILE..][..2 * ns * TILE],
+                        None if by_steps => &a_pack[(mb - g0) * panel_len..][..2 * ns * TILE],
                         None => {
-                            pack_a(plan.a, mb * 32, s0 * 32, ns, &mut a_pack[..2 * ns * TILE]);
+                            pack_a(plan.a, mb * 32, s0 * 32, ns, ns, &mut a_pack[..2 * ns * TILE]);
                             &a_pack[..2 * ns * TILE]
                         }
                     };
@@ -1042,21 +1071,24 @@ mod imp {
         }
     }
 
-    /// Packs rows `r0..r0 + 32` of `a`, k from `k0` over `ns` steps, as two row tiles per step:
-    /// `out[(rt * ns + s) * 512 + i * 32 + kk] = a[r0 + 16 rt + i][k0 + 32 s + kk]`, zero outside a.
-    fn pack_a(a: MatRef<'_, f32>, r0: usize, k0: usize, ns: usize, out: &mut [u16]) {
-        assert!(out.len() >= 2 * ns * TILE);
+    /// Packs rows `r0..r0 + 32` of `a`, k from `k0` over `ns` steps, as two row tiles per step,
+    /// the second row tile `ld` tiles after the first:
+    /// `out[(rt * ld + s) * 512 + i * 32 + kk] = a[r0 + 16 rt + i][k0 + 32 s + kk]`, zero outside
+    /// a. A whole panel is `ld = ns`; one step of a panel of `ld` steps is `ns = 1`.
+    fn pack_a(a: MatRef<'_, f32>, r0: usize, k0: usize, ns: usize, ld: usize, out: &mut [u16]) {
+        assert!(ns <= ld && out.len() >= (ld + ns) * TILE);
         // SAFETY: AVX-512F/BW were detected in `available()`, which the caller checked; `out`
-        // holds the 2 * ns tiles written.
-        unsafe { pack_a_avx512(a, r0, k0, ns, out) }
+        // holds the tiles written (the last at (ld + ns - 1) * 512).
+        unsafe { pack_a_avx512(a, r0, k0, ns, ld, out) }
     }
 
-    /// Packs the 16 columns `16 j..16 j + 16` of `b` over all `steps` steps of k in the pair
-    /// layout: `out[s * 512 + r * 32 + 2 jj + p] = b[32 s + 2 r + p][16 j + jj]`, zero outside b.
-    fn pack_b(b: MatRef<'_, f32>, j: usize, steps: usize, out: &mut [u16]) {
-        assert!(out.len() >= steps * TILE);
+    /// Packs the 16-column strips `js` of `b` (strip j: columns `16 j..16 j + 16`) over all
+    /// `steps` steps of k in the pair layout, strip after strip: `out[((j - js.start) * steps +
+    /// s) * 512 + r * 32 + 2 jj + p] = b[32 s + 2 r + p][16 j + jj]`, zero outside b.
+    fn pack_b(b: MatRef<'_, f32>, js: std::ops::Range<usize>, steps: usize, out: &mut [u16]) {
+        assert!(out.len() >= js.len() * steps * TILE);
         // SAFETY: as in `pack_a`.
-        unsafe { pack_b_avx512(b, j, steps, out) }
+        unsafe { pack_b_avx512(b, js, steps, out) }
     }
 
     use std::arch::x86_64::*;
@@ -1110,6 +1142,13 @@ mod imp {
         }
     }
 
+    /// Asks for the cache line at `p` (a hint: never faults).
+    #[inline(always)]
+    unsafe fn prefetch_line(p: *const f32) {
+        // SAFETY: a prefetch reads nothing architecturally; `p` is inside the operand.
+        unsafe { _mm_prefetch::<_MM_HINT_T0>(p.cast()) }
+    }
+
     /// Transposes a 16 x 16 matrix of 32-bit lanes in place.
     #[inline(always)]
     unsafe fn transpose16(r: &mut [__m512i; 16]) {
@@ -1143,7 +1182,7 @@ mod imp {
     }
 
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    unsafe fn pack_a_avx512(a: MatRef<'_, f32>, r0: usize, k0: usize, ns: usize, out: &mut [u16]) {
+    unsafe fn pack_a_avx512(a: MatRef<'_, f32>, r0: usize, k0: usize, ns: usize, ld: usize, out: &mut [u16]) {
         let (m, k, rs, cs, data) = (a.rows(), a.cols(), a.row_stride(), a.col_stride(), a.data());
         let dst = out.as_mut_ptr().cast::<__m512i>();
         // SAFETY (whole function): every load starts at an element inside `a` and reads at most
@@ -1162,13 +1201,17 @@ mod imp {
                             } else {
                                 _mm512_setzero_si512()
                             };
-                            _mm512_storeu_si512(dst.add((rt * ns + s) * 16 + i), v);
+                            _mm512_storeu_si512(dst.add((rt * ld + s) * 16 + i), v);
                         }
                     }
                 }
             } else if rs == 1 {
                 // a = d^T with d row-major: pair rows 2r, 2r + 1 of d as B-tile rows (k pairs over
-                // 16 columns of a's rows), then transpose the 16 x 16 pairs into A-tile rows.
+                // 16 columns of a's rows), then transpose the 16 x 16 pairs into A-tile rows. The
+                // rows are far apart (a page for wide d), which the hardware prefetchers do not
+                // follow: the loads stalled on memory (85% of this loop's samples), so the rows of
+                // the next step are prefetched.
+                let prefetch = super::STEPWISE_PACKING.load(Ordering::Relaxed);
                 for rt in 0..2 {
                     let c0 = r0 + 16 * rt;
                     let cols = m.saturating_sub(c0).min(16);
@@ -1177,6 +1220,10 @@ mod imp {
                         if cols > 0 {
                             for (r, row) in rows.iter_mut().enumerate() {
                                 let ke = k0 + 32 * s + 2 * r;
+                                if prefetch && ke + 33 < k {
+                                    prefetch_line(data.as_ptr().add((ke + 32) * cs + c0));
+                                    prefetch_line(data.as_ptr().add((ke + 33) * cs + c0));
+                                }
                                 let even = if ke < k {
                                     load16(data.as_ptr().add(ke * cs + c0), cols)
                                 } else {
@@ -1192,14 +1239,14 @@ mod imp {
                             transpose16(&mut rows);
                         }
                         for (i, row) in rows.iter().enumerate() {
-                            _mm512_storeu_si512(dst.add((rt * ns + s) * 16 + i), *row);
+                            _mm512_storeu_si512(dst.add((rt * ld + s) * 16 + i), *row);
                         }
                     }
                 }
             } else {
                 for rt in 0..2 {
                     for s in 0..ns {
-                        let tile = &mut out[(rt * ns + s) * TILE..][..TILE];
+                        let tile = &mut out[(rt * ld + s) * TILE..][..TILE];
                         for i in 0..16 {
                             let r = r0 + 16 * rt + i;
                             for kk in 0..32 {
@@ -1215,7 +1262,47 @@ mod imp {
     }
 
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    unsafe fn pack_b_avx512(b: MatRef<'_, f32>, j: usize, steps: usize, out: &mut [u16]) {
+    unsafe fn pack_b_avx512(b: MatRef<'_, f32>, js: std::ops::Range<usize>, steps: usize, out: &mut [u16]) {
+        let (k, n, rs, data) = (b.rows(), b.cols(), b.row_stride(), b.data());
+        if b.col_stride() != 1 || !super::STEPWISE_PACKING.load(Ordering::Relaxed) {
+            for (i, j) in js.enumerate() {
+                // SAFETY: strip i of `out` (the caller's bound covers js.len() strips).
+                unsafe { pack_b_strip_avx512(b, j, steps, &mut out[i * steps * TILE..][..steps * TILE]) };
+            }
+            return;
+        }
+        // Row-major b (x in the weight gradients d^T x, whose k is the batch): the steps of k
+        // outermost, so that the 32 rows of a step are read across all the strips while they are
+        // in cache, instead of 64 bytes of every row per strip (a page apart for wide rows).
+        let dst = out.as_mut_ptr().cast::<__m512i>();
+        // SAFETY: as in `pack_a_avx512`; tile (i, s) is lines (i * steps + s) * 16.. of `out`.
+        unsafe {
+            for s in 0..steps {
+                for (i, j) in js.clone().enumerate() {
+                    let n0 = 16 * j;
+                    let cols = n.saturating_sub(n0).min(16);
+                    for r in 0..16 {
+                        let ke = 32 * s + 2 * r;
+                        if ke + 33 < k && cols > 0 {
+                            prefetch_line(data.as_ptr().add((ke + 32) * rs + n0));
+                            prefetch_line(data.as_ptr().add((ke + 33) * rs + n0));
+                        }
+                        let row = |kx: usize| {
+                            if kx < k && cols > 0 {
+                                load16(data.as_ptr().add(kx * rs + n0), cols)
+                            } else {
+                                _mm512_setzero_si512()
+                            }
+                        };
+                        _mm512_storeu_si512(dst.add((i * steps + s) * 16 + r), pairs16(row(ke), row(ke + 1)));
+                    }
+                }
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    unsafe fn pack_b_strip_avx512(b: MatRef<'_, f32>, j: usize, steps: usize, out: &mut [u16]) {
         let (k, n, rs, cs, data) = (b.rows(), b.cols(), b.row_stride(), b.col_stride(), b.data());
         let n0 = 16 * j;
         let cols = n.saturating_sub(n0).min(16);

@@ -383,6 +383,9 @@ fn sweep(round: bool, rel: f64, what: &str) {
     for ta in [false, true] {
         worst = worst.max(check_case(&Case::new(8192, 33, 417, ta, !ta, 1, 3, round), rel, what));
     }
+    // A weight gradient d^T x: a transposed (packed step by step across a group of row blocks),
+    // b row-major with k the batch (packed steps outermost), several groups and chunks of k.
+    worst = worst.max(check_case(&Case::new(300, 400, 2100, true, false, 1, 9, round), rel, what));
     eprintln!("{what}: worst |err| / (sum |a||b| + |c0|) = {worst:e}");
 }
 
@@ -450,11 +453,13 @@ fn rounding_is_unbiased_on_positive_data() {
 #[test]
 fn results_are_deterministic_and_independent_of_the_thread_count() {
     // 1024 x 300 x 400 splits by rows; 64 x 2048 x 512 by columns (few row blocks); 96 x 1200 x
-    // 1100 has several chunks of k. With the AMX parallel threshold at 0, 2 threads really split
+    // 1100 has several chunks of k; 300 x 400 x 2100 is a weight gradient (a transposed). With the AMX parallel threshold at 0, 2 threads really split
     // them (no other test of this binary depends on that threshold).
     kernel::set_bf16_parallel_threshold(0);
-    for (m, n, k) in [(1024, 300, 400), (64, 2048, 512), (96, 1200, 1100)] {
-        let case = Case::new(m, n, k, false, true, 0, 9, false);
+    for (m, n, k, ta) in
+        [(1024, 300, 400, false), (64, 2048, 512, false), (96, 1200, 1100, false), (300, 400, 2100, true)]
+    {
+        let case = Case::new(m, n, k, ta, !ta, 0, 9, false);
         let run = |threads: usize| {
             let mut c = vec![0.0f32; m * n];
             kernel::with_threads(threads, || bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false));
