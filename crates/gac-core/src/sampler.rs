@@ -114,27 +114,32 @@ impl Sampler {
             .zip(out.candidates.chunks_mut(block * c * dims))
             .zip(out.candidate_q.chunks_mut(block * c))
             .enumerate();
+        // The target networks are borrowed for the whole call: their packed weights may be kept
+        // from one block to the next (each pool thread packs each weight once per call).
+        let frozen = kernel::new_frozen_scope();
         let run = |(b, ((((scratch, value_target), state_value), candidates), candidate_q)): BlockTask<'_>| {
             let first = b * block;
             let m = value_target.len();
             let s = &states[first * obs..(first + m) * obs];
             let vs = &value_states[first * obs..(first + m) * obs];
             kernel::with_threads(1, || {
-                evaluate_block(
-                    scratch,
-                    nets,
-                    cfg,
-                    seed,
-                    iteration,
-                    first,
-                    s,
-                    vs,
-                    m,
-                    value_target,
-                    state_value,
-                    candidates,
-                    candidate_q,
-                )
+                kernel::with_frozen_weights(frozen, || {
+                    evaluate_block(
+                        scratch,
+                        nets,
+                        cfg,
+                        seed,
+                        iteration,
+                        first,
+                        s,
+                        vs,
+                        m,
+                        value_target,
+                        state_value,
+                        candidates,
+                        candidate_q,
+                    )
+                });
             });
         };
         pool.install(|| tasks.collect::<Vec<_>>().into_par_iter().for_each(run));

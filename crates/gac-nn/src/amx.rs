@@ -148,6 +148,10 @@ pub static USE_HELPER: std::sync::atomic::AtomicBool = std::sync::atomic::Atomic
 #[doc(hidden)]
 pub static STEPWISE_PACKING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
+/// How many products found their packed weight in a frozen scope's cache (tests check it moves).
+#[doc(hidden)]
+pub static FROZEN_HITS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
 /// How many 2-part splits ran their second part on the helper thread (tests check it moves).
 #[doc(hidden)]
 pub static HELPER_CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
@@ -377,7 +381,46 @@ mod imp {
         let chunk_steps = super::chunk_steps(k);
         let n16 = n.div_ceil(32) * 2;
 
-        let mut b_pack = take(&B_PACK, n16 * steps * TILE);
+        // A weight seen earlier in this frozen scope (see `kernel::with_frozen_weights`): its
+        // packed copy, taken out of the cache for the call (a nested product on this thread
+        // misses and packs its own) and put back after.
+        let frozen = crate::kernel::frozen_scope()
+            .filter(|_| b.row_stride() == 1 && b.col_stride() != 1)
+            .map(|scope| (scope, (b.data().as_ptr() as usize, k, n, b.col_stride())));
+        if let Some((scope, key)) = frozen {
+            let cached = FROZEN.with(|f| {
+                let mut f = f.borrow_mut();
+                f.enter(scope);
+                let i = f.entries.iter().position(|(k, _)| *k == key)?;
+                Some(f.entries.swap_remove(i).1)
+            });
+            if let Some(packed) = cached {
+                super::FROZEN_HITS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                run_plan(
+                    &Plan { b_pack: &packed, ..plan_for(&mut c, a, m, n, steps, chunk_steps, accumulate, bias) },
+                    threads,
+                );
+                FROZEN.with(|f| {
+                    let mut f = f.borrow_mut();
+                    if f.scope == scope {
+                        f.entries.push((key, packed));
+                    } else {
+                        f.spare.push(packed);
+                    }
+                });
+                return;
+            }
+        }
+
+        let mut b_pack = match frozen {
+            // Buffers of earlier scopes are reused: fresh pages every iteration cost page faults.
+            Some(_) => {
+                let mut spare = FROZEN.with(|f| f.borrow_mut().spare.pop()).unwrap_or_default();
+                spare.grow(n16 * steps * TILE);
+                spare
+            }
+            None => take(&B_PACK, n16 * steps * TILE),
+        };
         {
             let per_block = steps * TILE;
             let buf = &mut b_pack[..n16 * per_block];
@@ -401,23 +444,77 @@ mod imp {
             }
         }
 
-        let (c_rs, c_cs) = (c.row_stride(), c.col_stride());
-        let plan = Plan {
+        run_plan(&Plan { b_pack: &b_pack, ..plan_for(&mut c, a, m, n, steps, chunk_steps, accumulate, bias) }, threads);
+        match frozen {
+            Some((scope, key)) => FROZEN.with(|f| {
+                let mut f = f.borrow_mut();
+                if f.scope == scope && f.bytes + 2 * b_pack.len() <= FROZEN_BYTES {
+                    f.bytes += 2 * b_pack.len();
+                    f.entries.push((key, b_pack));
+                } else {
+                    f.spare.push(b_pack);
+                }
+            }),
+            None => give_back(&B_PACK, b_pack),
+        }
+    }
+
+    /// The plan of a product whose packed B is filled in by the caller.
+    #[allow(clippy::too_many_arguments)]
+    fn plan_for<'a>(
+        c: &mut MatMut<'_, f32>,
+        a: MatRef<'a, f32>,
+        m: usize,
+        n: usize,
+        steps: usize,
+        chunk_steps: usize,
+        accumulate: bool,
+        bias: Option<&'a [f32]>,
+    ) -> Plan<'a> {
+        Plan {
             a,
             c_ptr: OutPtr(c.as_mut_ptr()),
-            c_rs,
-            c_cs,
+            c_rs: c.row_stride(),
+            c_cs: c.col_stride(),
             m,
             n,
             steps,
             chunk_steps,
             accumulate,
-            b_pack: &b_pack,
+            b_pack: &[],
             a_pre: None,
             bias,
-        };
-        run_plan(&plan, threads);
-        give_back(&B_PACK, b_pack);
+        }
+    }
+
+    /// Packed weights kept within one frozen scope, per thread: (address, k, n, column stride)
+    /// of the weight's transposed view, and its packed tiles.
+    #[derive(Default)]
+    struct Frozen {
+        scope: u64,
+        bytes: usize,
+        entries: Vec<((usize, usize, usize, usize), Buf)>,
+        /// Buffers of earlier scopes, for the misses of this one.
+        spare: Vec<Buf>,
+    }
+
+    impl Frozen {
+        fn enter(&mut self, scope: u64) {
+            if self.scope != scope {
+                let old = std::mem::take(&mut self.entries);
+                self.spare.extend(old.into_iter().map(|(_, buf)| buf));
+                self.bytes = 0;
+                self.scope = scope;
+            }
+        }
+    }
+
+    /// At most this many bytes of packed weights per thread and scope (the paper preset's four
+    /// target networks need about 6 MB); past it products pack as usual.
+    const FROZEN_BYTES: usize = 64 << 20;
+
+    thread_local! {
+        static FROZEN: std::cell::RefCell<Frozen> = std::cell::RefCell::new(Frozen::default());
     }
 
     fn run_plan(plan: &Plan<'_>, threads: usize) {

@@ -417,6 +417,45 @@ fn run_amx_with(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accu
     crate::amx::matmul(c, a, b, accumulate, bias, threads)
 }
 
+static FROZEN_SCOPES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+thread_local! {
+    static FROZEN_SCOPE: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
+/// A new scope for [`with_frozen_weights`]: every call gives a different one, so nothing packed
+/// under an earlier scope is ever reused under it.
+pub fn new_frozen_scope() -> u64 {
+    FROZEN_SCOPES.fetch_add(1, Ordering::Relaxed) + 1
+}
+
+/// Runs `f` with the AMX products on this thread keeping the packed form of their weights, the
+/// right-hand operands given as transposed views `W^T` of row-major matrices (as in `x W^T`),
+/// from one product to the next while `scope` lasts; several threads may share one scope, each
+/// keeping its own copies. Measured (BENCHMARKS.md): the sampler packed every target-network
+/// weight once per block of 16 states, about 5% of the paper iteration.
+///
+/// The caller promises that no such operand read inside `f`, under this scope, changes while the
+/// scope is in use: results are keyed by the operand's address and shape, so a changed weight
+/// would be multiplied in its old form. Holding the networks by shared reference for the whole
+/// scope (as the sampler does with the target networks) keeps that promise. Products with other
+/// operand layouts, and in f32, are unaffected.
+pub fn with_frozen_weights<R>(scope: u64, f: impl FnOnce() -> R) -> R {
+    struct Restore(u64);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            FROZEN_SCOPE.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(FROZEN_SCOPE.with(|c| c.replace(scope)));
+    f()
+}
+
+/// The frozen scope this thread is in, if any.
+pub(crate) fn frozen_scope() -> Option<u64> {
+    Some(FROZEN_SCOPE.with(|c| c.get())).filter(|&s| s != 0)
+}
+
 /// `c = a * b + bias`, the bias (one value per column of c) added to every row: the forward of a
 /// dense layer. On the AMX path the bias seeds the tiles (no copy of it into c first); elsewhere
 /// it is copied into c's rows and the product accumulated onto it. Panics as [`matmul`] does, and

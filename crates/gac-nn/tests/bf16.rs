@@ -741,3 +741,42 @@ fn pytorch_fixtures_in_bf16_agree_with_f32() {
         assert!(worst > 1e-4, "bf16 differences {worst:e} look like f32: was bf16 active?");
     }
 }
+
+#[test]
+fn frozen_weights_are_packed_once_per_scope_and_never_reused_after_it() {
+    // x W^T with W row-major (the layers' forward): under a frozen scope the second product finds
+    // W packed; the bits are those of the unfrozen product. A later scope sees W's new values.
+    let (m, n, k) = (70, 300, 130);
+    let x = values(m * k, 61);
+    let mut w = values(n * k, 62);
+    let product = |w: &[f32], scope: Option<u64>| {
+        let mut c = vec![0.0f32; m * n];
+        let mut run = || {
+            kernel::matmul(
+                MatMut::row_major(&mut c, m, n),
+                MatRef::row_major(&x, m, k),
+                MatRef::row_major(w, n, k).t(),
+                false,
+            )
+        };
+        kernel::with_precision(Precision::Bf16, || match scope {
+            Some(s) => kernel::with_frozen_weights(s, run),
+            None => run(),
+        });
+        c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    };
+    let plain = product(&w, None);
+    let scope = kernel::new_frozen_scope();
+    let hits = || gac_nn::amx::FROZEN_HITS.load(Ordering::Relaxed);
+    let before = hits();
+    assert_eq!(product(&w, Some(scope)), plain);
+    assert_eq!(product(&w, Some(scope)), plain);
+    if kernel::bf16_available() {
+        assert!(hits() > before, "the second product must find W packed");
+    }
+    // Outside any scope nothing is looked up, and a new scope packs W anew.
+    w[5] += 1.0;
+    let changed = product(&w, None);
+    assert_ne!(changed, plain);
+    assert_eq!(product(&w, Some(kernel::new_frozen_scope())), changed);
+}
