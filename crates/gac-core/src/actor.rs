@@ -14,6 +14,7 @@
 //! instead of once per sample. `tests/actor_savings.rs` shows equality with the plain computation.
 
 use gac_nn::kernel::{matmul, MatMut, MatRef};
+use gac_nn::par::{self, add_column_sums};
 use gac_nn::param::{Module, Param};
 use gac_nn::{Activation, CosineEmbedding, Gru, GruCache, Linear, Mlp, MlpScratch, Mode, Scalar};
 use rand::Rng;
@@ -46,6 +47,30 @@ fn scatter_add_rows<T: Scalar>(src: &[T], w: usize, row_state: impl Iterator<Ite
     }
 }
 
+/// [`gather_rows`] split over the product threads (rows are copied independently).
+fn gather_rows_par<T: Copy + Send + Sync>(src: &[T], w: usize, row_state: &[usize], dst: &mut [T]) {
+    par::for_rows(dst, w, row_state.len(), w, |rows, out| gather_rows(src, w, row_state[rows].iter().copied(), out));
+}
+
+/// [`scatter_add_rows`] split over the product threads by destination rows when `row_state` is
+/// sorted (the kept candidates come state by state): each destination row then adds its source
+/// rows in the same order as on one thread.
+fn scatter_add_rows_par<T: Scalar>(src: &[T], w: usize, row_state: &[usize], dst: &mut [T]) {
+    let n_states = dst.len() / w;
+    let parts = par::parts(n_states, (row_state.len() / n_states.max(1)).max(1) * w);
+    if parts <= 1 || !row_state.is_sorted() {
+        return scatter_add_rows(src, w, row_state.iter().copied(), dst);
+    }
+    let states = par::split_rows(dst, w, n_states, parts).enumerate().map(|(i, d)| {
+        let s = par::part_rows(n_states, parts, i);
+        let rows = row_state.partition_point(|&r| r < s.start)..row_state.partition_point(|&r| r < s.end);
+        (s.start, rows, d)
+    });
+    par::run(states, |(first, rows, d)| {
+        scatter_add_rows(&src[rows.start * w..rows.end * w], w, row_state[rows].iter().map(|&r| r - first), d)
+    });
+}
+
 /// `[rows, dims]` (candidate-major) into `[dims, rows]` (step-major, row `d * rows + r`).
 fn to_step_major<T: Copy>(src: &[T], rows: usize, dims: usize, dst: &mut [T]) {
     for d in 0..dims {
@@ -60,15 +85,6 @@ fn from_step_major<T: Copy>(src: &[T], rows: usize, dims: usize, dst: &mut [T]) 
     for d in 0..dims {
         for r in 0..rows {
             dst[r * dims + d] = src[d * rows + r];
-        }
-    }
-}
-
-/// `acc[j] += sum_rows m[row, j]` for a row-major `m` whose width is `acc.len()`.
-fn add_column_sums<T: Scalar>(acc: &mut [T], m: &[T]) {
-    for row in m.chunks_exact(acc.len()) {
-        for (a, &v) in acc.iter_mut().zip(row) {
-            *a += v;
         }
     }
 }
@@ -362,7 +378,7 @@ impl<T: Scalar> AiqnActor<T> {
             LEAKY.apply(p);
             let gi = tr.gru_rest.projection_mut(rest, rows, h);
             for step in gi.chunks_exact_mut(rows * g) {
-                gather_rows(&tr.state_proj, g, row_state.iter().copied(), step);
+                gather_rows_par(&tr.state_proj, g, row_state, step);
             }
             matmul(
                 MatMut::row_major(gi, rest * rows, g),
@@ -415,25 +431,36 @@ impl<T: Scalar> AiqnActor<T> {
         // u = g * t.
         let dg = buf(&mut tr.dg, m * h);
         let dt = buf(&mut tr.dt, m * h);
-        for i in 0..m * h {
-            dg[i] = du[i] * tr.t[i];
-            dt[i] = du[i] * tr.g[i];
-        }
+        let (t, gv) = (&tr.t[..m * h], &tr.g[..m * h]);
+        let parts = par::parts(m, 2 * h);
+        let states = par::split_rows(dg, h, m, parts)
+            .zip(par::split_rows(dt, h, m, parts))
+            .enumerate()
+            .map(|(i, (dg, dt))| (par::part_rows(m, parts, i), dg, dt));
+        par::run(states, |(rows, dg, dt)| {
+            let k = rows.start * h..rows.end * h;
+            for (((dg, dt), &du), (&t, &gv)) in
+                dg.iter_mut().zip(dt.iter_mut()).zip(&du[k.clone()]).zip(t[k.clone()].iter().zip(&gv[k]))
+            {
+                *dg = du * t;
+                *dt = du * gv;
+            }
+        });
         self.tau_emb.backward_from(&tr.cos_tau[..m * nc], dt, m, None, false);
         // The recurrent steps 1..D, then the per-state first step.
         let rest = dims - 1;
         let dh1 = buf(&mut tr.dh1, n_states * h);
         dh1.fill(T::zero());
-        scatter_add_rows(&dg[..rows * h], h, tr.row_state.iter().copied(), dh1);
+        scatter_add_rows_par(&dg[..rows * h], h, &tr.row_state, dh1);
         let dstate_proj = buf(&mut tr.dstate_proj, n_states * g);
         dstate_proj.fill(T::zero());
         if rest > 0 {
             let dh0 = buf(&mut tr.dh0, rows * h);
             self.gru.backward_projected_with(&mut tr.gru_rest, &dg[rows * h..m * h], Some(dh0));
-            scatter_add_rows(dh0, h, tr.row_state.iter().copied(), dh1);
+            scatter_add_rows_par(dh0, h, &tr.row_state, dh1);
             let dgi = tr.gru_rest.projection_grad();
             for step in dgi.chunks_exact(rows * g) {
-                scatter_add_rows(step, g, tr.row_state.iter().copied(), dstate_proj);
+                scatter_add_rows_par(step, g, &tr.row_state, dstate_proj);
             }
             // Previous-action block of W_ih, b_ih, and the previous-action embedding.
             let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);

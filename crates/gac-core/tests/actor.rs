@@ -131,3 +131,33 @@ fn actor_parameter_gradients_in_f64() {
     };
     check("iqn", &mut loss, &x0, &grads, 1e-6);
 }
+
+#[test]
+fn training_pass_does_not_depend_on_the_thread_count() {
+    // Enough candidates that 2 threads split the element-wise loops (gathers, the scatter of the
+    // state gradients, the gates, the bias sums): every prediction and gradient must equal the
+    // 1-thread pass bit for bit. Candidates come state by state, as the GAC update keeps them.
+    let (obs, dims, hidden, n_cos, n_states, rows) = (5, 3, 48, 16, 60, 2400);
+    assert!(gac_nn::kernel::with_threads(2, || gac_nn::par::parts(rows, 2 * hidden)) >= 2, "must split");
+    let f = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
+    let states = f(test_values(n_states * obs, 1, -1.0, 1.0));
+    let row_state: Vec<usize> = (0..rows).map(|r| r * n_states / rows).collect();
+    let targets = f(test_values(rows * dims, 2, -0.9, 0.9));
+    let taus = f(test_values(rows * dims, 3, 0.0, 1.0));
+    let w = f(test_values(rows * dims, 4, -1.0, 1.0));
+    let run = |threads: usize| {
+        let mut actor = AiqnActor::<f32>::new(obs, dims, hidden, n_cos, &mut rng(2));
+        gac_nn::kernel::with_threads(threads, || {
+            let pred = actor.train_forward(&states, n_states, &row_state, &targets, &taus).to_vec();
+            actor.train_backward(&w);
+            (
+                pred.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                actor.flat_grads().iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            )
+        })
+    };
+    let (one, two) = (run(1), run(2));
+    assert!(one.1.iter().any(|&b| b != 0), "gradients flowed");
+    assert_eq!(one.0, two.0, "predictions");
+    assert_eq!(one.1, two.1, "gradients");
+}

@@ -245,7 +245,7 @@ impl<T: Scalar> Gru<T> {
             MatRef::row_major(x, len, i),
             true,
         );
-        add_column_sums(&mut self.bias_ih.grad, dgi);
+        par::add_column_sums(&mut self.bias_ih.grad, dgi);
         if let Some(dx) = dx {
             matmul(
                 MatMut::row_major(&mut dx[..len * i], len, i),
@@ -334,7 +334,7 @@ impl<T: Scalar> Gru<T> {
                 true,
             );
         }
-        add_column_sums(&mut self.bias_hh.grad, &c.dgh[..steps * rows * g]);
+        par::add_column_sums(&mut self.bias_hh.grad, &c.dgh[..steps * rows * g]);
     }
 }
 
@@ -451,15 +451,6 @@ fn gate_row<T: Scalar>(
         zs[j] = z;
         ns[j] = n;
         ghns[j] = gh_n[j];
-    }
-}
-
-/// `acc[j] += sum_rows m[row, j]` for a row-major `m` whose width is `acc.len()`.
-pub(crate) fn add_column_sums<T: Scalar>(acc: &mut [T], m: &[T]) {
-    for row in m.chunks_exact(acc.len()) {
-        for (a, &v) in acc.iter_mut().zip(row) {
-            *a += v;
-        }
     }
 }
 

@@ -89,11 +89,7 @@ impl<T: Scalar> Linear<T> {
             MatRef::row_major(&x[..rows * i], rows, i),
             true,
         );
-        for row in dy.chunks_exact(o) {
-            for (g, &d) in self.bias.grad.iter_mut().zip(row) {
-                *g += d;
-            }
-        }
+        crate::par::add_column_sums(&mut self.bias.grad, dy);
         if let Some(dx) = dx {
             assert!(dx.len() >= rows * i, "Linear {}: dx buffer too small", self.weight.name);
             matmul(

@@ -74,6 +74,31 @@ pub fn for_rows<T: Send>(
     run(split_rows(out, row_len, rows, n).enumerate(), |(i, o)| f(part_rows(rows, n, i), o));
 }
 
+/// `acc[j] += sum over rows of m[row][j]`, `m` row-major with rows of `acc.len()`: the bias
+/// gradients. Split by columns, each part summing all rows for its columns in order, so every
+/// sum is added up in the same order whatever the thread count.
+pub fn add_column_sums<T: crate::Scalar>(acc: &mut [T], m: &[T]) {
+    let width = acc.len();
+    if width == 0 {
+        return;
+    }
+    let rows = m.len() / width;
+    let n = parts(width, rows);
+    let mut start = 0;
+    let states = split_rows(acc, 1, width, n).map(|part| {
+        let cols = start..start + part.len();
+        start = cols.end;
+        (cols, part)
+    });
+    run(states, |(cols, part)| {
+        for row in m.chunks_exact(width) {
+            for (a, &v) in part.iter_mut().zip(&row[cols.clone()]) {
+                *a += v;
+            }
+        }
+    });
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -139,5 +164,22 @@ mod tests {
         let mut out = vec![0u8; 2 * MIN_PART_WORK];
         kernel::with_threads(2, || for_rows(&mut out, 1, 2 * MIN_PART_WORK, 1, |_, o| o.fill(1)));
         assert!(out.iter().all(|&v| v == 1));
+    }
+
+    #[test]
+    fn column_sums_are_the_same_bits_on_any_thread_count() {
+        let (rows, width) = (3000, 1200);
+        let m: Vec<f32> = (0..rows * width).map(|i| ((i * 7919) % 2001) as f32 * 1e-3 - 1.0).collect();
+        let sums = |threads| {
+            let mut acc: Vec<f32> = (0..width).map(|j| j as f32 * 0.5).collect();
+            kernel::with_threads(threads, || add_column_sums(&mut acc, &m));
+            acc
+        };
+        let one = sums(1);
+        assert_eq!(one, sums(2));
+        assert_eq!(one, sums(3));
+        let by_rows: Vec<f32> =
+            (0..width).map(|j| (0..rows).fold(j as f32 * 0.5, |acc, r| acc + m[r * width + j])).collect();
+        assert_eq!(one, by_rows, "row by row, in order");
     }
 }
