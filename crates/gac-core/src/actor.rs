@@ -390,9 +390,9 @@ impl<T: Scalar> AiqnActor<T> {
         }
         // Hidden state of every (dimension, candidate), its tau embedding, and the head.
         let gbuf = buf(&mut tr.g, dims * rows * h);
-        gbuf[..rows * h].copy_from_slice(&tr.h1_rows[..rows * h]);
+        par::copy(&mut gbuf[..rows * h], &tr.h1_rows[..rows * h]);
         if rest > 0 {
-            gbuf[rows * h..].copy_from_slice(tr.gru_rest.outputs());
+            par::copy(&mut gbuf[rows * h..], tr.gru_rest.outputs());
         }
         let tau_sm = buf(&mut tr.tau_sm, dims * rows);
         to_step_major(taus, rows, dims, tau_sm);
@@ -401,9 +401,12 @@ impl<T: Scalar> AiqnActor<T> {
         let t = buf(&mut tr.t, dims * rows * h);
         self.tau_emb.forward_into(cos_tau, dims * rows, t);
         let u = buf(&mut tr.u, dims * rows * h);
-        for ((u, &gv), &tv) in u.iter_mut().zip(gbuf.iter()).zip(t.iter()) {
-            *u = gv * tv;
-        }
+        par::for_rows(u, h, dims * rows, h, |r, u| {
+            let k = r.start * h..r.end * h;
+            for ((u, &gv), &tv) in u.iter_mut().zip(&gbuf[k.clone()]).zip(&t[k]) {
+                *u = gv * tv;
+            }
+        });
         // The head caches its own activations (it is the one sub-network run in Train mode).
         let a = self.head.forward(u, dims * rows, Mode::Train);
         let pred = buf(&mut tr.pred, rows * dims);

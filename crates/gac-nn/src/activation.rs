@@ -19,8 +19,16 @@ impl Activation {
     /// LeakyReLU with PyTorch's default slope, 0.01.
     pub const LEAKY: Activation = Activation::LeakyRelu(0.01);
 
-    /// Applies the activation in place.
+    /// Applies the activation in place (large buffers split over the product threads,
+    /// [`crate::par`]: element by element, the same bits).
     pub fn apply<T: Scalar>(self, x: &mut [T]) {
+        if self != Activation::Identity {
+            let len = x.len();
+            crate::par::for_rows(x, 1, len, 1, |_, part| self.apply_serial(part));
+        }
+    }
+
+    fn apply_serial<T: Scalar>(self, x: &mut [T]) {
         match self {
             Activation::Identity => {}
             Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(T::zero())),
@@ -39,6 +47,13 @@ impl Activation {
     /// Turns `d loss / d y` into `d loss / d x` in place, given the forward output `y`.
     pub fn backward_in_place<T: Scalar>(self, y: &[T], grad: &mut [T]) {
         assert!(y.len() >= grad.len(), "activation backward: output cache shorter than gradient");
+        if self != Activation::Identity {
+            let len = grad.len();
+            crate::par::for_rows(grad, 1, len, 1, |rows, part| self.backward_serial(&y[rows], part));
+        }
+    }
+
+    fn backward_serial<T: Scalar>(self, y: &[T], grad: &mut [T]) {
         match self {
             Activation::Identity => {}
             Activation::Relu => grad.iter_mut().zip(y).for_each(|(g, &y)| {

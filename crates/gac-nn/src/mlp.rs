@@ -81,7 +81,7 @@ impl<T: Scalar> Mlp<T> {
         self.cached = mode == Mode::Train;
         if self.cached {
             ensure_len(&mut self.input, rows * n_in);
-            self.input[..rows * n_in].copy_from_slice(&x[..rows * n_in]);
+            crate::par::copy(&mut self.input[..rows * n_in], &x[..rows * n_in]);
         }
         for l in 0..self.layers.len() {
             let out_len = rows * self.layers[l].out_features;

@@ -99,6 +99,13 @@ pub fn add_column_sums<T: crate::Scalar>(acc: &mut [T], m: &[T]) {
     });
 }
 
+/// `dst.copy_from_slice(src)`, large copies split over the product threads.
+pub fn copy<T: Copy + Send + Sync>(dst: &mut [T], src: &[T]) {
+    assert_eq!(dst.len(), src.len(), "par::copy: lengths differ");
+    let len = dst.len();
+    for_rows(dst, 1, len, 1, |rows, part| part.copy_from_slice(&src[rows]));
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -68,3 +68,31 @@ fn cosine_embedding_does_not_depend_on_the_thread_count() {
     };
     assert_eq!(run(1), run(2));
 }
+
+#[test]
+fn mlp_forward_and_backward_do_not_depend_on_the_thread_count() {
+    // 3000 rows of 128 hidden units: the activations, their backward, the input cache and the
+    // bias sums all split on 2 threads.
+    use gac_nn::{Activation, Mlp};
+    let rows = 3000;
+    let x: Vec<f32> = test_values(rows * 64, 7, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    let dy: Vec<f32> = test_values(rows * 32, 8, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    let run = |threads: usize| {
+        let mut mlp = Mlp::<f32>::new(
+            "m",
+            &[64, 128, 32],
+            Activation::LEAKY,
+            Activation::Tanh,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(9),
+        );
+        kernel::with_threads(threads, || {
+            let out = bits(mlp.forward(&x, rows, Mode::Train));
+            let mut dx = vec![0.0; x.len()];
+            mlp.backward(&dy, Some(&mut dx));
+            let mut all = vec![out, bits(&dx)];
+            mlp.visit_params(&mut |p| all.push(bits(&p.grad)));
+            all
+        })
+    };
+    assert_eq!(run(1), run(2));
+}
