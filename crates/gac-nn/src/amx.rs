@@ -528,8 +528,11 @@ mod imp {
             // a fixed half each: measured (BENCHMARKS.md), the caller otherwise waited 5-7% of
             // the paper iteration for a helper that had been descheduled or was still waking.
             // Which thread computes a block does not change its bits (see the module docs).
+            // A claim is at least one group of row blocks (a weight gradient with k = 8192 streams
+            // its 6 MB of packed B once per group: claims of 3 blocks re-read it from memory 13
+            // times), but small enough for 4 claims a thread where there are enough blocks.
             let t = threads.min(m32);
-            let run = m32.div_ceil(8 * t).max(1);
+            let run = m32.div_ceil(8 * t).max(group_blocks(plan).min(m32.div_ceil(2 * t))).max(1);
             let next = AtomicUsize::new(0);
             fork(t, &|_| loop {
                 let start = next.fetch_add(run, Ordering::Relaxed);
@@ -939,6 +942,15 @@ mod imp {
         t0.elapsed().as_secs_f64()
     }
 
+    /// Row blocks whose output (blocks x n f32) stays in L2 next to one chunk of B (KC x n
+    /// bf16), so that the C tiles reloaded and stored at every chunk of k hit L2; each group
+    /// streams all of B once.
+    fn group_blocks(plan: &Plan<'_>) -> usize {
+        let b_chunk = 32 * plan.chunk_steps * plan.n.div_ceil(32) * 32 * 2;
+        let c_band = 32 * plan.n.div_ceil(32) * 32 * 4;
+        (L2_BUDGET.saturating_sub(b_chunk) / c_band).max(1)
+    }
+
     fn worker(plan: &Plan<'_>, rows: std::ops::Range<usize>, cols: std::ops::Range<usize>) {
         if rows.is_empty() || cols.is_empty() {
             return;
@@ -948,11 +960,7 @@ mod imp {
         // SAFETY: `available()` was checked by the caller (CPU support and the process's
         // permission); the config is 64 bytes, 64-byte aligned, palette 1.
         unsafe { asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly)) };
-        // Row groups whose output (group x n f32) stays in L2 next to one chunk of B
-        // (KC x n bf16), so that the C tiles reloaded and stored at every chunk of k hit L2.
-        let b_chunk = 32 * plan.chunk_steps * plan.n.div_ceil(32) * 32 * 2;
-        let c_band = 32 * plan.n.div_ceil(32) * 32 * 4;
-        let group = (L2_BUDGET.saturating_sub(b_chunk) / c_band).max(1).min(rows.len());
+        let group = group_blocks(plan).min(rows.len());
         // a = d^T with d row-major (the weight gradients d^T x): k runs down d's columns, so one
         // panel reads 64 bytes from each of 32 rows far apart. Packing the group's panels step
         // by step instead reads those rows across all the group's columns, a few lines each,
