@@ -8,7 +8,8 @@
 //! blocks (and outputs whose columns are not contiguous) go through a 32 x 32 staging block.
 //!
 //! Blocking for this CPU (48 KiB L1d, 2 MiB L2 per core): an inner dimension longer than
-//! [`KC_SINGLE`] is cut into equal chunks of at most [`KC`], so that one 32-row A panel of a chunk
+//! [`KC_SINGLE`] ([`KC_SINGLE_ROW_MAJOR_A`] for a row-major A) is cut into equal chunks of at
+//! most [`KC`], so that one 32-row A panel of a chunk
 //! (32 x 256 bf16 = 16 KiB) stays in L1 while the chunk's B (256 x n bf16) streams from L2; the
 //! rows are taken in groups whose partial sums (kept in an aligned per-thread scratch between
 //! chunks) fit in L2 beside that chunk of B. Shorter inner dimensions run as one chunk, which
@@ -99,10 +100,18 @@ pub const KC: usize = 256;
 /// 647 on 1200 x 800 x 8192).
 pub const KC_SINGLE: usize = 1024;
 
-/// The chunk of k in steps of 32, a function of k alone (so results do not depend on threads).
-pub(crate) fn chunk_steps(k: usize) -> usize {
+/// With a row-major A (the forward products and `dy W`), inner dimensions up to this run as one
+/// chunk: measured in one process, interleaved (BENCHMARKS.md, session 4), 8192 x 800 x 1200 ran
+/// at 727-767 GFLOP/s on one thread unchunked against 474-515 in chunks of 256, 8192 x 400 x 1600
+/// at 715-747 against 392-419; the weight gradients (A transposed, k the batch) still gain from
+/// chunks (1200 x 800 x 8192: 749 against 493 unchunked).
+pub const KC_SINGLE_ROW_MAJOR_A: usize = 2048;
+
+/// The chunk of k in steps of 32: a function of k and of whether A is row-major alone, so
+/// results do not depend on threads.
+pub(crate) fn chunk_steps(k: usize, a_row_major: bool) -> usize {
     let steps = k.div_ceil(32);
-    if k <= KC_SINGLE {
+    if k <= KC_SINGLE || (a_row_major && k <= KC_SINGLE_ROW_MAJOR_A) {
         steps
     } else {
         steps.div_ceil(steps.div_ceil(KC / 32))
@@ -378,7 +387,7 @@ mod imp {
         assert!(bias.is_none_or(|v| v.len() == c.cols() && !accumulate), "bias: one value per column");
         let (m, n, k) = (c.rows(), c.cols(), a.cols());
         let steps = k.div_ceil(32);
-        let chunk_steps = super::chunk_steps(k);
+        let chunk_steps = super::chunk_steps(k, a.col_stride() == 1);
         let n16 = n.div_ceil(32) * 2;
 
         // A weight seen earlier in this frozen scope (see `kernel::with_frozen_weights`): its
@@ -715,7 +724,7 @@ mod imp {
     impl Prepacked {
         /// Packs `a` and `b`; panics unless [`super::available`].
         pub fn new(a: MatRef<'_, f32>, b: MatRef<'_, f32>) -> Self {
-            let kc = 32 * super::chunk_steps(a.cols().max(1));
+            let kc = 32 * super::chunk_steps(a.cols().max(1), a.col_stride() == 1);
             Self::with_kc(a, b, kc)
         }
 
@@ -1295,11 +1304,19 @@ mod imp {
         // `valid`); every store is one 64-byte row of the 2 * ns tiles of `out`.
         unsafe {
             if cs == 1 {
+                // The same rows' values of the next panel (32 rows down) are prefetched while this
+                // one is packed: a panel reads only a chunk of k (1 KB) of each row, too short a
+                // stream for the hardware prefetchers to catch up.
+                let prefetch = super::STEPWISE_PACKING.load(Ordering::Relaxed);
                 for rt in 0..2 {
                     for i in 0..16 {
                         let r = r0 + 16 * rt + i;
                         for s in 0..ns {
                             let kx = k0 + 32 * s;
+                            if prefetch && r + 32 < m && kx + 16 < k {
+                                prefetch_line(data.as_ptr().add((r + 32) * rs + kx));
+                                prefetch_line(data.as_ptr().add((r + 32) * rs + kx + 16));
+                            }
                             let valid = if r < m { k.saturating_sub(kx).min(32) } else { 0 };
                             let v = if valid > 0 {
                                 row32(data.as_ptr().add(r * rs + kx), valid)

@@ -453,11 +453,11 @@ fn rounding_is_unbiased_on_positive_data() {
 #[test]
 fn results_are_deterministic_and_independent_of_the_thread_count() {
     // 1024 x 300 x 400 splits by rows; 64 x 2048 x 512 by columns (few row blocks); 96 x 1200 x
-    // 1100 has several chunks of k; 300 x 400 x 2100 is a weight gradient (a transposed). With the AMX parallel threshold at 0, 2 threads really split
+    // 2100 has several chunks of k; 300 x 400 x 2100 is a weight gradient (a transposed). With the AMX parallel threshold at 0, 2 threads really split
     // them (no other test of this binary depends on that threshold).
     kernel::set_bf16_parallel_threshold(0);
     for (m, n, k, ta) in
-        [(1024, 300, 400, false), (64, 2048, 512, false), (96, 1200, 1100, false), (300, 400, 2100, true)]
+        [(1024, 300, 400, false), (64, 2048, 512, false), (96, 1200, 2100, false), (300, 400, 2100, true)]
     {
         let case = Case::new(m, n, k, ta, !ta, 0, 9, false);
         let run = |threads: usize| {
