@@ -221,7 +221,8 @@ impl<T: Scalar> Gru<T> {
                 .zip(par::split_rows(h_next, hd, rows, parts))
                 .enumerate()
                 .map(|(i, ((((r, z), n), ghn), hn))| (par::part_rows(rows, parts, i), [r, z, n, ghn, hn]));
-            par::run(states, |(range, out)| gate_rows(hd, range, gi_t, gh, h_prev, out));
+            let keep = c.cached;
+            par::run(states, |(range, out)| gate_rows(hd, range, gi_t, gh, h_prev, out, keep));
         }
     }
 
@@ -393,6 +394,7 @@ fn gate_rows<T: Scalar>(
     gh: &[T],
     h_prev: &[T],
     out: [&mut [T]; 5],
+    keep_gates: bool,
 ) {
     let g = 3 * hd;
     let [rs, zs, ns, ghns, hn] = out;
@@ -403,6 +405,10 @@ fn gate_rows<T: Scalar>(
         let (gh_z, gh_n) = rest.split_at(hd);
         let o = i * hd..(i + 1) * hd;
         let hp = &h_prev[b * hd..(b + 1) * hd];
+        if !keep_gates {
+            gate_row_infer(gi_r, gi_z, gi_n, gh_r, gh_z, gh_n, hp, &mut hn[o]);
+            continue;
+        }
         gate_row(
             gi_r,
             gi_z,
@@ -417,6 +423,33 @@ fn gate_rows<T: Scalar>(
             &mut ghns[o.clone()],
             &mut hn[o],
         );
+    }
+}
+
+/// The gates of one row in inference: h' only (the same arithmetic as [`gate_row`]), which
+/// saves the four gate outputs that only a backward pass reads (measured: the sampler's GRU
+/// steps are memory-bound).
+#[inline(never)]
+#[allow(clippy::too_many_arguments)]
+fn gate_row_infer<T: Scalar>(
+    gi_r: &[T],
+    gi_z: &[T],
+    gi_n: &[T],
+    gh_r: &[T],
+    gh_z: &[T],
+    gh_n: &[T],
+    hp: &[T],
+    hn: &mut [T],
+) {
+    let hd = hp.len();
+    let (gi_r, gi_z, gi_n, gh_r, gh_z, gh_n) =
+        (&gi_r[..hd], &gi_z[..hd], &gi_n[..hd], &gh_r[..hd], &gh_z[..hd], &gh_n[..hd]);
+    let hn = &mut hn[..hd];
+    for j in 0..hd {
+        let r = (gi_r[j] + gh_r[j]).sigmoid();
+        let z = (gi_z[j] + gh_z[j]).sigmoid();
+        let n = (gi_n[j] + r * gh_n[j]).tanh_act();
+        hn[j] = (T::one() - z) * n + z * hp[j];
     }
 }
 

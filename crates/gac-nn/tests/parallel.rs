@@ -96,3 +96,20 @@ fn mlp_forward_and_backward_do_not_depend_on_the_thread_count() {
     };
     assert_eq!(run(1), run(2));
 }
+
+#[test]
+fn gru_inference_gives_the_training_outputs() {
+    // Inference writes only h' (not the gates the backward pass reads): the same arithmetic, so
+    // the same bits, split or not.
+    let (steps, rows, input, hidden) = (3, 700, 24, 40);
+    let x: Vec<f32> = test_values(steps * rows * input, 11, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    let h0: Vec<f32> = test_values(rows * hidden, 12, -0.8, 0.8).into_iter().map(|v| v as f32).collect();
+    let mut gru = Gru::<f32>::new("gru", input, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(13));
+    for threads in [1, 2] {
+        kernel::with_threads(threads, || {
+            let train = bits(gru.forward(&x, steps, rows, Some(&h0), Mode::Train));
+            let infer = bits(gru.forward(&x, steps, rows, Some(&h0), Mode::Infer));
+            assert_eq!(train, infer, "{threads} threads");
+        });
+    }
+}
