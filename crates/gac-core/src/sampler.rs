@@ -116,14 +116,14 @@ impl Sampler {
             .enumerate();
         // The target networks are borrowed for the whole call: their packed weights may be kept
         // from one block to the next (each pool thread packs each weight once per call).
-        let frozen = kernel::new_frozen_scope();
+        let frozen = kernel::FrozenWeights::new();
         let run = |(b, ((((scratch, value_target), state_value), candidates), candidate_q)): BlockTask<'_>| {
             let first = b * block;
             let m = value_target.len();
             let s = &states[first * obs..(first + m) * obs];
             let vs = &value_states[first * obs..(first + m) * obs];
             kernel::with_threads(1, || {
-                kernel::with_frozen_weights(frozen, || {
+                frozen.run(|| {
                     evaluate_block(
                         scratch,
                         nets,

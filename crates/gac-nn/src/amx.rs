@@ -16,9 +16,10 @@
 //! measured faster. Each output block is 2 x 2 tiles (32 x 32 f32), which with two A and two B
 //! tiles uses all eight tile registers.
 //!
-//! Determinism: the chunks of k depend only on k, and every output element is accumulated over
-//! them in the same order whichever thread owns its block, so results do not depend on the thread
-//! count or the partition (tests/bf16.rs checks 1 against 2 threads bit for bit).
+//! Determinism: the chunks of k depend only on k and on whether A is row-major, and every output
+//! element is accumulated over them in the same order whichever thread owns its block, so results
+//! do not depend on the thread count or the partition (tests/bf16.rs checks 1 against 2 threads
+//! bit for bit).
 //!
 //! Linux hands out the tile state per process only on request (`arch_prctl(ARCH_REQ_XCOMP_PERM)`),
 //! which [`available`] makes once, after checking CPUID and XCR0; where any of it fails the kernel
@@ -390,7 +391,7 @@ mod imp {
         let chunk_steps = super::chunk_steps(k, a.col_stride() == 1);
         let n16 = n.div_ceil(32) * 2;
 
-        // A weight seen earlier in this frozen scope (see `kernel::with_frozen_weights`): its
+        // A weight seen earlier in this frozen scope (see `kernel::FrozenWeights`): its
         // packed copy, taken out of the cache for the call (a nested product on this thread
         // misses and packs its own) and put back after.
         let frozen = crate::kernel::frozen_scope()
@@ -510,8 +511,7 @@ mod imp {
     impl Frozen {
         fn enter(&mut self, scope: u64) {
             if self.scope != scope {
-                let old = std::mem::take(&mut self.entries);
-                self.spare.extend(old.into_iter().map(|(_, buf)| buf));
+                self.spare.extend(self.entries.drain(..).map(|(_, buf)| buf));
                 self.bytes = 0;
                 self.scope = scope;
             }
@@ -539,7 +539,8 @@ mod imp {
             // Which thread computes a block does not change its bits (see the module docs).
             // A claim is at least one group of row blocks (a weight gradient with k = 8192 streams
             // its 6 MB of packed B once per group: claims of 3 blocks re-read it from memory 13
-            // times), but small enough for 4 claims a thread where there are enough blocks.
+            // times) where that leaves two claims a thread, and else an eighth of a thread's
+            // share (8 claims a thread).
             let t = threads.min(m32);
             let run = m32.div_ceil(8 * t).max(group_blocks(plan).min(m32.div_ceil(2 * t))).max(1);
             let next = AtomicUsize::new(0);
@@ -951,6 +952,9 @@ mod imp {
         t0.elapsed().as_secs_f64()
     }
 
+    /// The bytes of A panels that step-by-step packing prepares at once (a quarter of L2).
+    const A_STEP_BUDGET: usize = 512 * 1024;
+
     /// Row blocks whose output (blocks x n f32) stays in L2 next to one chunk of B (KC x n
     /// bf16), so that the C tiles reloaded and stored at every chunk of k hit L2; each group
     /// streams all of B once.
@@ -969,20 +973,26 @@ mod imp {
         // SAFETY: `available()` was checked by the caller (CPU support and the process's
         // permission); the config is 64 bytes, 64-byte aligned, palette 1.
         unsafe { asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly)) };
-        let group = group_blocks(plan).min(rows.len());
         // a = d^T with d row-major (the weight gradients d^T x): k runs down d's columns, so one
         // panel reads 64 bytes from each of 32 rows far apart. Packing the group's panels step
         // by step instead reads those rows across all the group's columns, a few lines each,
-        // which the prefetchers follow. Measured (BENCHMARKS.md): ...
+        // with the next step prefetched (BENCHMARKS.md, session 4: 1.15-1.5x on those products).
         let by_steps = plan.a_pre.is_none()
             && plan.a.row_stride() == 1
             && plan.a.col_stride() != 1
             && super::STEPWISE_PACKING.load(Ordering::Relaxed);
         let panel_len = 2 * plan.chunk_steps * TILE;
-        let mut a_pack = take(&A_PACK, if by_steps { group * panel_len } else { panel_len });
+        // The group's panels packed at once stay within A_STEP_BUDGET (a narrow output would
+        // otherwise make a group of hundreds of panels).
+        let cap = |g: usize| if by_steps { g.min((A_STEP_BUDGET / (2 * panel_len)).max(1)) } else { g };
+        let group = cap(group_blocks(plan)).min(rows.len());
+        // Buffers sized for the largest group any claim of this product can have, not for this
+        // claim: which thread wins which claim varies, and warm products must not allocate.
+        let most = cap(group_blocks(plan)).min(plan.m.div_ceil(32));
+        let mut a_pack = take(&A_PACK, if by_steps { most * panel_len } else { panel_len });
         let chunked = plan.steps > plan.chunk_steps;
         let width = cols.len() * 32;
-        let mut scratch = take(&C_SCRATCH, if chunked { 2 * group * 32 * width } else { 0 });
+        let mut scratch = take(&C_SCRATCH, if chunked { 2 * most * 32 * width } else { 0 });
         let scratch_ptr = scratch.as_mut_ptr().cast::<f32>();
         let mut g0 = rows.start;
         while g0 < rows.end {

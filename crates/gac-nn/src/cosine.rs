@@ -32,6 +32,7 @@ impl<T: Scalar> CosineEmbedding<T> {
     /// Large batches are split over the product threads ([`crate::par`]; the same bits).
     pub fn forward_into(&self, x: &[T], out: &mut [T]) {
         let n = self.n;
+        assert_eq!(self.freq.len(), n, "CosineEmbedding: n changed after new(); make a new embedding");
         crate::par::for_rows(out, n, x.len(), 2 * n, |rows, out| {
             for (row, &x) in out.chunks_exact_mut(n).zip(&x[rows]) {
                 for (o, &f) in row.iter_mut().zip(&self.freq) {

@@ -423,32 +423,47 @@ thread_local! {
     static FROZEN_SCOPE: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
 }
 
-/// A new scope for [`with_frozen_weights`]: every call gives a different one, so nothing packed
-/// under an earlier scope is ever reused under it.
-pub fn new_frozen_scope() -> u64 {
-    FROZEN_SCOPES.fetch_add(1, Ordering::Relaxed) + 1
+/// A scope in which AMX products keep the packed form of their weights, the right-hand operands
+/// given as transposed views `W^T` of row-major matrices (as in `x W^T`), from one product to the
+/// next; several threads may run under one scope ([`FrozenWeights::run`] on each), each keeping
+/// its own copies. Measured (BENCHMARKS.md, session 4): the sampler packed every target-network
+/// weight once per block of 16 states, about 5% of the paper iteration. Products with other
+/// operand layouts, and in f32, are unaffected.
+///
+/// Packed copies are found again by the operand's address and shape, so the scope is only for
+/// weights that stay borrowed, unchanged, for its whole life: make one per pass over networks
+/// held by shared reference (the sampler makes one per call), never keep one across an update,
+/// and keep any `W^T` operand that is not such a weight out of it (a buffer freed and allocated
+/// again at the same address inside the scope would be multiplied in its old form). Neither
+/// `Clone` nor `Copy`, so that it cannot outlive such a pass by accident; every scope is new.
+#[derive(Debug)]
+pub struct FrozenWeights {
+    id: u64,
 }
 
-/// Runs `f` with the AMX products on this thread keeping the packed form of their weights, the
-/// right-hand operands given as transposed views `W^T` of row-major matrices (as in `x W^T`),
-/// from one product to the next while `scope` lasts; several threads may share one scope, each
-/// keeping its own copies. Measured (BENCHMARKS.md): the sampler packed every target-network
-/// weight once per block of 16 states, about 5% of the paper iteration.
-///
-/// The caller promises that no such operand read inside `f`, under this scope, changes while the
-/// scope is in use: results are keyed by the operand's address and shape, so a changed weight
-/// would be multiplied in its old form. Holding the networks by shared reference for the whole
-/// scope (as the sampler does with the target networks) keeps that promise. Products with other
-/// operand layouts, and in f32, are unaffected.
-pub fn with_frozen_weights<R>(scope: u64, f: impl FnOnce() -> R) -> R {
-    struct Restore(u64);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            FROZEN_SCOPE.with(|c| c.set(self.0));
-        }
+impl FrozenWeights {
+    pub fn new() -> Self {
+        Self { id: FROZEN_SCOPES.fetch_add(1, Ordering::Relaxed) + 1 }
     }
-    let _restore = Restore(FROZEN_SCOPE.with(|c| c.replace(scope)));
-    f()
+
+    /// Runs `f` on this thread under the scope. Jobs that `f` hands to other threads (rayon,
+    /// [`crate::par`]) do not inherit it.
+    pub fn run<R>(&self, f: impl FnOnce() -> R) -> R {
+        struct Restore(u64);
+        impl Drop for Restore {
+            fn drop(&mut self) {
+                FROZEN_SCOPE.with(|c| c.set(self.0));
+            }
+        }
+        let _restore = Restore(FROZEN_SCOPE.with(|c| c.replace(self.id)));
+        f()
+    }
+}
+
+impl Default for FrozenWeights {
+    fn default() -> Self {
+        Self::new()
+    }
 }
 
 /// The frozen scope this thread is in, if any.

@@ -62,9 +62,10 @@ pub fn tanh_f32(x: f32) -> f32 {
 
 /// cos(pi y) for f32, as the cosine embeddings use it (`y = i x`): y = n + r with n the nearest
 /// integer and |r| <= 1/2, so cos(pi y) = (-1)^n cos(pi r), a polynomial in r^2 (Taylor to
-/// degree 14; the first term left out is below 1e-10). The argument is reduced exactly, where
-/// libm's `cos(pi * i * x)` first rounds `pi * i * x`; straight-line code, so loops over it
-/// vectorise (libm's `cosf` took 3% of the paper-preset iteration). For |y| < 2^22.
+/// degree 14; the first term left out is below 1e-10). The reduction of y is exact, where libm's
+/// `cos(pi * i * x)` reduces the rounded `pi * i * x`; the rounding of `i * x` itself comes
+/// before either. Straight-line code, so loops over it vectorise (libm's `cosf` took 3% of the
+/// paper-preset iteration). For |y| < 2^22.
 #[inline(always)]
 pub fn cos_pi_f32(y: f32) -> f32 {
     const MAGIC: f32 = 12_582_912.0;

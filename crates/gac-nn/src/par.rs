@@ -4,7 +4,7 @@
 //! the products ran on both cores, the GRU gates, their backward, the cosine embeddings and the
 //! actor's gathers still ran on one and took about a fifth of the time. The rows of such a loop
 //! do not depend on one another, so a part computes exactly the bits the whole loop would: the
-//! results are the same for every thread count (tested here and in tests/bf16.rs).
+//! results are the same for every thread count (tested here and in tests/parallel.rs).
 //!
 //! Two parts go to the AMX helper thread when it is free (as the products' two parts do), so the
 //! one thread that spins between products also takes the loops between them and stays warm.
@@ -49,17 +49,34 @@ pub fn split_rows<T>(buf: &mut [T], row_len: usize, rows: usize, parts: usize) -
 
 /// Runs `f` on every state, in parallel where there are several: the states are the parts' own
 /// data (their row range and the output rows they write), built by the caller with
-/// [`part_rows`] and [`split_rows`]. One state runs here without allocating.
+/// [`part_rows`] and [`split_rows`]. Up to [`INLINE_PARTS`] states need no allocation.
+///
+/// A part may run on another thread, which does not see this thread's settings
+/// ([`kernel::with_threads`], [`kernel::with_precision`], frozen scopes): parts are element-wise
+/// loops and must not call products or `par` themselves.
 pub fn run<S: Send>(states: impl IntoIterator<Item = S>, f: impl Fn(S) + Sync) {
     let mut states = states.into_iter();
     let Some(first) = states.next() else { return };
     let Some(second) = states.next() else { return f(first) };
-    let cells: Vec<Mutex<Option<S>>> = [first, second].into_iter().chain(states).map(|s| Mutex::new(Some(s))).collect();
-    crate::amx::run_parts(cells.len(), &|i| {
-        let state = cells[i].lock().unwrap_or_else(|e| e.into_inner()).take();
+    let inline: [Mutex<Option<S>>; INLINE_PARTS] = std::array::from_fn(|_| Mutex::new(None));
+    let mut overflow = Vec::new();
+    let mut n = 0;
+    for s in [first, second].into_iter().chain(states) {
+        match inline.get(n) {
+            Some(cell) => *cell.lock().unwrap_or_else(|e| e.into_inner()) = Some(s),
+            None => overflow.push(Mutex::new(Some(s))),
+        }
+        n += 1;
+    }
+    crate::amx::run_parts(n, &|i| {
+        let cell = inline.get(i).unwrap_or_else(|| &overflow[i - INLINE_PARTS]);
+        let state = cell.lock().unwrap_or_else(|e| e.into_inner()).take();
         f(state.expect("par::run: every part runs once"))
     });
 }
+
+/// Parts whose states [`run`] keeps on the stack.
+pub const INLINE_PARTS: usize = 8;
 
 /// `f(rows, out_rows)` over the parts of `rows` rows, `out` holding `row_len` values per row:
 /// the common case of a loop with one output.

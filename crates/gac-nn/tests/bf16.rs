@@ -749,7 +749,7 @@ fn frozen_weights_are_packed_once_per_scope_and_never_reused_after_it() {
     let (m, n, k) = (70, 300, 130);
     let x = values(m * k, 61);
     let mut w = values(n * k, 62);
-    let product = |w: &[f32], scope: Option<u64>| {
+    let product = |w: &[f32], scope: Option<&kernel::FrozenWeights>| {
         let mut c = vec![0.0f32; m * n];
         let mut run = || {
             kernel::matmul(
@@ -760,23 +760,44 @@ fn frozen_weights_are_packed_once_per_scope_and_never_reused_after_it() {
             )
         };
         kernel::with_precision(Precision::Bf16, || match scope {
-            Some(s) => kernel::with_frozen_weights(s, run),
+            Some(s) => s.run(run),
             None => run(),
         });
         c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
     };
     let plain = product(&w, None);
-    let scope = kernel::new_frozen_scope();
-    let hits = || gac_nn::amx::FROZEN_HITS.load(Ordering::Relaxed);
-    let before = hits();
-    assert_eq!(product(&w, Some(scope)), plain);
-    assert_eq!(product(&w, Some(scope)), plain);
-    if kernel::bf16_available() {
-        assert!(hits() > before, "the second product must find W packed");
+    {
+        let scope = kernel::FrozenWeights::new();
+        let hits = || gac_nn::amx::FROZEN_HITS.load(Ordering::Relaxed);
+        let before = hits();
+        assert_eq!(product(&w, Some(&scope)), plain);
+        assert_eq!(product(&w, Some(&scope)), plain);
+        if kernel::bf16_available() {
+            assert!(hits() > before, "the second product must find W packed");
+        }
     }
     // Outside any scope nothing is looked up, and a new scope packs W anew.
     w[5] += 1.0;
     let changed = product(&w, None);
     assert_ne!(changed, plain);
-    assert_eq!(product(&w, Some(kernel::new_frozen_scope())), changed);
+    assert_eq!(product(&w, Some(&kernel::FrozenWeights::new())), changed);
+}
+
+#[test]
+fn stepwise_and_panel_packing_give_the_same_bits() {
+    // The two packing orders (STEPWISE_PACKING, switched by the packing bench) write the same
+    // packed tiles, so the products agree bit for bit: a weight gradient (a transposed, b
+    // row-major), a chunked row-major product, both with edges.
+    kernel::set_bf16_parallel_threshold(0);
+    for (m, n, k, ta) in [(300, 401, 2100, true), (70, 301, 2100, false), (33, 45, 700, true)] {
+        let case = Case::new(m, n, k, ta, false, 1, 21, false);
+        let run = |stepwise: bool| {
+            gac_nn::amx::STEPWISE_PACKING.store(stepwise, Ordering::Relaxed);
+            let mut c = vec![0.0f32; m * n];
+            kernel::with_threads(2, || bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false));
+            gac_nn::amx::STEPWISE_PACKING.store(true, Ordering::Relaxed);
+            c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(run(true), run(false), "{m}x{n}x{k} a transposed: {ta}");
+    }
 }

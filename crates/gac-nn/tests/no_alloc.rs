@@ -30,8 +30,12 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
+/// The allocation counter is global: the tests of this binary take turns.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn warm_forward_backward_does_not_allocate() {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // One thread: the product kernels keep per-thread packing buffers, allocated once.
     gac_nn::kernel::set_threads(1);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
@@ -57,4 +61,31 @@ fn warm_forward_backward_does_not_allocate() {
     run(true);
     let after = ALLOCATIONS.load(Ordering::SeqCst);
     assert_eq!(after - before, 0, "warm forward+backward allocated {} times", after - before);
+}
+
+#[test]
+fn warm_split_loops_do_not_allocate() {
+    // Two threads: the element-wise loops split (the second part on the helper thread) with
+    // their parts' states on the stack.
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let (rows, width) = (2000, 300);
+    let mut y: Vec<f32> = test_values(rows * width, 3, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    let mut grad = vec![0.5f32; rows * width];
+    let mut sums = vec![0.0f32; width];
+    let mut copy = vec![0.0f32; rows * width];
+    gac_nn::kernel::with_threads(2, || {
+        assert!(gac_nn::par::parts(rows * width, 1) >= 2, "the loops must split");
+        let mut run = || {
+            Activation::LEAKY.apply(&mut y);
+            Activation::Tanh.backward_in_place(&y, &mut grad);
+            gac_nn::par::add_column_sums(&mut sums, &grad);
+            gac_nn::par::copy(&mut copy, &y);
+        };
+        run();
+        let before = ALLOCATIONS.load(Ordering::SeqCst);
+        run();
+        run();
+        let after = ALLOCATIONS.load(Ordering::SeqCst);
+        assert_eq!(after - before, 0, "warm split loops allocated {} times", after - before);
+    });
 }

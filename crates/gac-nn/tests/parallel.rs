@@ -46,9 +46,12 @@ fn gru_forward_and_backward_do_not_depend_on_the_thread_count() {
             assert_eq!(a, b, "tensor {i} (h0 given: {given_h0}): 1 against 2 threads");
         }
     }
-    // The products here are f32 (not AMX), so only the split loops use the helper thread.
+    // The products here are f32 (not AMX), so only the split loops use the helper thread (the
+    // other tests of this binary split too, so this shows the helper ran, not which test used it).
     #[cfg(target_arch = "x86_64")]
-    assert!(gac_nn::amx::HELPER_CALLS.load(std::sync::atomic::Ordering::Relaxed) > helper_before);
+    if std::env::var("GAC_AMX_FORK").map_or(true, |v| v != "rayon") {
+        assert!(gac_nn::amx::HELPER_CALLS.load(std::sync::atomic::Ordering::Relaxed) > helper_before);
+    }
 }
 
 #[test]
