@@ -47,11 +47,6 @@ fn scatter_add_rows<T: Scalar>(src: &[T], w: usize, row_state: impl Iterator<Ite
     }
 }
 
-/// [`gather_rows`] split over the product threads (rows are copied independently).
-fn gather_rows_par<T: Copy + Send + Sync>(src: &[T], w: usize, row_state: &[usize], dst: &mut [T]) {
-    par::for_rows(dst, w, row_state.len(), w, |rows, out| gather_rows(src, w, row_state[rows].iter().copied(), out));
-}
-
 /// [`scatter_add_rows`] split over the product threads by destination rows when `row_state` is
 /// sorted (the kept candidates come state by state): each destination row then adds its source
 /// rows in the same order as on one thread.
@@ -98,8 +93,10 @@ pub struct SampleScratch<T> {
     c0: Vec<T>,
     p0: Vec<T>,
     gru_first: GruCache<T>,
-    gru: GruCache<T>,
+    gi_own: Vec<T>,
+    gh: Vec<T>,
     h: Vec<T>,
+    h_next: Vec<T>,
     tau_col: Vec<T>,
     cos: Vec<T>,
     t: Vec<T>,
@@ -308,11 +305,12 @@ impl<T: Scalar> AiqnActor<T> {
             let p = buf(&mut sc.p, rows * h);
             self.prev_emb.forward_into(cos, rows, p);
             LEAKY.apply(p);
-            let gi = sc.gru.projection_mut(1, rows, h);
-            gather_rows(&sc.state_proj, g, (0..rows).map(|r| r / per_state), gi);
-            matmul(MatMut::row_major(gi, rows, g), MatRef::row_major(p, rows, h), self.w_prev().t(), true);
-            self.gru.forward_projected_with(&mut sc.gru, 1, rows, Some(&sc.h[..rows * h]), Mode::Infer);
-            sc.h[..rows * h].copy_from_slice(sc.gru.outputs());
+            // gi = state's projection (per state, not gathered into the rows) + p W_prev^T.
+            let gi = buf(&mut sc.gi_own, rows * g);
+            matmul(MatMut::row_major(gi, rows, g), MatRef::row_major(p, rows, h), self.w_prev().t(), false);
+            let h_next = buf(&mut sc.h_next, rows * h);
+            self.gru.step_shared_infer(gi, &sc.state_proj, per_state, rows, &sc.h[..rows * h], &mut sc.gh, h_next);
+            std::mem::swap(&mut sc.h, &mut sc.h_next);
         }
     }
 
@@ -376,17 +374,23 @@ impl<T: Scalar> AiqnActor<T> {
             let p = buf(&mut tr.p, rest * rows * h);
             self.prev_emb.forward_into(cos_prev, rest * rows, p);
             LEAKY.apply(p);
+            // gi = p W_prev^T here; the state's projection is added in the gates.
             let gi = tr.gru_rest.projection_mut(rest, rows, h);
-            for step in gi.chunks_exact_mut(rows * g) {
-                gather_rows_par(&tr.state_proj, g, row_state, step);
-            }
             matmul(
                 MatMut::row_major(gi, rest * rows, g),
                 MatRef::row_major(p, rest * rows, h),
                 self.w_prev().t(),
-                true,
+                false,
             );
-            self.gru.forward_projected_with(&mut tr.gru_rest, rest, rows, Some(&tr.h1_rows[..rows * h]), Mode::Train);
+            self.gru.forward_projected_shared_with(
+                &mut tr.gru_rest,
+                rest,
+                rows,
+                Some(&tr.h1_rows[..rows * h]),
+                Mode::Train,
+                &tr.state_proj,
+                row_state,
+            );
         }
         // Hidden state of every (dimension, candidate), its tau embedding, and the head.
         let gbuf = buf(&mut tr.g, dims * rows * h);

@@ -158,6 +158,13 @@ pub static USE_HELPER: std::sync::atomic::AtomicBool = std::sync::atomic::Atomic
 #[doc(hidden)]
 pub static STEPWISE_PACKING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
+/// Whether the packing converts with the CPU's `vcvtne2ps2bf16` (AVX512-BF16: round to nearest
+/// even in one instruction, subnormal inputs as zero, which `tdpbf16ps` does to them anyway) where
+/// the CPU has it, else with integer arithmetic; tests check both give the same products, benches
+/// compare them in one process.
+#[doc(hidden)]
+pub static HW_CONVERSION: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
 /// How many products found their packed weight in a frozen scope's cache (tests check it moves).
 #[doc(hidden)]
 pub static FROZEN_HITS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
@@ -1241,10 +1248,34 @@ mod imp {
         }
     }
 
+    /// Whether this process packs with `vcvtne2ps2bf16` ([`super::HW_CONVERSION`] and the CPU).
+    fn hw_conversion() -> bool {
+        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        super::HW_CONVERSION.load(Ordering::Relaxed) && *HAS.get_or_init(|| std::is_x86_feature_detected!("avx512bf16"))
+    }
+
+    /// `vcvtne2ps2bf16`: the 16 f32 of `lo` then the 16 of `hi` as 32 bf16 in order.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn convert_two(lo: __m512i, hi: __m512i) -> __m512i {
+        let out: __m512i;
+        // SAFETY: register-only; the caller checked AVX512-BF16 (`hw_conversion`). Intel syntax:
+        // the destination's lower half comes from the last operand.
+        unsafe {
+            asm!("vcvtne2ps2bf16 {0}, {1}, {2}", lateout(zmm_reg) out, in(zmm_reg) hi, in(zmm_reg) lo,
+                options(pure, nomem, nostack, preserves_flags))
+        };
+        out
+    }
+
     /// 32 consecutive f32 (`valid` of them, zeros after) as 32 bf16 in order: one 64-byte row.
     #[inline(always)]
-    unsafe fn row32(p: *const f32, valid: usize) -> __m512i {
+    unsafe fn row32(p: *const f32, valid: usize, hw: bool) -> __m512i {
         unsafe {
+            if hw {
+                let hi = if valid > 16 { load16(p.add(16), valid - 16) } else { _mm512_setzero_si512() };
+                return convert_two(load16(p, valid.min(16)), hi);
+            }
             let lo = round_lanes(load16(p, valid.min(16)));
             let hi = if valid > 16 { round_lanes(load16(p.add(16), valid - 16)) } else { _mm512_setzero_si512() };
             // The upper 16-bit halves of the 32 lanes, in order (word 2t + 1 of lo:hi).
@@ -1258,8 +1289,16 @@ mod imp {
 
     /// 16 pairs `(even[jj], odd[jj])` as bf16 pairs in 32-bit lanes: one row of a B tile.
     #[inline(always)]
-    unsafe fn pairs16(even: __m512i, odd: __m512i) -> __m512i {
+    unsafe fn pairs16(even: __m512i, odd: __m512i, hw: bool) -> __m512i {
         unsafe {
+            if hw {
+                // Words 0..16 are even's, 16..32 odd's: interleave them.
+                let idx = _mm512_set_epi16(
+                    31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4, 19, 3,
+                    18, 2, 17, 1, 16, 0,
+                );
+                return _mm512_permutexvar_epi16(idx, convert_two(even, odd));
+            }
             let e = _mm512_srli_epi32::<16>(round_lanes(even));
             let o = _mm512_and_si512(round_lanes(odd), _mm512_set1_epi32(0xffff_0000u32 as i32));
             _mm512_or_si512(e, o)
@@ -1307,6 +1346,7 @@ mod imp {
 
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     unsafe fn pack_a_avx512(a: MatRef<'_, f32>, r0: usize, k0: usize, ns: usize, ld: usize, out: &mut [u16]) {
+        let hw = hw_conversion();
         let (m, k, rs, cs, data) = (a.rows(), a.cols(), a.row_stride(), a.col_stride(), a.data());
         let dst = out.as_mut_ptr().cast::<__m512i>();
         // SAFETY (whole function): every load starts at an element inside `a` and reads at most
@@ -1329,7 +1369,7 @@ mod imp {
                             }
                             let valid = if r < m { k.saturating_sub(kx).min(32) } else { 0 };
                             let v = if valid > 0 {
-                                row32(data.as_ptr().add(r * rs + kx), valid)
+                                row32(data.as_ptr().add(r * rs + kx), valid, hw)
                             } else {
                                 _mm512_setzero_si512()
                             };
@@ -1366,7 +1406,7 @@ mod imp {
                                 } else {
                                     _mm512_setzero_si512()
                                 };
-                                *row = pairs16(even, odd);
+                                *row = pairs16(even, odd, hw);
                             }
                             transpose16(&mut rows);
                         }
@@ -1395,6 +1435,7 @@ mod imp {
 
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     unsafe fn pack_b_avx512(b: MatRef<'_, f32>, js: std::ops::Range<usize>, steps: usize, out: &mut [u16]) {
+        let hw = hw_conversion();
         let (k, n, rs, data) = (b.rows(), b.cols(), b.row_stride(), b.data());
         if b.col_stride() != 1 || !super::STEPWISE_PACKING.load(Ordering::Relaxed) {
             for (i, j) in js.enumerate() {
@@ -1426,7 +1467,7 @@ mod imp {
                                 _mm512_setzero_si512()
                             }
                         };
-                        _mm512_storeu_si512(dst.add((i * steps + s) * 16 + r), pairs16(row(ke), row(ke + 1)));
+                        _mm512_storeu_si512(dst.add((i * steps + s) * 16 + r), pairs16(row(ke), row(ke + 1), hw));
                     }
                 }
             }
@@ -1435,6 +1476,7 @@ mod imp {
 
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     unsafe fn pack_b_strip_avx512(b: MatRef<'_, f32>, j: usize, steps: usize, out: &mut [u16]) {
+        let hw = hw_conversion();
         let (k, n, rs, cs, data) = (b.rows(), b.cols(), b.row_stride(), b.col_stride(), b.data());
         let n0 = 16 * j;
         let cols = n.saturating_sub(n0).min(16);
@@ -1457,7 +1499,7 @@ mod imp {
                         } else {
                             _mm512_setzero_si512()
                         };
-                        _mm512_storeu_si512(dst.add(s * 16 + r), pairs16(even, odd));
+                        _mm512_storeu_si512(dst.add(s * 16 + r), pairs16(even, odd, hw));
                     }
                 }
             } else if rs == 1 {
@@ -1468,7 +1510,7 @@ mod imp {
                     let valid = k.saturating_sub(kx).min(32);
                     let mut rows = [_mm512_setzero_si512(); 16];
                     for (jj, row) in rows.iter_mut().enumerate().take(cols) {
-                        *row = row32(data.as_ptr().add((n0 + jj) * cs + kx), valid);
+                        *row = row32(data.as_ptr().add((n0 + jj) * cs + kx), valid, hw);
                     }
                     transpose16(&mut rows);
                     for (r, row) in rows.iter().enumerate() {

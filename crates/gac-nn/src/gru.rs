@@ -168,6 +168,43 @@ impl<T: Scalar> Gru<T> {
         h0: Option<&[T]>,
         mode: Mode,
     ) {
+        self.forward_projected_impl(cache, steps, rows, h0, mode, None)
+    }
+
+    /// [`Gru::forward_projected_with`] where row `b`'s input projection at every step is the
+    /// cache's plus `shared[row_state[b]]` (`shared` `[groups, 3H]`): the state's share of the
+    /// autoregressive actor's projection, added in the gates instead of gathered into every row
+    /// and step. The gradient with respect to `shared[s]` is the sum of the projection gradient's
+    /// rows of group `s` ([`GruCache::projection_grad`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_projected_shared_with(
+        &self,
+        cache: &mut GruCache<T>,
+        steps: usize,
+        rows: usize,
+        h0: Option<&[T]>,
+        mode: Mode,
+        shared: &[T],
+        row_state: &[usize],
+    ) {
+        let g = 3 * self.hidden;
+        assert!(row_state.len() >= rows, "GRU: {} row groups for {rows} rows", row_state.len());
+        assert!(
+            row_state[..rows].iter().all(|&s| (s + 1) * g <= shared.len()),
+            "GRU: a row's group lies past the shared projections"
+        );
+        self.forward_projected_impl(cache, steps, rows, h0, mode, Some((shared, &row_state[..rows])))
+    }
+
+    fn forward_projected_impl(
+        &self,
+        cache: &mut GruCache<T>,
+        steps: usize,
+        rows: usize,
+        h0: Option<&[T]>,
+        mode: Mode,
+        shared: Option<(&[T], &[usize])>,
+    ) {
         let hd = self.hidden;
         let (bh, g) = (rows * hd, 3 * hd);
         let c = cache;
@@ -222,8 +259,55 @@ impl<T: Scalar> Gru<T> {
                 .enumerate()
                 .map(|(i, ((((r, z), n), ghn), hn))| (par::part_rows(rows, parts, i), [r, z, n, ghn, hn]));
             let keep = c.cached;
-            par::run(states, |(range, out)| gate_rows(hd, range, gi_t, gh, h_prev, out, keep));
+            par::run(states, |(range, out)| gate_rows(hd, range, gi_t, shared, gh, h_prev, out, keep));
         }
+    }
+
+    /// One inference step of `rows` sequences whose input projection has a part shared by
+    /// groups of `per` consecutive rows: `gi[b] = gi_own[b] + gi_shared[b / per]` (`gi_own`
+    /// `[rows, 3H]`, `gi_shared` `[rows / per, 3H]`, `b_ih` already in one of them). Writes
+    /// h' (`[rows, H]`) into `h_next` from `h_prev` and keeps `gh` in `gh_buf`; nothing is
+    /// cached. The autoregressive sampler's steps: the shared part is the state's projection,
+    /// which a gather into every row would write and read once more (measured in BENCHMARKS.md).
+    #[allow(clippy::too_many_arguments)]
+    pub fn step_shared_infer(
+        &self,
+        gi_own: &[T],
+        gi_shared: &[T],
+        per: usize,
+        rows: usize,
+        h_prev: &[T],
+        gh_buf: &mut Vec<T>,
+        h_next: &mut [T],
+    ) {
+        let hd = self.hidden;
+        let (bh, g) = (rows * hd, 3 * hd);
+        assert!(per > 0 && rows.is_multiple_of(per), "GRU shared step: {rows} rows in groups of {per}");
+        assert!(
+            gi_own.len() >= rows * g && gi_shared.len() >= rows / per * g,
+            "GRU shared step: projections for {rows} rows missing"
+        );
+        assert!(h_prev.len() >= bh && h_next.len() >= bh, "GRU shared step: h holds too few values");
+        ensure_len(gh_buf, rows * g);
+        let gh = &mut gh_buf[..rows * g];
+        matmul_bias(
+            MatMut::row_major(gh, rows, g),
+            MatRef::row_major(&h_prev[..bh], rows, hd),
+            MatRef::row_major(&self.weight_hh.value, g, hd).t(),
+            &self.bias_hh.value,
+        );
+        let gh = &gh_buf[..rows * g];
+        let parts = par::parts(rows, 12 * hd);
+        let states = par::split_rows(&mut h_next[..bh], hd, rows, parts)
+            .enumerate()
+            .map(|(i, hn)| (par::part_rows(rows, parts, i), hn));
+        par::run(states, |(range, hn)| {
+            for (i, b) in range.enumerate() {
+                let (own, shared, ghb) =
+                    (&gi_own[b * g..(b + 1) * g], &gi_shared[b / per * g..(b / per + 1) * g], &gh[b * g..(b + 1) * g]);
+                gate_row_infer_shared(own, shared, ghb, &h_prev[b * hd..(b + 1) * hd], &mut hn[i * hd..(i + 1) * hd]);
+            }
+        });
     }
 
     /// Backpropagation through time for the last training-mode [`Gru::forward`].
@@ -386,11 +470,14 @@ fn gate_grad_rows<T: Scalar>(
     }
 }
 
-/// The gates of rows `range` of one step; `out` holds those rows of r, z, n, gh_n and h'.
+/// The gates of rows `range` of one step; `out` holds those rows of r, z, n, gh_n and h'. With
+/// `shared`, row `b`'s projection is `gi[b] + shared.0[shared.1[b]]`.
+#[allow(clippy::too_many_arguments)]
 fn gate_rows<T: Scalar>(
     hd: usize,
     range: std::ops::Range<usize>,
     gi: &[T],
+    shared: Option<(&[T], &[usize])>,
     gh: &[T],
     h_prev: &[T],
     out: [&mut [T]; 5],
@@ -399,12 +486,23 @@ fn gate_rows<T: Scalar>(
     let g = 3 * hd;
     let [rs, zs, ns, ghns, hn] = out;
     for (i, b) in range.enumerate() {
+        let o = i * hd..(i + 1) * hd;
+        let hp = &h_prev[b * hd..(b + 1) * hd];
+        if let Some((sh, row_state)) = shared {
+            let (own, ghb) = (&gi[b * g..(b + 1) * g], &gh[b * g..(b + 1) * g]);
+            let sh = &sh[row_state[b] * g..(row_state[b] + 1) * g];
+            if keep_gates {
+                let keep = [&mut rs[o.clone()], &mut zs[o.clone()], &mut ns[o.clone()], &mut ghns[o.clone()]];
+                gate_row_shared(own, sh, ghb, hp, keep, &mut hn[o]);
+            } else {
+                gate_row_infer_shared(own, sh, ghb, hp, &mut hn[o]);
+            }
+            continue;
+        }
         let (gi_r, rest) = gi[b * g..(b + 1) * g].split_at(hd);
         let (gi_z, gi_n) = rest.split_at(hd);
         let (gh_r, rest) = gh[b * g..(b + 1) * g].split_at(hd);
         let (gh_z, gh_n) = rest.split_at(hd);
-        let o = i * hd..(i + 1) * hd;
-        let hp = &h_prev[b * hd..(b + 1) * hd];
         if !keep_gates {
             gate_row_infer(gi_r, gi_z, gi_n, gh_r, gh_z, gh_n, hp, &mut hn[o]);
             continue;
@@ -450,6 +548,51 @@ fn gate_row_infer<T: Scalar>(
         let z = (gi_z[j] + gh_z[j]).sigmoid();
         let n = (gi_n[j] + r * gh_n[j]).tanh_act();
         hn[j] = (T::one() - z) * n + z * hp[j];
+    }
+}
+
+/// [`gate_row_infer`] with the input projection in two parts, `own + shared` (3H values each,
+/// as `gh`).
+#[inline(never)]
+fn gate_row_infer_shared<T: Scalar>(own: &[T], shared: &[T], gh: &[T], hp: &[T], hn: &mut [T]) {
+    let hd = hp.len();
+    let (own_r, rest) = own[..3 * hd].split_at(hd);
+    let (own_z, own_n) = rest.split_at(hd);
+    let (sh_r, rest) = shared[..3 * hd].split_at(hd);
+    let (sh_z, sh_n) = rest.split_at(hd);
+    let (gh_r, rest) = gh[..3 * hd].split_at(hd);
+    let (gh_z, gh_n) = rest.split_at(hd);
+    let hn = &mut hn[..hd];
+    for j in 0..hd {
+        let r = (own_r[j] + sh_r[j] + gh_r[j]).sigmoid();
+        let z = (own_z[j] + sh_z[j] + gh_z[j]).sigmoid();
+        let n = (own_n[j] + sh_n[j] + r * gh_n[j]).tanh_act();
+        hn[j] = (T::one() - z) * n + z * hp[j];
+    }
+}
+
+/// [`gate_row`] with the input projection in two parts, `own + shared` (the arithmetic of
+/// [`gate_row_infer_shared`]).
+#[inline(never)]
+fn gate_row_shared<T: Scalar>(own: &[T], shared: &[T], gh: &[T], hp: &[T], keep: [&mut [T]; 4], hn: &mut [T]) {
+    let hd = hp.len();
+    let (own_r, rest) = own[..3 * hd].split_at(hd);
+    let (own_z, own_n) = rest.split_at(hd);
+    let (sh_r, rest) = shared[..3 * hd].split_at(hd);
+    let (sh_z, sh_n) = rest.split_at(hd);
+    let (gh_r, rest) = gh[..3 * hd].split_at(hd);
+    let (gh_z, gh_n) = rest.split_at(hd);
+    let [rs, zs, ns, ghns] = keep;
+    let (rs, zs, ns, ghns, hn) = (&mut rs[..hd], &mut zs[..hd], &mut ns[..hd], &mut ghns[..hd], &mut hn[..hd]);
+    for j in 0..hd {
+        let r = (own_r[j] + sh_r[j] + gh_r[j]).sigmoid();
+        let z = (own_z[j] + sh_z[j] + gh_z[j]).sigmoid();
+        let n = (own_n[j] + sh_n[j] + r * gh_n[j]).tanh_act();
+        hn[j] = (T::one() - z) * n + z * hp[j];
+        rs[j] = r;
+        zs[j] = z;
+        ns[j] = n;
+        ghns[j] = gh_n[j];
     }
 }
 

@@ -801,3 +801,36 @@ fn stepwise_and_panel_packing_give_the_same_bits() {
         assert_eq!(run(true), run(false), "{m}x{n}x{k} a transposed: {ta}");
     }
 }
+
+#[test]
+fn hardware_and_integer_conversion_give_the_same_bits() {
+    // The packing converts with vcvtne2ps2bf16 where the CPU has AVX512-BF16, else with integer
+    // arithmetic (HW_CONVERSION switches): both round to nearest even, so every packing path (a
+    // row-major and transposed, b row-major and transposed, edges, chunked k) gives the same
+    // products. A third of the values are exact ties, where a rounding mistake shows.
+    kernel::set_bf16_parallel_threshold(0);
+    let ties = |v: &mut Vec<f32>| {
+        for x in v.iter_mut().step_by(3) {
+            *x = f32::from_bits((x.to_bits() & 0xffff_0000) | 0x8000);
+        }
+    };
+    for (m, n, k, ta, tb) in [
+        (64, 48, 96, false, false),
+        (33, 45, 700, false, true),
+        (70, 301, 2100, false, false),
+        (300, 401, 2100, true, false),
+        (47, 31, 129, true, true),
+    ] {
+        let mut case = Case::new(m, n, k, ta, tb, 3, 31, false);
+        ties(&mut case.a_store);
+        ties(&mut case.b_store);
+        let run = |hw: bool| {
+            gac_nn::amx::HW_CONVERSION.store(hw, Ordering::Relaxed);
+            let mut c = vec![0.0f32; m * n];
+            kernel::with_threads(2, || bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false));
+            gac_nn::amx::HW_CONVERSION.store(true, Ordering::Relaxed);
+            c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(run(true), run(false), "{m}x{n}x{k} ta={ta} tb={tb}");
+    }
+}
