@@ -13,7 +13,7 @@
 //! depends on the state alone) are computed once per state and broadcast to that state's rows,
 //! instead of once per sample. `tests/actor_savings.rs` shows equality with the plain computation.
 
-use gac_nn::kernel::{matmul, MatMut, MatRef};
+use gac_nn::kernel::{matmul, matmul_tn_column_sums, MatMut, MatRef};
 use gac_nn::par::{self, add_column_sums};
 use gac_nn::param::{Module, Param};
 use gac_nn::{Activation, CosineEmbedding, Gru, GruCache, Linear, Mlp, MlpScratch, Mode, Scalar};
@@ -471,13 +471,14 @@ impl<T: Scalar> AiqnActor<T> {
             }
             // Previous-action block of W_ih, b_ih, and the previous-action embedding.
             let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);
-            matmul(
+            matmul_tn_column_sums(
                 w_prev_grad,
-                MatRef::row_major(dgi, rest * rows, g).t(),
+                dgi,
+                rest * rows,
                 MatRef::row_major(&tr.p[..rest * rows * h], rest * rows, h),
                 true,
+                &mut self.gru.bias_ih.grad,
             );
-            add_column_sums(&mut self.gru.bias_ih.grad, dgi);
             let dp = buf(&mut tr.dp, rest * rows * h);
             let w_prev = MatRef::row_major(&self.gru.weight_ih.value, g, 2 * h).cols_range(h, h);
             matmul(MatMut::row_major(dp, rest * rows, h), MatRef::row_major(dgi, rest * rows, g), w_prev, false);

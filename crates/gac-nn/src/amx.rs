@@ -378,6 +378,10 @@ mod imp {
         /// `c = a b + bias` (the bias added to every row, `n` values; `accumulate` is false):
         /// the first chunk of k starts its C tiles from the bias instead of from zero.
         bias: Option<&'a [f32]>,
+        /// `sums[i] += sum over k of a[i][k]` as well (m values, `a` with unit row stride: the
+        /// weight gradients' d^T, whose row sums are the bias gradients), from the f32 values
+        /// the packing loads anyway, in k order.
+        a_sums: Option<OutPtr>,
     }
 
     /// `c (+)= a * b`, or `c = a * b + bias` with `bias` (then `accumulate` is false), on AMX;
@@ -389,8 +393,14 @@ mod imp {
         b: MatRef<'_, f32>,
         accumulate: bool,
         bias: Option<&[f32]>,
+        a_sums: Option<&mut [f32]>,
         threads: usize,
     ) {
+        assert!(
+            a_sums.as_ref().is_none_or(|v| v.len() == c.rows() && a.row_stride() == 1),
+            "a_sums: one value per row of a transposed a"
+        );
+        let a_sums = a_sums.map(|v| OutPtr(v.as_mut_ptr()));
         // The stride-0 tile loads of the bias read 32 values from every full block's column.
         assert!(bias.is_none_or(|v| v.len() == c.cols() && !accumulate), "bias: one value per column");
         let (m, n, k) = (c.rows(), c.cols(), a.cols());
@@ -414,7 +424,10 @@ mod imp {
             if let Some(packed) = cached {
                 super::FROZEN_HITS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 run_plan(
-                    &Plan { b_pack: &packed, ..plan_for(&mut c, a, m, n, steps, chunk_steps, accumulate, bias) },
+                    &Plan {
+                        b_pack: &packed,
+                        ..plan_for(&mut c, a, m, n, steps, chunk_steps, accumulate, bias, a_sums)
+                    },
                     threads,
                 );
                 FROZEN.with(|f| {
@@ -461,7 +474,10 @@ mod imp {
             }
         }
 
-        run_plan(&Plan { b_pack: &b_pack, ..plan_for(&mut c, a, m, n, steps, chunk_steps, accumulate, bias) }, threads);
+        run_plan(
+            &Plan { b_pack: &b_pack, ..plan_for(&mut c, a, m, n, steps, chunk_steps, accumulate, bias, a_sums) },
+            threads,
+        );
         match frozen {
             Some((scope, key)) => FROZEN.with(|f| {
                 let mut f = f.borrow_mut();
@@ -487,6 +503,7 @@ mod imp {
         chunk_steps: usize,
         accumulate: bool,
         bias: Option<&'a [f32]>,
+        a_sums: Option<OutPtr>,
     ) -> Plan<'a> {
         Plan {
             a,
@@ -501,6 +518,7 @@ mod imp {
             b_pack: &[],
             a_pre: None,
             bias,
+            a_sums,
         }
     }
 
@@ -761,6 +779,7 @@ mod imp {
                         ns,
                         ns,
                         &mut a_pack[(mb * 2 * steps + 2 * s0) * TILE..][..2 * ns * TILE],
+                        None,
                     );
                     s0 += ns;
                 }
@@ -865,6 +884,7 @@ mod imp {
                 b_pack: &self.b_pack,
                 a_pre: Some(&self.a_pack),
                 bias: None,
+                a_sums: None,
             }
         }
     }
@@ -988,6 +1008,10 @@ mod imp {
             && plan.a.row_stride() == 1
             && plan.a.col_stride() != 1
             && super::STEPWISE_PACKING.load(Ordering::Relaxed);
+        assert!(plan.a_sums.is_none() || plan.a_pre.is_none(), "a_sums needs the packing to read a");
+        // Each row block is packed by one worker only when the partition is by rows (cols is
+        // then all of them); with a partition by columns the first column part sums.
+        let sums = plan.a_sums.as_ref().filter(|_| cols.start == 0).map(|p| p.get());
         let panel_len = 2 * plan.chunk_steps * TILE;
         // The group's panels packed at once stay within A_STEP_BUDGET (a narrow output would
         // otherwise make a group of hundreds of panels).
@@ -1012,7 +1036,7 @@ mod imp {
                     for s in 0..ns {
                         for mb in g0..g1 {
                             let panel = &mut a_pack[(mb - g0) * panel_len..][..2 * ns * TILE];
-                            pack_a(plan.a, mb * 32, (s0 + s) * 32, 1, ns, &mut panel[s * TILE..]);
+                            pack_a(plan.a, mb * 32, (s0 + s) * 32, 1, ns, &mut panel[s * TILE..], sums);
                         }
                     }
                 }
@@ -1021,7 +1045,7 @@ mod imp {
                         Some(pre) => &pre[(mb * 2 * plan.steps + 2 * s0) * TILE..][..2 * ns * TILE],
                         None if by_steps => &a_pack[(mb - g0) * panel_len..][..2 * ns * TILE],
                         None => {
-                            pack_a(plan.a, mb * 32, s0 * 32, ns, ns, &mut a_pack[..2 * ns * TILE]);
+                            pack_a(plan.a, mb * 32, s0 * 32, ns, ns, &mut a_pack[..2 * ns * TILE], sums);
                             &a_pack[..2 * ns * TILE]
                         }
                     };
@@ -1206,11 +1230,15 @@ mod imp {
     /// the second row tile `ld` tiles after the first:
     /// `out[(rt * ld + s) * 512 + i * 32 + kk] = a[r0 + 16 rt + i][k0 + 32 s + kk]`, zero outside
     /// a. A whole panel is `ld = ns`; one step of a panel of `ld` steps is `ns = 1`.
-    fn pack_a(a: MatRef<'_, f32>, r0: usize, k0: usize, ns: usize, ld: usize, out: &mut [u16]) {
+    /// With `sums` (a pointer to a's m row sums; a with unit row stride), also adds the f32
+    /// values of rows `r0..r0 + 32`, steps `k0 / 32..k0 / 32 + ns`, to their sums in k order.
+    fn pack_a(a: MatRef<'_, f32>, r0: usize, k0: usize, ns: usize, ld: usize, out: &mut [u16], sums: Option<*mut f32>) {
         assert!(ns <= ld && out.len() >= (ld + ns) * TILE);
+        assert!(sums.is_none() || (a.row_stride() == 1 && a.col_stride() != 1), "row sums of a transposed a only");
         // SAFETY: AVX-512F/BW were detected in `available()`, which the caller checked; `out`
-        // holds the tiles written (the last at (ld + ns - 1) * 512).
-        unsafe { pack_a_avx512(a, r0, k0, ns, ld, out) }
+        // holds the tiles written (the last at (ld + ns - 1) * 512); `sums` holds a.rows()
+        // values, and only the worker that packs these rows adds to them.
+        unsafe { pack_a_avx512(a, r0, k0, ns, ld, out, sums) }
     }
 
     /// Packs the 16-column strips `js` of `b` (strip j: columns `16 j..16 j + 16`) over all
@@ -1345,7 +1373,15 @@ mod imp {
     }
 
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    unsafe fn pack_a_avx512(a: MatRef<'_, f32>, r0: usize, k0: usize, ns: usize, ld: usize, out: &mut [u16]) {
+    unsafe fn pack_a_avx512(
+        a: MatRef<'_, f32>,
+        r0: usize,
+        k0: usize,
+        ns: usize,
+        ld: usize,
+        out: &mut [u16],
+        sums: Option<*mut f32>,
+    ) {
         let hw = hw_conversion();
         let (m, k, rs, cs, data) = (a.rows(), a.cols(), a.row_stride(), a.col_stride(), a.data());
         let dst = out.as_mut_ptr().cast::<__m512i>();
@@ -1387,6 +1423,12 @@ mod imp {
                 for rt in 0..2 {
                     let c0 = r0 + 16 * rt;
                     let cols = m.saturating_sub(c0).min(16);
+                    let lanes = if cols >= 16 { u16::MAX } else { ((1u32 << cols) - 1) as u16 };
+                    let sum_ptr = sums.filter(|_| cols > 0).map(|p| p.add(c0));
+                    let mut acc = match sum_ptr {
+                        Some(p) => _mm512_maskz_loadu_ps(lanes, p),
+                        None => _mm512_setzero_ps(),
+                    };
                     for s in 0..ns {
                         let mut rows = [_mm512_setzero_si512(); 16];
                         if cols > 0 {
@@ -1406,6 +1448,15 @@ mod imp {
                                 } else {
                                     _mm512_setzero_si512()
                                 };
+                                if sum_ptr.is_some() {
+                                    // Row by row, as `par::add_column_sums` adds them.
+                                    if ke < k {
+                                        acc = _mm512_add_ps(acc, _mm512_castsi512_ps(even));
+                                    }
+                                    if ke + 1 < k {
+                                        acc = _mm512_add_ps(acc, _mm512_castsi512_ps(odd));
+                                    }
+                                }
                                 *row = pairs16(even, odd, hw);
                             }
                             transpose16(&mut rows);
@@ -1413,6 +1464,9 @@ mod imp {
                         for (i, row) in rows.iter().enumerate() {
                             _mm512_storeu_si512(dst.add((rt * ld + s) * 16 + i), *row);
                         }
+                    }
+                    if let Some(p) = sum_ptr {
+                        _mm512_mask_storeu_ps(p, lanes, acc);
                     }
                 }
             } else {
@@ -1551,6 +1605,7 @@ pub(crate) fn matmul(
     _b: crate::kernel::MatRef<'_, f32>,
     _accumulate: bool,
     _bias: Option<&[f32]>,
+    _a_sums: Option<&mut [f32]>,
     _threads: usize,
 ) {
     unreachable!("the AMX kernel exists only on x86_64")

@@ -15,7 +15,7 @@
 
 use rand::Rng;
 
-use crate::kernel::{matmul, matmul_bias, MatMut, MatRef};
+use crate::kernel::{matmul, matmul_bias, matmul_tn_column_sums, MatMut, MatRef};
 use crate::par;
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
@@ -324,13 +324,14 @@ impl<T: Scalar> Gru<T> {
         let (i, g) = (self.input_size, 3 * self.hidden);
         let dgi = &cache.dgi[..len * g];
         let x = &cache.input[..len * i];
-        matmul(
+        matmul_tn_column_sums(
             MatMut::row_major(&mut self.weight_ih.grad, g, i),
-            MatRef::row_major(dgi, len, g).t(),
+            dgi,
+            len,
             MatRef::row_major(x, len, i),
             true,
+            &mut self.bias_ih.grad,
         );
-        par::add_column_sums(&mut self.bias_ih.grad, dgi);
         if let Some(dx) = dx {
             matmul(
                 MatMut::row_major(&mut dx[..len * i], len, i),
@@ -408,18 +409,23 @@ impl<T: Scalar> Gru<T> {
             }
             dh0[..bh].copy_from_slice(&c.dh[..bh]);
         }
-        // dW_hh += sum_t dgh_t^T h_{t-1}, one product; the h0 = 0 block contributes nothing.
+        // dW_hh += sum_t dgh_t^T h_{t-1}, one product, and b_hh's gradient (all steps, row
+        // by row) summed with it; the h0 = 0 block adds nothing to dW_hh, only to b_hh, first.
         let first = if c.h0_zero { 1 } else { 0 };
+        if first == 1 {
+            par::add_column_sums(&mut self.bias_hh.grad, &c.dgh[..rows * g]);
+        }
         if steps > first {
             let n_rows = (steps - first) * rows;
-            matmul(
+            matmul_tn_column_sums(
                 MatMut::row_major(&mut self.weight_hh.grad, g, hd),
-                MatRef::row_major(&c.dgh[first * rows * g..steps * rows * g], n_rows, g).t(),
+                &c.dgh[first * rows * g..steps * rows * g],
+                n_rows,
                 MatRef::row_major(&c.h[first * bh..steps * bh], n_rows, hd),
                 true,
+                &mut self.bias_hh.grad,
             );
         }
-        par::add_column_sums(&mut self.bias_hh.grad, &c.dgh[..steps * rows * g]);
     }
 }
 

@@ -407,14 +407,21 @@ pub fn matmul_bf16(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, a
 }
 
 fn run_amx(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
-    run_amx_with(c, a, b, accumulate, None)
+    run_amx_with(c, a, b, accumulate, None, None)
 }
 
-fn run_amx_with(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool, bias: Option<&[f32]>) {
+fn run_amx_with(
+    c: MatMut<'_, f32>,
+    a: MatRef<'_, f32>,
+    b: MatRef<'_, f32>,
+    accumulate: bool,
+    bias: Option<&[f32]>,
+    a_sums: Option<&mut [f32]>,
+) {
     let threads =
         if work(c.rows, c.cols, a.cols) < BF16_PARALLEL_THRESHOLD.load(Ordering::Relaxed) { 1 } else { threads() };
     BF16_CALLS.fetch_add(1, Ordering::Relaxed);
-    crate::amx::matmul(c, a, b, accumulate, bias, threads)
+    crate::amx::matmul(c, a, b, accumulate, bias, a_sums, threads)
 }
 
 static FROZEN_SCOPES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
@@ -504,6 +511,57 @@ fn fill_rows<T: Copy>(c: &mut MatMut<'_, T>, bias: &[T]) {
     }
 }
 
+/// A layer's weight gradient and bias gradient from one read of `d`: `c (+)= d^T x` and
+/// `sums[j] += sum over r of d[r][j]` (`d` row-major `rows x m`, `x` `rows x n`, `c` `m x n`,
+/// `sums` m values). The sums are added row by row, as [`crate::par::add_column_sums`] adds them,
+/// so they are its bits; on AMX the packing of `d^T`, which reads all of `d`, adds them as it goes
+/// (BENCHMARKS.md, session 5: the bias sums were a pass of their own, 3.9% of the iteration).
+#[track_caller]
+pub fn matmul_tn_column_sums<T: Scalar>(
+    c: MatMut<'_, T>,
+    d: &[T],
+    rows: usize,
+    x: MatRef<'_, T>,
+    accumulate: bool,
+    sums: &mut [T],
+) {
+    let m = sums.len();
+    assert!(d.len() >= rows * m, "matmul_tn_column_sums: d holds {} values, need {rows}x{m}", d.len());
+    let d = &d[..rows * m];
+    let a = MatRef::row_major(d, rows, m).t();
+    check_shapes(&c, &a, &x);
+    T::tn_column_sums_dispatch(c, a, x, accumulate, sums, d)
+}
+
+/// The portable [`matmul_tn_column_sums`]: the product, then the column sums.
+pub(crate) fn matmul_tn_column_sums_by_pass<T: Scalar>(
+    c: MatMut<'_, T>,
+    a: MatRef<'_, T>,
+    x: MatRef<'_, T>,
+    accumulate: bool,
+    sums: &mut [T],
+    d: &[T],
+) {
+    matmul(c, a, x, accumulate);
+    crate::par::add_column_sums(sums, d);
+}
+
+pub(crate) fn matmul_tn_column_sums_f32(
+    c: MatMut<'_, f32>,
+    a: MatRef<'_, f32>,
+    x: MatRef<'_, f32>,
+    accumulate: bool,
+    sums: &mut [f32],
+    d: &[f32],
+) {
+    // A single column of d (m = 1) makes d^T a contiguous row, which the packing reads as a
+    // row-major a, without the sums.
+    if c.rows > 1 && c.cols > 0 && a.cols > 0 && uses_bf16(c.rows, c.cols, a.cols) {
+        return run_amx_with(c, a, x, accumulate, None, Some(sums));
+    }
+    matmul_tn_column_sums_by_pass(c, a, x, accumulate, sums, d)
+}
+
 /// The portable `matmul_bias`: the bias copied into the rows, then `c += a b`.
 pub(crate) fn matmul_bias_by_rows<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<'_, T>, bias: &[T]) {
     let mut c = c;
@@ -513,7 +571,7 @@ pub(crate) fn matmul_bias_by_rows<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>,
 
 pub(crate) fn matmul_bias_f32(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, bias: &[f32]) {
     if uses_bf16(c.rows, c.cols, a.cols) {
-        return run_amx_with(c, a, b, false, Some(bias));
+        return run_amx_with(c, a, b, false, Some(bias), None);
     }
     matmul_bias_by_rows(c, a, b, bias)
 }

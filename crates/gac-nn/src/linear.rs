@@ -2,7 +2,7 @@
 
 use rand::Rng;
 
-use crate::kernel::{matmul, matmul_bias, MatMut, MatRef};
+use crate::kernel::{matmul, matmul_bias, matmul_tn_column_sums, MatMut, MatRef};
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
 use crate::{ensure_len, Mode};
@@ -83,13 +83,15 @@ impl<T: Scalar> Linear<T> {
         let (i, o) = (self.in_features, self.out_features);
         assert!(dy.len() >= rows * o && x.len() >= rows * i, "Linear {}: backward buffers too small", self.weight.name);
         let dy = &dy[..rows * o];
-        matmul(
+        // dW += dy^T x and db += the column sums of dy, from one read of dy.
+        matmul_tn_column_sums(
             MatMut::row_major(&mut self.weight.grad, o, i),
-            MatRef::row_major(dy, rows, o).t(),
+            dy,
+            rows,
             MatRef::row_major(&x[..rows * i], rows, i),
             true,
+            &mut self.bias.grad,
         );
-        crate::par::add_column_sums(&mut self.bias.grad, dy);
         if let Some(dx) = dx {
             assert!(dx.len() >= rows * i, "Linear {}: dx buffer too small", self.weight.name);
             matmul(

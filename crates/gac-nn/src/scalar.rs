@@ -33,6 +33,18 @@ pub trait Scalar:
     fn matmul_bias_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, bias: &[Self]) {
         crate::kernel::matmul_bias_by_rows(c, a, b, bias)
     }
+    /// `c (+)= a x` with `a = d^T` and `sums += column sums of d`; see
+    /// [`crate::kernel::matmul_tn_column_sums`].
+    fn tn_column_sums_dispatch(
+        c: MatMut<'_, Self>,
+        a: MatRef<'_, Self>,
+        x: MatRef<'_, Self>,
+        accumulate: bool,
+        sums: &mut [Self],
+        d: &[Self],
+    ) {
+        crate::kernel::matmul_tn_column_sums_by_pass(c, a, x, accumulate, sums, d)
+    }
 }
 
 impl Scalar for f32 {
@@ -63,6 +75,16 @@ impl Scalar for f32 {
     }
     fn matmul_bias_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, bias: &[Self]) {
         crate::kernel::matmul_bias_f32(c, a, b, bias)
+    }
+    fn tn_column_sums_dispatch(
+        c: MatMut<'_, Self>,
+        a: MatRef<'_, Self>,
+        x: MatRef<'_, Self>,
+        accumulate: bool,
+        sums: &mut [Self],
+        d: &[Self],
+    ) {
+        crate::kernel::matmul_tn_column_sums_f32(c, a, x, accumulate, sums, d)
     }
 }
 

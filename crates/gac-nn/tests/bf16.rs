@@ -834,3 +834,53 @@ fn hardware_and_integer_conversion_give_the_same_bits() {
         assert_eq!(run(true), run(false), "{m}x{n}x{k} ta={ta} tb={tb}");
     }
 }
+
+#[test]
+fn weight_gradient_with_bias_sums_gives_the_bits_of_product_then_sums() {
+    // matmul_tn_column_sums adds the column sums of d while AMX packs d^T: the product's bits
+    // are those of the plain product and the sums' bits those of par::add_column_sums, for
+    // chunked and unchunked k, edges in m and k, both packing orders, 1 and 2 threads (by rows
+    // and, for a narrow m, by columns), in bf16 and in f32.
+    kernel::set_bf16_parallel_threshold(0);
+    for (rows, m, n) in [(2100, 300, 401), (700, 33, 45), (4096, 45, 800), (63, 400, 64), (50, 16, 20)] {
+        let d = values(rows * m, 41);
+        let x = values(rows * n, 42);
+        let start_c = values(m * n, 43);
+        let start_sums = values(m, 44);
+        for precision in [Precision::Bf16, Precision::F32] {
+            for threads in [1, 2] {
+                for stepwise in [true, false] {
+                    let what = format!("{rows}x{m}x{n} {precision:?} {threads}t stepwise {stepwise}");
+                    gac_nn::amx::STEPWISE_PACKING.store(stepwise, Ordering::Relaxed);
+                    let (fused_c, fused_sums, plain_c, plain_sums) = kernel::with_precision(precision, || {
+                        kernel::with_threads(threads, || {
+                            let (mut c, mut sums) = (start_c.clone(), start_sums.clone());
+                            kernel::matmul_tn_column_sums(
+                                MatMut::row_major(&mut c, m, n),
+                                &d,
+                                rows,
+                                MatRef::row_major(&x, rows, n),
+                                true,
+                                &mut sums,
+                            );
+                            let (mut c2, mut sums2) = (start_c.clone(), start_sums.clone());
+                            kernel::matmul(
+                                MatMut::row_major(&mut c2, m, n),
+                                MatRef::row_major(&d, rows, m).t(),
+                                MatRef::row_major(&x, rows, n),
+                                true,
+                            );
+                            gac_nn::par::add_column_sums(&mut sums2, &d);
+                            (c, sums, c2, sums2)
+                        })
+                    });
+                    gac_nn::amx::STEPWISE_PACKING.store(true, Ordering::Relaxed);
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&fused_c), bits(&plain_c), "{what}: product");
+                    assert_eq!(bits(&fused_sums), bits(&plain_sums), "{what}: sums");
+                    assert!(fused_sums.iter().zip(&start_sums).all(|(a, b)| a != b), "{what}: sums moved");
+                }
+            }
+        }
+    }
+}
