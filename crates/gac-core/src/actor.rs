@@ -13,7 +13,7 @@
 //! depends on the state alone) are computed once per state and broadcast to that state's rows,
 //! instead of once per sample. `tests/actor_savings.rs` shows equality with the plain computation.
 
-use gac_nn::kernel::{matmul, matmul_tn_column_sums, MatMut, MatRef};
+use gac_nn::kernel::{matmul, matmul_bias, matmul_tn_column_sums, MatMut, MatRef};
 use gac_nn::par::{self, add_column_sums};
 use gac_nn::param::{Module, Param};
 use gac_nn::{Activation, CosineEmbedding, Gru, GruCache, Linear, Mlp, MlpScratch, Mode, Scalar};
@@ -234,10 +234,12 @@ impl<T: Scalar> AiqnActor<T> {
         self.state_emb.forward_into(states, n, s);
         LEAKY.apply(s);
         let proj = buf(proj, n * g);
-        for row in proj.chunks_exact_mut(g) {
-            row.copy_from_slice(&self.gru.bias_ih.value);
-        }
-        matmul(MatMut::row_major(proj, n, g), MatRef::row_major(s, n, h), self.w_state().t(), true);
+        matmul_bias(
+            MatMut::row_major(proj, n, g),
+            MatRef::row_major(s, n, h),
+            self.w_state().t(),
+            &self.gru.bias_ih.value,
+        );
         // The first coordinate's previous action is 0.
         let cos0 = buf(cos0, self.n_cos);
         self.cos.forward_into(&[self.prev_input(T::zero())], cos0);
@@ -496,7 +498,8 @@ impl<T: Scalar> AiqnActor<T> {
         let dgi0_sum = buf(&mut tr.dgi0_sum, g);
         dgi0_sum.fill(T::zero());
         add_column_sums(dgi0_sum, dgi0);
-        add_column_sums(&mut self.gru.bias_ih.grad, dgi0);
+        // b_ih's share of step 0 is the same sum.
+        self.gru.bias_ih.grad.iter_mut().zip(dgi0_sum.iter()).for_each(|(b, &s)| *b += s);
         {
             let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);
             matmul(w_prev_grad, MatRef::row_major(dgi0_sum, 1, g).t(), MatRef::row_major(&tr.p0[..h], 1, h), true);

@@ -305,7 +305,9 @@ impl<T: Scalar> Gru<T> {
             for (i, b) in range.enumerate() {
                 let (own, shared, ghb) =
                     (&gi_own[b * g..(b + 1) * g], &gi_shared[b / per * g..(b / per + 1) * g], &gh[b * g..(b + 1) * g]);
-                gate_row_infer_shared(own, shared, ghb, &h_prev[b * hd..(b + 1) * hd], &mut hn[i * hd..(i + 1) * hd]);
+                let no_keep = [&mut [][..], &mut [][..], &mut [][..], &mut [][..]];
+                let (hp, hn) = (&h_prev[b * hd..(b + 1) * hd], &mut hn[i * hd..(i + 1) * hd]);
+                gate_row::<T, true, false>(own, shared, ghb, hp, no_keep, hn);
             }
         });
     }
@@ -476,8 +478,9 @@ fn gate_grad_rows<T: Scalar>(
     }
 }
 
-/// The gates of rows `range` of one step; `out` holds those rows of r, z, n, gh_n and h'. With
-/// `shared`, row `b`'s projection is `gi[b] + shared.0[shared.1[b]]`.
+/// The gates of rows `range` of one step; `out` holds those rows of r, z, n, gh_n and h' (only
+/// h' is written unless `keep_gates`). With `shared`, row `b`'s projection is
+/// `gi[b] + shared.0[shared.1[b]]`.
 #[allow(clippy::too_many_arguments)]
 fn gate_rows<T: Scalar>(
     hd: usize,
@@ -493,146 +496,76 @@ fn gate_rows<T: Scalar>(
     let [rs, zs, ns, ghns, hn] = out;
     for (i, b) in range.enumerate() {
         let o = i * hd..(i + 1) * hd;
-        let hp = &h_prev[b * hd..(b + 1) * hd];
-        if let Some((sh, row_state)) = shared {
-            let (own, ghb) = (&gi[b * g..(b + 1) * g], &gh[b * g..(b + 1) * g]);
-            let sh = &sh[row_state[b] * g..(row_state[b] + 1) * g];
-            if keep_gates {
-                let keep = [&mut rs[o.clone()], &mut zs[o.clone()], &mut ns[o.clone()], &mut ghns[o.clone()]];
-                gate_row_shared(own, sh, ghb, hp, keep, &mut hn[o]);
-            } else {
-                gate_row_infer_shared(own, sh, ghb, hp, &mut hn[o]);
+        let (gi, gh, hp) = (&gi[b * g..(b + 1) * g], &gh[b * g..(b + 1) * g], &h_prev[b * hd..(b + 1) * hd]);
+        let hn = &mut hn[o.clone()];
+        let keep = if keep_gates {
+            [&mut rs[o.clone()], &mut zs[o.clone()], &mut ns[o.clone()], &mut ghns[o]]
+        } else {
+            [&mut [][..], &mut [][..], &mut [][..], &mut [][..]]
+        };
+        match (shared, keep_gates) {
+            (Some((sh, row_state)), keep_gates) => {
+                let sh = &sh[row_state[b] * g..(row_state[b] + 1) * g];
+                if keep_gates {
+                    gate_row::<T, true, true>(gi, sh, gh, hp, keep, hn)
+                } else {
+                    gate_row::<T, true, false>(gi, sh, gh, hp, keep, hn)
+                }
             }
-            continue;
+            (None, true) => gate_row::<T, false, true>(gi, &[], gh, hp, keep, hn),
+            (None, false) => gate_row::<T, false, false>(gi, &[], gh, hp, keep, hn),
         }
-        let (gi_r, rest) = gi[b * g..(b + 1) * g].split_at(hd);
-        let (gi_z, gi_n) = rest.split_at(hd);
-        let (gh_r, rest) = gh[b * g..(b + 1) * g].split_at(hd);
-        let (gh_z, gh_n) = rest.split_at(hd);
-        if !keep_gates {
-            gate_row_infer(gi_r, gi_z, gi_n, gh_r, gh_z, gh_n, hp, &mut hn[o]);
-            continue;
-        }
-        gate_row(
-            gi_r,
-            gi_z,
-            gi_n,
-            gh_r,
-            gh_z,
-            gh_n,
-            hp,
-            &mut rs[o.clone()],
-            &mut zs[o.clone()],
-            &mut ns[o.clone()],
-            &mut ghns[o.clone()],
-            &mut hn[o],
-        );
     }
 }
 
-/// The gates of one row in inference: h' only (the same arithmetic as [`gate_row`]), which
-/// saves the four gate outputs that only a backward pass reads (measured: the sampler's GRU
-/// steps are memory-bound).
+/// The r, z and n parts (H values each) of a row of 3H.
+#[inline(always)]
+fn gate_parts<T>(v: &[T], hd: usize) -> (&[T], &[T], &[T]) {
+    let (r, rest) = v[..3 * hd].split_at(hd);
+    let (z, n) = rest.split_at(hd);
+    (r, z, n)
+}
+
+/// The gates of one row: h' from the input projection `gi` (plus `shared`, the row's group's
+/// share of it, when `SHARED`), `gh` and h (`hp`); `gi`, `shared` and `gh` hold r, z, n parts of H
+/// values each. With `KEEP` it also writes r, z, n and gh_n (`keep`), which only a backward
+/// pass reads: inference skips those stores (the sampler's GRU steps are bound by memory).
+///
+/// A function of its own, one per variant, so that its slice arguments are known not to alias
+/// (they come from different buffers of one struct, which the compiler cannot see inside the
+/// caller): the loop is straight-line arithmetic and vectorises.
 #[inline(never)]
-#[allow(clippy::too_many_arguments)]
-fn gate_row_infer<T: Scalar>(
-    gi_r: &[T],
-    gi_z: &[T],
-    gi_n: &[T],
-    gh_r: &[T],
-    gh_z: &[T],
-    gh_n: &[T],
+fn gate_row<T: Scalar, const SHARED: bool, const KEEP: bool>(
+    gi: &[T],
+    shared: &[T],
+    gh: &[T],
     hp: &[T],
+    keep: [&mut [T]; 4],
     hn: &mut [T],
 ) {
     let hd = hp.len();
-    let (gi_r, gi_z, gi_n, gh_r, gh_z, gh_n) =
-        (&gi_r[..hd], &gi_z[..hd], &gi_n[..hd], &gh_r[..hd], &gh_z[..hd], &gh_n[..hd]);
-    let hn = &mut hn[..hd];
-    for j in 0..hd {
-        let r = (gi_r[j] + gh_r[j]).sigmoid();
-        let z = (gi_z[j] + gh_z[j]).sigmoid();
-        let n = (gi_n[j] + r * gh_n[j]).tanh_act();
-        hn[j] = (T::one() - z) * n + z * hp[j];
-    }
-}
-
-/// [`gate_row_infer`] with the input projection in two parts, `own + shared` (3H values each,
-/// as `gh`).
-#[inline(never)]
-fn gate_row_infer_shared<T: Scalar>(own: &[T], shared: &[T], gh: &[T], hp: &[T], hn: &mut [T]) {
-    let hd = hp.len();
-    let (own_r, rest) = own[..3 * hd].split_at(hd);
-    let (own_z, own_n) = rest.split_at(hd);
-    let (sh_r, rest) = shared[..3 * hd].split_at(hd);
-    let (sh_z, sh_n) = rest.split_at(hd);
-    let (gh_r, rest) = gh[..3 * hd].split_at(hd);
-    let (gh_z, gh_n) = rest.split_at(hd);
-    let hn = &mut hn[..hd];
-    for j in 0..hd {
-        let r = (own_r[j] + sh_r[j] + gh_r[j]).sigmoid();
-        let z = (own_z[j] + sh_z[j] + gh_z[j]).sigmoid();
-        let n = (own_n[j] + sh_n[j] + r * gh_n[j]).tanh_act();
-        hn[j] = (T::one() - z) * n + z * hp[j];
-    }
-}
-
-/// [`gate_row`] with the input projection in two parts, `own + shared` (the arithmetic of
-/// [`gate_row_infer_shared`]).
-#[inline(never)]
-fn gate_row_shared<T: Scalar>(own: &[T], shared: &[T], gh: &[T], hp: &[T], keep: [&mut [T]; 4], hn: &mut [T]) {
-    let hd = hp.len();
-    let (own_r, rest) = own[..3 * hd].split_at(hd);
-    let (own_z, own_n) = rest.split_at(hd);
-    let (sh_r, rest) = shared[..3 * hd].split_at(hd);
-    let (sh_z, sh_n) = rest.split_at(hd);
-    let (gh_r, rest) = gh[..3 * hd].split_at(hd);
-    let (gh_z, gh_n) = rest.split_at(hd);
+    let (gi_r, gi_z, gi_n) = gate_parts(gi, hd);
+    let (gh_r, gh_z, gh_n) = gate_parts(gh, hd);
+    let (sh_r, sh_z, sh_n) = if SHARED { gate_parts(shared, hd) } else { (&[][..], &[][..], &[][..]) };
     let [rs, zs, ns, ghns] = keep;
-    let (rs, zs, ns, ghns, hn) = (&mut rs[..hd], &mut zs[..hd], &mut ns[..hd], &mut ghns[..hd], &mut hn[..hd]);
+    let len = if KEEP { hd } else { 0 };
+    let (rs, zs, ns, ghns, hn) = (&mut rs[..len], &mut zs[..len], &mut ns[..len], &mut ghns[..len], &mut hn[..hd]);
     for j in 0..hd {
-        let r = (own_r[j] + sh_r[j] + gh_r[j]).sigmoid();
-        let z = (own_z[j] + sh_z[j] + gh_z[j]).sigmoid();
-        let n = (own_n[j] + sh_n[j] + r * gh_n[j]).tanh_act();
+        let (xr, xz, xn) = if SHARED {
+            (gi_r[j] + sh_r[j], gi_z[j] + sh_z[j], gi_n[j] + sh_n[j])
+        } else {
+            (gi_r[j], gi_z[j], gi_n[j])
+        };
+        let r = (xr + gh_r[j]).sigmoid();
+        let z = (xz + gh_z[j]).sigmoid();
+        let n = (xn + r * gh_n[j]).tanh_act();
         hn[j] = (T::one() - z) * n + z * hp[j];
-        rs[j] = r;
-        zs[j] = z;
-        ns[j] = n;
-        ghns[j] = gh_n[j];
-    }
-}
-
-/// The gates of one row. A function of its own so that its slice arguments are known not to
-/// alias (they come from different buffers of one struct, which the compiler cannot see inside
-/// the caller): the loop is straight-line arithmetic and vectorises.
-#[inline(never)]
-fn gate_row<T: Scalar>(
-    gi_r: &[T],
-    gi_z: &[T],
-    gi_n: &[T],
-    gh_r: &[T],
-    gh_z: &[T],
-    gh_n: &[T],
-    hp: &[T],
-    rs: &mut [T],
-    zs: &mut [T],
-    ns: &mut [T],
-    ghns: &mut [T],
-    hn: &mut [T],
-) {
-    let hd = hp.len();
-    let (gi_r, gi_z, gi_n, gh_r, gh_z, gh_n) =
-        (&gi_r[..hd], &gi_z[..hd], &gi_n[..hd], &gh_r[..hd], &gh_z[..hd], &gh_n[..hd]);
-    let (rs, zs, ns, ghns, hn) = (&mut rs[..hd], &mut zs[..hd], &mut ns[..hd], &mut ghns[..hd], &mut hn[..hd]);
-    for j in 0..hd {
-        let r = (gi_r[j] + gh_r[j]).sigmoid();
-        let z = (gi_z[j] + gh_z[j]).sigmoid();
-        let n = (gi_n[j] + r * gh_n[j]).tanh_act();
-        hn[j] = (T::one() - z) * n + z * hp[j];
-        rs[j] = r;
-        zs[j] = z;
-        ns[j] = n;
-        ghns[j] = gh_n[j];
+        if KEEP {
+            rs[j] = r;
+            zs[j] = z;
+            ns[j] = n;
+            ghns[j] = gh_n[j];
+        }
     }
 }
 

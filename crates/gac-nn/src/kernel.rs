@@ -528,38 +528,37 @@ pub fn matmul_tn_column_sums<T: Scalar>(
     let m = sums.len();
     assert!(d.len() >= rows * m, "matmul_tn_column_sums: d holds {} values, need {rows}x{m}", d.len());
     let d = &d[..rows * m];
-    let a = MatRef::row_major(d, rows, m).t();
-    check_shapes(&c, &a, &x);
-    T::tn_column_sums_dispatch(c, a, x, accumulate, sums, d)
+    check_shapes(&c, &MatRef::row_major(d, rows, m).t(), &x);
+    T::tn_column_sums_dispatch(c, d, x, accumulate, sums)
 }
 
-/// The portable [`matmul_tn_column_sums`]: the product, then the column sums.
+/// The portable [`matmul_tn_column_sums`] (`d` holds `x.rows() x sums.len()` values): the
+/// product, then the column sums.
 pub(crate) fn matmul_tn_column_sums_by_pass<T: Scalar>(
     c: MatMut<'_, T>,
-    a: MatRef<'_, T>,
+    d: &[T],
     x: MatRef<'_, T>,
     accumulate: bool,
     sums: &mut [T],
-    d: &[T],
 ) {
-    matmul(c, a, x, accumulate);
+    matmul(c, MatRef::row_major(d, x.rows, sums.len()).t(), x, accumulate);
     crate::par::add_column_sums(sums, d);
 }
 
 pub(crate) fn matmul_tn_column_sums_f32(
     c: MatMut<'_, f32>,
-    a: MatRef<'_, f32>,
+    d: &[f32],
     x: MatRef<'_, f32>,
     accumulate: bool,
     sums: &mut [f32],
-    d: &[f32],
 ) {
     // A single column of d (m = 1) makes d^T a contiguous row, which the packing reads as a
     // row-major a, without the sums.
-    if c.rows > 1 && c.cols > 0 && a.cols > 0 && uses_bf16(c.rows, c.cols, a.cols) {
+    if c.rows > 1 && c.cols > 0 && x.rows > 0 && uses_bf16(c.rows, c.cols, x.rows) {
+        let a = MatRef::row_major(d, x.rows, sums.len()).t();
         return run_amx_with(c, a, x, accumulate, None, Some(sums));
     }
-    matmul_tn_column_sums_by_pass(c, a, x, accumulate, sums, d)
+    matmul_tn_column_sums_by_pass(c, d, x, accumulate, sums)
 }
 
 /// The portable `matmul_bias`: the bias copied into the rows, then `c += a b`.

@@ -33,17 +33,16 @@ pub trait Scalar:
     fn matmul_bias_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, Self>, b: MatRef<'_, Self>, bias: &[Self]) {
         crate::kernel::matmul_bias_by_rows(c, a, b, bias)
     }
-    /// `c (+)= a x` with `a = d^T` and `sums += column sums of d`; see
+    /// `c (+)= d^T x` and `sums += column sums of d`; see
     /// [`crate::kernel::matmul_tn_column_sums`].
     fn tn_column_sums_dispatch(
         c: MatMut<'_, Self>,
-        a: MatRef<'_, Self>,
+        d: &[Self],
         x: MatRef<'_, Self>,
         accumulate: bool,
         sums: &mut [Self],
-        d: &[Self],
     ) {
-        crate::kernel::matmul_tn_column_sums_by_pass(c, a, x, accumulate, sums, d)
+        crate::kernel::matmul_tn_column_sums_by_pass(c, d, x, accumulate, sums)
     }
 }
 
@@ -78,13 +77,12 @@ impl Scalar for f32 {
     }
     fn tn_column_sums_dispatch(
         c: MatMut<'_, Self>,
-        a: MatRef<'_, Self>,
+        d: &[Self],
         x: MatRef<'_, Self>,
         accumulate: bool,
         sums: &mut [Self],
-        d: &[Self],
     ) {
-        crate::kernel::matmul_tn_column_sums_f32(c, a, x, accumulate, sums, d)
+        crate::kernel::matmul_tn_column_sums_f32(c, d, x, accumulate, sums)
     }
 }
 
