@@ -84,6 +84,34 @@ fn from_step_major<T: Copy>(src: &[T], rows: usize, dims: usize, dst: &mut [T]) 
     }
 }
 
+/// The hidden states that feed the head in a training pass, by step-major row `d * R + r`:
+/// step 1's rows (one per candidate, gathered from its state) then the GRU's later steps, read
+/// where they are rather than copied into one buffer (a pass over 20 MB at paper sizes).
+struct HiddenRows<'a, T> {
+    first: &'a [T],
+    later: &'a [T],
+    rows: usize,
+    hidden: usize,
+}
+
+impl<'a, T: Scalar> HiddenRows<'a, T> {
+    /// Step 1's gathered rows `h1_rows` and the later steps of `gru_rest` (`rest` of them).
+    fn new(h1_rows: &'a [T], gru_rest: &'a GruCache<T>, rows: usize, hidden: usize, rest: usize) -> Self {
+        let later = if rest > 0 { &gru_rest.outputs()[..rest * rows * hidden] } else { &[][..] };
+        Self { first: &h1_rows[..rows * hidden], later, rows, hidden }
+    }
+
+    #[inline]
+    fn row(&self, i: usize) -> &'a [T] {
+        let h = self.hidden;
+        if i < self.rows {
+            &self.first[i * h..(i + 1) * h]
+        } else {
+            &self.later[(i - self.rows) * h..(i - self.rows + 1) * h]
+        }
+    }
+}
+
 /// Per-thread buffers of a sampling pass; they grow to the largest batch seen.
 #[derive(Clone, Debug, Default)]
 pub struct SampleScratch<T> {
@@ -160,12 +188,10 @@ struct AiqnTrain<T> {
     tau_sm: Vec<T>,
     cos_tau: Vec<T>,
     t: Vec<T>,
-    g: Vec<T>,
     u: Vec<T>,
     pred: Vec<T>,
     // backward scratch
     da: Vec<T>,
-    du: Vec<T>,
     dg: Vec<T>,
     dt: Vec<T>,
     dh0: Vec<T>,
@@ -395,11 +421,6 @@ impl<T: Scalar> AiqnActor<T> {
             );
         }
         // Hidden state of every (dimension, candidate), its tau embedding, and the head.
-        let gbuf = buf(&mut tr.g, dims * rows * h);
-        par::copy(&mut gbuf[..rows * h], &tr.h1_rows[..rows * h]);
-        if rest > 0 {
-            par::copy(&mut gbuf[rows * h..], tr.gru_rest.outputs());
-        }
         let tau_sm = buf(&mut tr.tau_sm, dims * rows);
         to_step_major(taus, rows, dims, tau_sm);
         let cos_tau = buf(&mut tr.cos_tau, dims * rows * nc);
@@ -407,14 +428,17 @@ impl<T: Scalar> AiqnActor<T> {
         let t = buf(&mut tr.t, dims * rows * h);
         self.tau_emb.forward_into(cos_tau, dims * rows, t);
         let u = buf(&mut tr.u, dims * rows * h);
+        let hidden = HiddenRows::new(&tr.h1_rows, &tr.gru_rest, rows, h, rest);
         par::for_rows(u, h, dims * rows, h, |r, u| {
-            let k = r.start * h..r.end * h;
-            for ((u, &gv), &tv) in u.iter_mut().zip(&gbuf[k.clone()]).zip(&t[k]) {
-                *u = gv * tv;
+            for (i, u) in r.zip(u.chunks_exact_mut(h)) {
+                for ((u, &gv), &tv) in u.iter_mut().zip(hidden.row(i)).zip(&t[i * h..(i + 1) * h]) {
+                    *u = gv * tv;
+                }
             }
         });
-        // The head caches its own activations (it is the one sub-network run in Train mode).
-        let a = self.head.forward(u, dims * rows, Mode::Train);
+        // The head caches its own activations (it is the one sub-network run in Train mode);
+        // its input u stays here, in `tr.u`, for the backward.
+        let a = self.head.forward_train_borrowed(&tr.u[..dims * rows * h], dims * rows);
         let pred = buf(&mut tr.pred, rows * dims);
         from_step_major(a, rows, dims, pred);
     }
@@ -435,26 +459,26 @@ impl<T: Scalar> AiqnActor<T> {
         // Head.
         let da = buf(&mut tr.da, m);
         to_step_major(dpred, rows, dims, da);
-        let du = buf(&mut tr.du, m * h);
-        self.head.backward(da, Some(du));
-        // u = g * t.
-        let dg = buf(&mut tr.dg, m * h);
-        let dt = buf(&mut tr.dt, m * h);
-        let (t, gv) = (&tr.t[..m * h], &tr.g[..m * h]);
-        let parts = par::parts(m, 2 * h);
-        let states = par::split_rows(dg, h, m, parts)
-            .zip(par::split_rows(dt, h, m, parts))
-            .enumerate()
-            .map(|(i, (dg, dt))| (par::part_rows(m, parts, i), dg, dt));
-        par::run(states, |(rows, dg, dt)| {
-            let k = rows.start * h..rows.end * h;
-            for (((dg, dt), &du), (&t, &gv)) in
-                dg.iter_mut().zip(dt.iter_mut()).zip(&du[k.clone()]).zip(t[k.clone()].iter().zip(&gv[k]))
-            {
-                *dg = du * t;
-                *dt = du * gv;
+        // u = g * t: d loss / d u comes from the head band by band, each band turned into dg
+        // and dt while it is in cache (du itself is never stored).
+        let dg = par::DisjointRows::new(buf(&mut tr.dg, m * h), h);
+        let dt = par::DisjointRows::new(buf(&mut tr.dt, m * h), h);
+        let t = &tr.t[..m * h];
+        let hidden = HiddenRows::new(&tr.h1_rows, &tr.gru_rest, rows, h, dims - 1);
+        self.head.backward_with_input_bands(&tr.u[..m * h], da, &|range, du| {
+            // SAFETY: every band or part comes with rows of its own.
+            let (dg, dt) = unsafe { (dg.rows(range.clone()), dt.rows(range.clone())) };
+            let rows = dg.chunks_exact_mut(h).zip(dt.chunks_exact_mut(h)).zip(du.chunks_exact(h));
+            for (i, ((dg, dt), du)) in range.zip(rows) {
+                for (((dg, dt), &du), (&t, &gv)) in
+                    dg.iter_mut().zip(dt.iter_mut()).zip(du).zip(t[i * h..(i + 1) * h].iter().zip(hidden.row(i)))
+                {
+                    *dg = du * t;
+                    *dt = du * gv;
+                }
             }
         });
+        let (dg, dt) = (&tr.dg[..m * h], &tr.dt[..m * h]);
         self.tau_emb.backward_from(&tr.cos_tau[..m * nc], dt, m, None, false);
         // The recurrent steps 1..D, then the per-state first step.
         let rest = dims - 1;

@@ -142,7 +142,11 @@ pub fn status() -> Result<(), &'static str> {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use imp::matmul;
+pub(crate) use imp::{matmul, matmul_bands};
+
+/// The callback of a band-mode product: `f(rows, band)`, see [`crate::kernel::matmul_bands`].
+pub(crate) type BandFn<'a> = &'a (dyn Fn(std::ops::Range<usize>, &[f32]) + Sync);
+
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
 pub use imp::{amx_peak, Prepacked};
@@ -343,6 +347,8 @@ mod imp {
         // The f32 partial sums of a row group between chunks of k (as pairs of u16: the buffer
         // only provides the 64-byte alignment).
         static C_SCRATCH: Cell<Buf> = const { Cell::new(Buf(Vec::new())) };
+        // A worker's band of output rows in band mode (`matmul_bands`), likewise.
+        static BAND: Cell<Buf> = const { Cell::new(Buf(Vec::new())) };
     }
 
     fn take(key: &'static std::thread::LocalKey<Cell<Buf>>, len: usize) -> Buf {
@@ -382,6 +388,11 @@ mod imp {
         /// weight gradients' d^T, whose row sums are the bias gradients), from the f32 values
         /// the packing loads anyway, in k order.
         a_sums: Option<OutPtr>,
+        /// The row of the output that `c_ptr` points at (nonzero only in a worker's band).
+        c_row0: usize,
+        /// Band mode: the output is never stored whole; each worker computes its groups of row
+        /// blocks into a band buffer of its own and hands each finished band to this callback.
+        bands: Option<super::BandFn<'a>>,
     }
 
     /// `c (+)= a * b`, or `c = a * b + bias` with `bias` (then `accumulate` is false), on AMX;
@@ -396,14 +407,55 @@ mod imp {
         a_sums: Option<&mut [f32]>,
         threads: usize,
     ) {
+        let out =
+            Output { ptr: OutPtr(c.as_mut_ptr()), rs: c.row_stride(), cs: c.col_stride(), m: c.rows(), n: c.cols() };
+        product(out, None, a, b, accumulate, bias, a_sums, threads)
+    }
+
+    /// `f(rows, band)` on every band of rows of `a * b + bias` (`[m, n]`), each row once, the
+    /// product never stored whole: `band` holds the rows `rows` (row-major, `n` values a row),
+    /// in a buffer of the worker that computed them, still in its L2. Bands may run on two
+    /// threads at once and in any order; the caller checked shapes and availability.
+    pub(crate) fn matmul_bands(
+        a: MatRef<'_, f32>,
+        b: MatRef<'_, f32>,
+        bias: Option<&[f32]>,
+        f: super::BandFn<'_>,
+        threads: usize,
+    ) {
+        let out = Output { ptr: OutPtr(std::ptr::null_mut()), rs: b.cols(), cs: 1, m: a.rows(), n: b.cols() };
+        product(out, Some(f), a, b, false, bias, None, threads)
+    }
+
+    /// Where a product's output goes: c's pointer, strides and shape.
+    struct Output {
+        ptr: OutPtr,
+        rs: usize,
+        cs: usize,
+        m: usize,
+        n: usize,
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn product(
+        out: Output,
+        bands: Option<super::BandFn<'_>>,
+        a: MatRef<'_, f32>,
+        b: MatRef<'_, f32>,
+        accumulate: bool,
+        bias: Option<&[f32]>,
+        a_sums: Option<&mut [f32]>,
+        threads: usize,
+    ) {
         assert!(
-            a_sums.as_ref().is_none_or(|v| v.len() == c.rows() && a.row_stride() == 1),
+            a_sums.as_ref().is_none_or(|v| v.len() == out.m && a.row_stride() == 1),
             "a_sums: one value per row of a transposed a"
         );
         let a_sums = a_sums.map(|v| OutPtr(v.as_mut_ptr()));
         // The stride-0 tile loads of the bias read 32 values from every full block's column.
-        assert!(bias.is_none_or(|v| v.len() == c.cols() && !accumulate), "bias: one value per column");
-        let (m, n, k) = (c.rows(), c.cols(), a.cols());
+        assert!(bias.is_none_or(|v| v.len() == out.n && !accumulate), "bias: one value per column");
+        assert!(bands.is_none() || !accumulate, "bands: nothing to accumulate onto");
+        let (n, k) = (out.n, a.cols());
         let steps = k.div_ceil(32);
         let chunk_steps = super::chunk_steps(k, a.col_stride() == 1);
         let n16 = n.div_ceil(32) * 2;
@@ -424,10 +476,7 @@ mod imp {
             if let Some(packed) = cached {
                 super::FROZEN_HITS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 run_plan(
-                    &Plan {
-                        b_pack: &packed,
-                        ..plan_for(&mut c, a, m, n, steps, chunk_steps, accumulate, bias, a_sums)
-                    },
+                    &Plan { b_pack: &packed, ..plan_for(&out, bands, a, steps, chunk_steps, accumulate, bias, a_sums) },
                     threads,
                 );
                 FROZEN.with(|f| {
@@ -475,7 +524,7 @@ mod imp {
         }
 
         run_plan(
-            &Plan { b_pack: &b_pack, ..plan_for(&mut c, a, m, n, steps, chunk_steps, accumulate, bias, a_sums) },
+            &Plan { b_pack: &b_pack, ..plan_for(&out, bands, a, steps, chunk_steps, accumulate, bias, a_sums) },
             threads,
         );
         match frozen {
@@ -495,10 +544,9 @@ mod imp {
     /// The plan of a product whose packed B is filled in by the caller.
     #[allow(clippy::too_many_arguments)]
     fn plan_for<'a>(
-        c: &mut MatMut<'_, f32>,
+        out: &Output,
+        bands: Option<super::BandFn<'a>>,
         a: MatRef<'a, f32>,
-        m: usize,
-        n: usize,
         steps: usize,
         chunk_steps: usize,
         accumulate: bool,
@@ -507,11 +555,11 @@ mod imp {
     ) -> Plan<'a> {
         Plan {
             a,
-            c_ptr: OutPtr(c.as_mut_ptr()),
-            c_rs: c.row_stride(),
-            c_cs: c.col_stride(),
-            m,
-            n,
+            c_ptr: out.ptr,
+            c_rs: out.rs,
+            c_cs: out.cs,
+            m: out.m,
+            n: out.n,
             steps,
             chunk_steps,
             accumulate,
@@ -519,6 +567,8 @@ mod imp {
             a_pre: None,
             bias,
             a_sums,
+            c_row0: 0,
+            bands,
         }
     }
 
@@ -555,9 +605,9 @@ mod imp {
         let (m32, n32) = (plan.m.div_ceil(32), plan.n.div_ceil(32));
         // A fixed partition of the 32 x 32 blocks: by rows where there are enough of them (each
         // worker then packs only its own A panels), else by columns.
-        if threads <= 1 || m32 * n32 < 2 {
+        if threads <= 1 || m32 * n32 < 2 || (plan.bands.is_some() && m32 < 2) {
             worker(plan, 0..m32, 0..n32);
-        } else if m32 >= 2 * threads || m32 >= n32 {
+        } else if plan.bands.is_some() || m32 >= 2 * threads || m32 >= n32 {
             // The parts claim runs of row blocks from a counter until none is left, rather than
             // a fixed half each: measured (BENCHMARKS.md), the caller otherwise waited 5-7% of
             // the paper iteration for a helper that had been descheduled or was still waking.
@@ -885,6 +935,8 @@ mod imp {
                 a_pre: Some(&self.a_pack),
                 bias: None,
                 a_sums: None,
+                c_row0: 0,
+                bands: None,
             }
         }
     }
@@ -1025,9 +1077,21 @@ mod imp {
         let width = cols.len() * 32;
         let mut scratch = take(&C_SCRATCH, if chunked { 2 * most * 32 * width } else { 0 });
         let scratch_ptr = scratch.as_mut_ptr().cast::<f32>();
+        // Band mode: the group's rows go to this worker's band buffer (as pairs of u16).
+        let mut band = take(&BAND, if plan.bands.is_some() { 2 * most * 32 * plan.n } else { 0 });
+        let band_ptr = band.as_mut_ptr().cast::<f32>();
+        let outer = plan;
+        let mut local;
         let mut g0 = rows.start;
         while g0 < rows.end {
             let g1 = (g0 + group).min(rows.end);
+            let plan = match outer.bands {
+                Some(_) => {
+                    local = Plan { c_ptr: OutPtr(band_ptr), c_rs: outer.n, c_cs: 1, c_row0: g0 * 32, ..*outer };
+                    &local
+                }
+                None => outer,
+            };
             let mut s0 = 0;
             while s0 < plan.steps {
                 let ns = plan.chunk_steps.min(plan.steps - s0);
@@ -1059,6 +1123,12 @@ mod imp {
                 }
                 s0 += ns;
             }
+            if let Some(f) = outer.bands {
+                let (r0, r1) = (g0 * 32, (g1 * 32).min(outer.m));
+                // SAFETY: the band buffer holds `most * 32 * n` f32 and the group's rows were
+                // all written above (every column block, the last chunk of k).
+                f(r0..r1, unsafe { std::slice::from_raw_parts(band_ptr, (r1 - r0) * outer.n) });
+            }
             g0 = g1;
         }
         // SAFETY: tilerelease returns the tile state to its initial state (cheaper context
@@ -1066,6 +1136,7 @@ mod imp {
         unsafe { asm!("tilerelease", options(nostack, nomem)) };
         give_back(&A_PACK, a_pack);
         give_back(&C_SCRATCH, scratch);
+        give_back(&BAND, band);
     }
 
     #[repr(C, align(64))]
@@ -1106,7 +1177,7 @@ mod imp {
         let stage_ptr = stage.0.as_mut_ptr();
         // SAFETY: the block lies inside c when `full` (unit column stride); the views were
         // checked against their slices, and this worker owns the block.
-        let c_direct = unsafe { plan.c_ptr.0.add(r0 * plan.c_rs + c0) };
+        let c_direct = unsafe { plan.c_ptr.0.add((r0 - plan.c_row0) * plan.c_rs + c0) };
         let bias = if first { plan.bias } else { None };
         let load = !first || plan.accumulate || bias.is_some();
         let (src, src_stride) = match (first, part) {
@@ -1125,7 +1196,7 @@ mod imp {
                         for j in 0..cols {
                             // SAFETY: element (r0 + i, c0 + j), i < rows, j < cols, is inside c.
                             stage.0[i * 32 + j] =
-                                unsafe { *plan.c_ptr.0.add((r0 + i) * plan.c_rs + (c0 + j) * plan.c_cs) };
+                                unsafe { *plan.c_ptr.0.add((r0 - plan.c_row0 + i) * plan.c_rs + (c0 + j) * plan.c_cs) };
                         }
                     }
                 }
@@ -1144,7 +1215,10 @@ mod imp {
             for i in 0..rows {
                 for j in 0..cols {
                     // SAFETY: as above.
-                    unsafe { *plan.c_ptr.0.add((r0 + i) * plan.c_rs + (c0 + j) * plan.c_cs) = stage.0[i * 32 + j] };
+                    unsafe {
+                        *plan.c_ptr.0.add((r0 - plan.c_row0 + i) * plan.c_rs + (c0 + j) * plan.c_cs) =
+                            stage.0[i * 32 + j]
+                    };
                 }
             }
         }
@@ -1606,6 +1680,18 @@ pub(crate) fn matmul(
     _accumulate: bool,
     _bias: Option<&[f32]>,
     _a_sums: Option<&mut [f32]>,
+    _threads: usize,
+) {
+    unreachable!("the AMX kernel exists only on x86_64")
+}
+
+/// Never reached off x86_64, as [`matmul`].
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) fn matmul_bands(
+    _a: crate::kernel::MatRef<'_, f32>,
+    _b: crate::kernel::MatRef<'_, f32>,
+    _bias: Option<&[f32]>,
+    _f: BandFn<'_>,
     _threads: usize,
 ) {
     unreachable!("the AMX kernel exists only on x86_64")

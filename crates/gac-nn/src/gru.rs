@@ -15,7 +15,7 @@
 
 use rand::Rng;
 
-use crate::kernel::{matmul, matmul_bias, matmul_tn_column_sums, MatMut, MatRef};
+use crate::kernel::{matmul, matmul_bands, matmul_bias, matmul_tn_column_sums, MatMut, MatRef};
 use crate::par;
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
@@ -216,7 +216,6 @@ impl<T: Scalar> Gru<T> {
         c.input_cached = false;
         c.h0_zero = h0.is_none();
         ensure_len(&mut c.h, (steps + 1) * bh);
-        ensure_len(&mut c.gh, rows * g);
         // In inference only one step of gate values is kept; training keeps all of them.
         let gate_len = if c.cached { steps * bh } else { bh };
         for buf in [&mut c.r, &mut c.z, &mut c.n, &mut c.ghn] {
@@ -229,37 +228,46 @@ impl<T: Scalar> Gru<T> {
             }
             None => c.h[..bh].fill(T::zero()),
         }
+        let keep = c.cached;
         for t in 0..steps {
-            // gh = h W_hh^T + b_hh; with h = 0 the product is skipped: gh is the bias.
             let (h_prev, h_next) = c.h.split_at_mut((t + 1) * bh);
             let h_prev = &h_prev[t * bh..];
+            let gate_off = if keep { t * bh } else { 0 };
+            let gi_t = &c.gi[t * rows * g..(t + 1) * rows * g];
+            let gates_len = if keep { bh } else { 0 };
+            let [r, z, n, ghn] = [&mut c.r, &mut c.z, &mut c.n, &mut c.ghn]
+                .map(|buf| par::DisjointRows::new(&mut buf[gate_off..gate_off + gates_len], hd));
+            let hn = par::DisjointRows::new(&mut h_next[..bh], hd);
+            let gates = |range: std::ops::Range<usize>, gh: &[T]| {
+                // SAFETY: every band or part is called with rows of its own.
+                let out = [&r, &z, &n, &ghn].map(|d| if keep { unsafe { d.rows(range.clone()) } } else { &mut [][..] });
+                // SAFETY: as above.
+                let hn = unsafe { hn.rows(range.clone()) };
+                gate_rows(hd, range, gi_t, shared, gh, h_prev, out, hn, keep)
+            };
             if t == 0 && c.h0_zero {
+                // h = 0: the product is skipped, gh is the bias.
+                ensure_len(&mut c.gh, rows * g);
                 for row in c.gh[..rows * g].chunks_exact_mut(g) {
                     row.copy_from_slice(&self.bias_hh.value);
                 }
+                let gh = &c.gh[..rows * g];
+                let parts = par::parts(rows, 12 * hd);
+                par::run((0..parts).map(|i| par::part_rows(rows, parts, i)), |range| {
+                    let ghr = &gh[range.start * g..range.end * g];
+                    gates(range, ghr)
+                });
             } else {
-                matmul_bias(
-                    MatMut::row_major(&mut c.gh[..rows * g], rows, g),
+                // gh = h W_hh^T + b_hh, band by band into the gates: gh is not stored whole.
+                matmul_bands(
+                    &mut c.gh,
                     MatRef::row_major(h_prev, rows, hd),
                     MatRef::row_major(&self.weight_hh.value, g, hd).t(),
-                    &self.bias_hh.value,
+                    Some(&self.bias_hh.value),
+                    12 * hd,
+                    &gates,
                 );
             }
-            let gate_off = if c.cached { t * bh } else { 0 };
-            let gi_t = &c.gi[t * rows * g..(t + 1) * rows * g];
-            let gh = &c.gh[..rows * g];
-            let parts = par::parts(rows, 12 * hd);
-            let [r, z, n, ghn] = [&mut c.r, &mut c.z, &mut c.n, &mut c.ghn]
-                .map(|buf| par::split_rows(&mut buf[gate_off..gate_off + bh], hd, rows, parts));
-            let states = r
-                .zip(z)
-                .zip(n)
-                .zip(ghn)
-                .zip(par::split_rows(h_next, hd, rows, parts))
-                .enumerate()
-                .map(|(i, ((((r, z), n), ghn), hn))| (par::part_rows(rows, parts, i), [r, z, n, ghn, hn]));
-            let keep = c.cached;
-            par::run(states, |(range, out)| gate_rows(hd, range, gi_t, shared, gh, h_prev, out, keep));
         }
     }
 
@@ -288,28 +296,27 @@ impl<T: Scalar> Gru<T> {
             "GRU shared step: projections for {rows} rows missing"
         );
         assert!(h_prev.len() >= bh && h_next.len() >= bh, "GRU shared step: h holds too few values");
-        ensure_len(gh_buf, rows * g);
-        let gh = &mut gh_buf[..rows * g];
-        matmul_bias(
-            MatMut::row_major(gh, rows, g),
-            MatRef::row_major(&h_prev[..bh], rows, hd),
-            MatRef::row_major(&self.weight_hh.value, g, hd).t(),
-            &self.bias_hh.value,
-        );
-        let gh = &gh_buf[..rows * g];
-        let parts = par::parts(rows, 12 * hd);
-        let states = par::split_rows(&mut h_next[..bh], hd, rows, parts)
-            .enumerate()
-            .map(|(i, hn)| (par::part_rows(rows, parts, i), hn));
-        par::run(states, |(range, hn)| {
+        let hn = par::DisjointRows::new(&mut h_next[..bh], hd);
+        let gates = |range: std::ops::Range<usize>, gh: &[T]| {
+            // SAFETY: every band or part is called with rows of its own.
+            let hn = unsafe { hn.rows(range.clone()) };
             for (i, b) in range.enumerate() {
                 let (own, shared, ghb) =
-                    (&gi_own[b * g..(b + 1) * g], &gi_shared[b / per * g..(b / per + 1) * g], &gh[b * g..(b + 1) * g]);
+                    (&gi_own[b * g..(b + 1) * g], &gi_shared[b / per * g..(b / per + 1) * g], &gh[i * g..(i + 1) * g]);
                 let no_keep = [&mut [][..], &mut [][..], &mut [][..], &mut [][..]];
                 let (hp, hn) = (&h_prev[b * hd..(b + 1) * hd], &mut hn[i * hd..(i + 1) * hd]);
                 gate_row::<T, true, false>(own, shared, ghb, hp, no_keep, hn);
             }
-        });
+        };
+        // gh = h W_hh^T + b_hh, band by band into the gates: gh is not stored whole.
+        matmul_bands(
+            gh_buf,
+            MatRef::row_major(&h_prev[..bh], rows, hd),
+            MatRef::row_major(&self.weight_hh.value, g, hd).t(),
+            Some(&self.bias_hh.value),
+            12 * hd,
+            &gates,
+        );
     }
 
     /// Backpropagation through time for the last training-mode [`Gru::forward`].
@@ -478,9 +485,9 @@ fn gate_grad_rows<T: Scalar>(
     }
 }
 
-/// The gates of rows `range` of one step; `out` holds those rows of r, z, n, gh_n and h' (only
-/// h' is written unless `keep_gates`). With `shared`, row `b`'s projection is
-/// `gi[b] + shared.0[shared.1[b]]`.
+/// The gates of rows `range` of one step; `gh` holds those rows of gh, `out` those rows of r, z,
+/// n and gh_n (written only if `keep_gates`), `hn` those of h'. With `shared`, row `b`'s
+/// projection is `gi[b] + shared.0[shared.1[b]]`.
 #[allow(clippy::too_many_arguments)]
 fn gate_rows<T: Scalar>(
     hd: usize,
@@ -489,14 +496,15 @@ fn gate_rows<T: Scalar>(
     shared: Option<(&[T], &[usize])>,
     gh: &[T],
     h_prev: &[T],
-    out: [&mut [T]; 5],
+    out: [&mut [T]; 4],
+    hn: &mut [T],
     keep_gates: bool,
 ) {
     let g = 3 * hd;
-    let [rs, zs, ns, ghns, hn] = out;
+    let [rs, zs, ns, ghns] = out;
     for (i, b) in range.enumerate() {
         let o = i * hd..(i + 1) * hd;
-        let (gi, gh, hp) = (&gi[b * g..(b + 1) * g], &gh[b * g..(b + 1) * g], &h_prev[b * hd..(b + 1) * hd]);
+        let (gi, gh, hp) = (&gi[b * g..(b + 1) * g], &gh[i * g..(i + 1) * g], &h_prev[b * hd..(b + 1) * hd]);
         let hn = &mut hn[o.clone()];
         let keep = if keep_gates {
             [&mut rs[o.clone()], &mut zs[o.clone()], &mut ns[o.clone()], &mut ghns[o]]

@@ -575,6 +575,82 @@ pub(crate) fn matmul_bias_f32(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<
     matmul_bias_by_rows(c, a, b, bias)
 }
 
+/// The consumer of [`matmul_bands`]: `f(rows, c_rows)`.
+pub type BandFn<'a, T> = &'a (dyn Fn(std::ops::Range<usize>, &[T]) + Sync);
+
+/// `f(rows, c_rows)` on the rows of `c = a b (+ bias)` (`[m, n]`, the bias added to every row),
+/// band by band, every row once, `c_rows` holding rows `rows` of c row-major: for a consumer (a
+/// GRU's gates, an activation and what reads it) that uses each band while it is still in
+/// cache. On the AMX path the product is never stored whole: each worker computes a band of 32
+/// rows or more into a buffer of its own, then calls `f` on it (BENCHMARKS.md, session 6).
+/// Elsewhere the product goes into `scratch` (grown to `m * n`) and `f` runs on parts of it,
+/// split as [`crate::par::parts`] splits `m` rows of `row_work`. The bits of `c_rows` are those
+/// of [`matmul_bias`] (or of [`matmul`] without a bias) on the same thread count.
+///
+/// Bands may run on several threads at once and in any order: `f` must write only outputs of
+/// its own rows, and, like [`crate::par::run`]'s parts, may run on a thread that does not see
+/// this one's settings, so it must not call products or `par` itself. Panics as [`matmul_bias`].
+#[track_caller]
+pub fn matmul_bands<T: Scalar>(
+    scratch: &mut Vec<T>,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    bias: Option<&[T]>,
+    row_work: usize,
+    f: BandFn<'_, T>,
+) {
+    assert_eq!(a.cols, b.rows, "matmul_bands: a is {}x{}, b is {}x{}", a.rows, a.cols, b.rows, b.cols);
+    if let Some(bias) = bias {
+        assert_eq!(bias.len(), b.cols, "matmul_bands: {} bias values for {} columns", bias.len(), b.cols);
+    }
+    if a.rows == 0 {
+        return;
+    }
+    T::matmul_bands_dispatch(scratch, a, b, bias, row_work, f)
+}
+
+/// The portable [`matmul_bands`]: the whole product into `scratch`, then `f` on parts.
+pub(crate) fn matmul_bands_by_parts<T: Scalar>(
+    scratch: &mut Vec<T>,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    bias: Option<&[T]>,
+    row_work: usize,
+    f: BandFn<'_, T>,
+) {
+    let (m, n) = (a.rows, b.cols);
+    if scratch.len() < m * n {
+        scratch.resize(m * n, T::zero());
+    }
+    let c = MatMut::row_major(&mut scratch[..m * n], m, n);
+    match bias {
+        Some(bias) => matmul_bias(c, a, b, bias),
+        None => matmul(c, a, b, false),
+    }
+    let c = &scratch[..m * n];
+    let parts = crate::par::parts(m, row_work);
+    crate::par::run((0..parts).map(|i| crate::par::part_rows(m, parts, i)), |r| {
+        f(r.clone(), &c[r.start * n..r.end * n])
+    });
+}
+
+pub(crate) fn matmul_bands_f32(
+    scratch: &mut Vec<f32>,
+    a: MatRef<'_, f32>,
+    b: MatRef<'_, f32>,
+    bias: Option<&[f32]>,
+    row_work: usize,
+    f: BandFn<'_, f32>,
+) {
+    let (m, n, k) = (a.rows, b.cols, a.cols);
+    if n > 0 && uses_bf16(m, n, k) {
+        let threads = if work(m, n, k) < BF16_PARALLEL_THRESHOLD.load(Ordering::Relaxed) { 1 } else { threads() };
+        BF16_CALLS.fetch_add(1, Ordering::Relaxed);
+        return crate::amx::matmul_bands(a, b, bias, f, threads);
+    }
+    matmul_bands_by_parts(scratch, a, b, bias, row_work, f)
+}
+
 pub(crate) fn matmul_f32(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
     if uses_bf16(c.rows, c.cols, a.cols) {
         return run_amx(c, a, b, accumulate);

@@ -2,7 +2,7 @@
 
 use rand::Rng;
 
-use crate::kernel::{matmul, matmul_bias, matmul_tn_column_sums, MatMut, MatRef};
+use crate::kernel::{matmul, matmul_bands, matmul_bias, matmul_tn_column_sums, BandFn, MatMut, MatRef};
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
 use crate::{ensure_len, Mode};
@@ -101,6 +101,23 @@ impl<T: Scalar> Linear<T> {
                 accumulate_dx,
             );
         }
+    }
+
+    /// [`Linear::backward_from`] with `d loss / d x` handed to `f` band by band
+    /// ([`matmul_bands`], `scratch` its fallback buffer) instead of stored: for a caller that
+    /// reads it once, right away (the AIQN actor's head input, `[12288, 400]` at paper sizes).
+    #[track_caller]
+    pub fn backward_from_bands(&mut self, x: &[T], dy: &[T], rows: usize, scratch: &mut Vec<T>, f: BandFn<'_, T>) {
+        let (i, o) = (self.in_features, self.out_features);
+        self.backward_from(x, dy, rows, None, false);
+        matmul_bands(
+            scratch,
+            MatRef::row_major(&dy[..rows * o], rows, o),
+            MatRef::row_major(&self.weight.value, o, i),
+            None,
+            4 * i,
+            f,
+        );
     }
 
     /// The output of the last [`Linear::forward`].

@@ -3,6 +3,7 @@
 use rand::Rng;
 
 use crate::activation::Activation;
+use crate::kernel::BandFn;
 use crate::linear::Linear;
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
@@ -25,6 +26,8 @@ pub struct Mlp<T> {
     grad_b: Vec<T>,
     rows: usize,
     cached: bool,
+    /// The last training forward copied its input (else the caller keeps it for the backward).
+    input_cached: bool,
 }
 
 impl<T: Scalar> Mlp<T> {
@@ -53,6 +56,7 @@ impl<T: Scalar> Mlp<T> {
             grad_b: Vec::new(),
             rows: 0,
             cached: false,
+            input_cached: false,
         }
     }
 
@@ -75,11 +79,25 @@ impl<T: Scalar> Mlp<T> {
     /// Forward over `rows` rows of `x` (`[rows, in]`); returns `[rows, out]`.
     #[track_caller]
     pub fn forward(&mut self, x: &[T], rows: usize, mode: Mode) -> &[T] {
+        self.forward_impl(x, rows, mode, true)
+    }
+
+    /// A training forward that keeps no copy of its input: the caller keeps `x` unchanged and
+    /// hands it to [`Mlp::backward_with_input`] (the AIQN actor's head, whose 12288-row input
+    /// the actor keeps anyway: the copy was a pass over 20 MB).
+    #[track_caller]
+    pub fn forward_train_borrowed(&mut self, x: &[T], rows: usize) -> &[T] {
+        self.forward_impl(x, rows, Mode::Train, false)
+    }
+
+    #[track_caller]
+    fn forward_impl(&mut self, x: &[T], rows: usize, mode: Mode, copy_input: bool) -> &[T] {
         let n_in = self.in_features();
         assert!(x.len() >= rows * n_in, "Mlp: input holds {} values, need {rows}x{n_in}", x.len());
         self.rows = rows;
         self.cached = mode == Mode::Train;
-        if self.cached {
+        self.input_cached = self.cached && copy_input;
+        if self.input_cached {
             ensure_len(&mut self.input, rows * n_in);
             crate::par::copy(&mut self.input[..rows * n_in], &x[..rows * n_in]);
         }
@@ -102,6 +120,33 @@ impl<T: Scalar> Mlp<T> {
     #[track_caller]
     pub fn backward(&mut self, dy: &[T], dx: Option<&mut [T]>) {
         assert!(self.cached, "Mlp::backward without a training-mode forward");
+        assert!(self.input_cached, "Mlp::backward after forward_train_borrowed: use backward_with_input");
+        let input = std::mem::take(&mut self.input);
+        self.backward_impl(&input, dy, dx, None);
+        self.input = input;
+    }
+
+    /// The backward of [`Mlp::forward_train_borrowed`], given the input `x` it saw.
+    #[track_caller]
+    pub fn backward_with_input(&mut self, x: &[T], dy: &[T], dx: Option<&mut [T]>) {
+        assert!(self.cached, "Mlp::backward_with_input without a training-mode forward");
+        let n_in = self.in_features();
+        assert!(x.len() >= self.rows * n_in, "Mlp backward: input holds {} values, need {}x{n_in}", x.len(), self.rows);
+        self.backward_impl(x, dy, dx, None);
+    }
+
+    /// [`Mlp::backward_with_input`] with `d loss / d x` handed to `f` band by band instead of
+    /// stored (see [`crate::kernel::matmul_bands`]: the same bits, in bands of rows that may
+    /// arrive on two threads at once, in any order).
+    #[track_caller]
+    pub fn backward_with_input_bands(&mut self, x: &[T], dy: &[T], f: BandFn<'_, T>) {
+        assert!(self.cached, "Mlp::backward_with_input_bands without a training-mode forward");
+        let n_in = self.in_features();
+        assert!(x.len() >= self.rows * n_in, "Mlp backward: input holds {} values, need {}x{n_in}", x.len(), self.rows);
+        self.backward_impl(x, dy, None, Some(f));
+    }
+
+    fn backward_impl(&mut self, x: &[T], dy: &[T], dx: Option<&mut [T]>, dx_bands: Option<BandFn<'_, T>>) {
         let rows = self.rows;
         let n_out = self.out_features();
         assert!(dy.len() >= rows * n_out, "Mlp backward: dy holds {} values, need {rows}x{n_out}", dy.len());
@@ -114,7 +159,11 @@ impl<T: Scalar> Mlp<T> {
             let (o, i) = (self.layers[l].out_features, self.layers[l].in_features);
             let act = self.activation(l);
             act.backward_in_place(&self.acts[l][..rows * o], &mut self.grad_a[..rows * o]);
-            let input = if l == 0 { &self.input[..rows * i] } else { &self.acts[l - 1][..rows * i] };
+            let input = if l == 0 { &x[..rows * i] } else { &self.acts[l - 1][..rows * i] };
+            if let (0, Some(f)) = (l, dx_bands) {
+                self.layers[0].backward_from_bands(input, &self.grad_a[..rows * o], rows, &mut self.grad_b, f);
+                continue;
+            }
             let target = if l == 0 { dx.as_deref_mut() } else { Some(&mut self.grad_b[..rows * i]) };
             self.layers[l].backward_from(input, &self.grad_a[..rows * o], rows, target, false);
             if l > 0 {

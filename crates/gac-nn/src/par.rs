@@ -75,6 +75,41 @@ pub fn run<S: Send>(states: impl IntoIterator<Item = S>, f: impl Fn(S) + Sync) {
     });
 }
 
+/// A buffer of rows written from several threads at once, each thread its own rows: the outputs
+/// of [`crate::kernel::matmul_bands`]'s callbacks, whose row ranges the kernel hands out
+/// disjoint.
+pub struct DisjointRows<'a, T> {
+    ptr: *mut T,
+    rows: usize,
+    row_len: usize,
+    _buf: std::marker::PhantomData<&'a mut [T]>,
+}
+
+// SAFETY: the rows handed out by `rows` are disjoint (its contract), so sharing the wrapper
+// shares no element between threads.
+unsafe impl<T: Send> Send for DisjointRows<'_, T> {}
+// SAFETY: as above.
+unsafe impl<T: Send> Sync for DisjointRows<'_, T> {}
+
+impl<'a, T> DisjointRows<'a, T> {
+    /// The whole rows of `buf` (`row_len` values each; a shorter tail is left out).
+    pub fn new(buf: &'a mut [T], row_len: usize) -> Self {
+        let rows = buf.len().checked_div(row_len).unwrap_or(0);
+        Self { ptr: buf.as_mut_ptr(), rows, row_len, _buf: std::marker::PhantomData }
+    }
+
+    /// Rows `r` of the buffer.
+    ///
+    /// # Safety
+    /// No two slices alive at the same time may share a row.
+    #[allow(clippy::mut_from_ref)]
+    pub unsafe fn rows(&self, r: Range<usize>) -> &mut [T] {
+        assert!(r.start <= r.end && r.end <= self.rows, "DisjointRows: rows {r:?} of {}", self.rows);
+        // SAFETY: inside the buffer (checked); exclusive by the caller's contract.
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(r.start * self.row_len), r.len() * self.row_len) }
+    }
+}
+
 /// Parts whose states [`run`] keeps on the stack.
 pub const INLINE_PARTS: usize = 8;
 

@@ -44,6 +44,17 @@ pub trait Scalar:
     ) {
         crate::kernel::matmul_tn_column_sums_by_pass(c, d, x, accumulate, sums)
     }
+    /// `f` on the bands of `a * b + bias`; see [`crate::kernel::matmul_bands`].
+    fn matmul_bands_dispatch(
+        scratch: &mut Vec<Self>,
+        a: MatRef<'_, Self>,
+        b: MatRef<'_, Self>,
+        bias: Option<&[Self]>,
+        row_work: usize,
+        f: crate::kernel::BandFn<'_, Self>,
+    ) {
+        crate::kernel::matmul_bands_by_parts(scratch, a, b, bias, row_work, f)
+    }
 }
 
 impl Scalar for f32 {
@@ -83,6 +94,16 @@ impl Scalar for f32 {
         sums: &mut [Self],
     ) {
         crate::kernel::matmul_tn_column_sums_f32(c, d, x, accumulate, sums)
+    }
+    fn matmul_bands_dispatch(
+        scratch: &mut Vec<Self>,
+        a: MatRef<'_, Self>,
+        b: MatRef<'_, Self>,
+        bias: Option<&[Self]>,
+        row_work: usize,
+        f: crate::kernel::BandFn<'_, Self>,
+    ) {
+        crate::kernel::matmul_bands_f32(scratch, a, b, bias, row_work, f)
     }
 }
 

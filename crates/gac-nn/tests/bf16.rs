@@ -554,6 +554,59 @@ fn bias_of_the_wrong_length_is_refused() {
 }
 
 #[test]
+fn band_products_hand_over_every_row_once_with_the_bits_of_the_stored_product() {
+    // matmul_bands never stores the product whole on AMX: each worker hands its bands of rows to
+    // the callback. Every row must arrive exactly once, with the bits matmul_bias (or matmul)
+    // gives: edges in m and n, chunked k, a transposed b, 1 and 2 threads, with and without a
+    // bias, in bf16 and in f32 (the stored product, then parts).
+    kernel::set_bf16_parallel_threshold(0);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (m, n, k, tb) in
+        [(1, 40, 33, true), (31, 33, 65, false), (100, 1200, 400, true), (70, 300, 1100, true), (512, 64, 48, false)]
+    {
+        let case = Case::new(m, n, k, false, tb, 0, 57, false);
+        let bias = values(n, 58);
+        for precision in [Precision::Bf16, Precision::F32] {
+            for threads in [1, 2] {
+                for with_bias in [true, false] {
+                    let what = format!("{m}x{n}x{k} {precision:?} {threads}t bias {with_bias}");
+                    let rows: Vec<std::sync::Mutex<Option<Vec<f32>>>> = (0..m).map(|_| Default::default()).collect();
+                    let mut stored = vec![f32::NAN; m * n];
+                    let calls_before = kernel::bf16_calls();
+                    kernel::with_precision(precision, || {
+                        kernel::with_threads(threads, || {
+                            let mut scratch = Vec::new();
+                            let bias = with_bias.then_some(&bias[..]);
+                            kernel::matmul_bands(&mut scratch, case.a(), case.b(), bias, n, &|range, band| {
+                                assert_eq!(band.len(), range.len() * n, "{what}: band of {range:?}");
+                                for (i, r) in range.enumerate() {
+                                    let mut slot = rows[r].lock().unwrap();
+                                    assert!(slot.is_none(), "{what}: row {r} handed over twice");
+                                    *slot = Some(band[i * n..(i + 1) * n].to_vec());
+                                }
+                            });
+                            let c = MatMut::row_major(&mut stored, m, n);
+                            match bias {
+                                Some(bias) => kernel::matmul_bias(c, case.a(), case.b(), bias),
+                                None => kernel::matmul(c, case.a(), case.b(), false),
+                            }
+                        })
+                    });
+                    let on_amx = kernel::with_precision(precision, || kernel::uses_bf16(m, n, k));
+                    if on_amx && expect_amx() {
+                        assert!(kernel::bf16_calls() >= calls_before + 2, "{what}: AMX did not run");
+                    }
+                    for (r, slot) in rows.iter().enumerate() {
+                        let row = slot.lock().unwrap().take().unwrap_or_else(|| panic!("{what}: row {r} missing"));
+                        assert_eq!(bits(&row), bits(&stored[r * n..(r + 1) * n]), "{what}: row {r}");
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn split_products_agree_on_the_helper_thread_on_rayon_and_when_called_at_once() {
     // A 2-part split runs its second part on the AMX helper thread, or on rayon when the helper is
     // switched off or taken by another product at that moment; the bits must not depend on which.

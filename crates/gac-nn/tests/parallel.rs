@@ -101,6 +101,79 @@ fn mlp_forward_and_backward_do_not_depend_on_the_thread_count() {
 }
 
 #[test]
+fn mlp_with_a_borrowed_input_and_banded_dx_gives_the_bits_of_the_plain_passes() {
+    // forward_train_borrowed keeps no copy of the input, and backward_with_input_bands hands
+    // d loss / d x over band by band (bands on two threads, in any order) instead of storing it:
+    // outputs, dx and every gradient must be the plain passes' bits, in f32 and in bf16 (where
+    // the bands come from the AMX kernel's workers), on 1 and 2 threads.
+    use gac_nn::{Activation, Mlp};
+    let rows = 3000;
+    let x: Vec<f32> = test_values(rows * 64, 17, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    let dy: Vec<f32> = test_values(rows * 32, 18, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    let fresh = || {
+        Mlp::<f32>::new(
+            "m",
+            &[64, 128, 32],
+            Activation::LEAKY,
+            Activation::Tanh,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(19),
+        )
+    };
+    for precision in [kernel::Precision::F32, kernel::Precision::Bf16] {
+        for threads in [1, 2] {
+            kernel::with_precision(precision, || {
+                kernel::with_threads(threads, || {
+                    let mut plain = fresh();
+                    let out = bits(plain.forward(&x, rows, Mode::Train));
+                    let mut dx = vec![0.0; x.len()];
+                    plain.backward(&dy, Some(&mut dx));
+                    let mut want = vec![out, bits(&dx)];
+                    plain.visit_params(&mut |p| want.push(bits(&p.grad)));
+
+                    let mut borrowed = fresh();
+                    let out = bits(borrowed.forward_train_borrowed(&x, rows));
+                    let banded: Vec<std::sync::Mutex<Option<Vec<f32>>>> =
+                        (0..rows).map(|_| Default::default()).collect();
+                    borrowed.backward_with_input_bands(&x, &dy, &|range, band| {
+                        for (i, r) in range.enumerate() {
+                            let mut slot = banded[r].lock().unwrap();
+                            assert!(slot.is_none(), "row {r} twice");
+                            *slot = Some(band[i * 64..(i + 1) * 64].to_vec());
+                        }
+                    });
+                    let dx: Vec<f32> =
+                        banded.iter().flat_map(|s| s.lock().unwrap().take().expect("every row")).collect();
+                    let mut got = vec![out, bits(&dx)];
+                    borrowed.visit_params(&mut |p| got.push(bits(&p.grad)));
+                    assert_eq!(got, want, "{precision:?}, {threads} thread(s)");
+
+                    let mut again = fresh();
+                    again.forward_train_borrowed(&x, rows);
+                    let mut dx2 = vec![0.0; x.len()];
+                    again.backward_with_input(&x, &dy, Some(&mut dx2));
+                    assert_eq!(bits(&dx2), want[1], "backward_with_input, {precision:?}, {threads} thread(s)");
+                })
+            });
+        }
+    }
+}
+
+#[test]
+#[should_panic(expected = "use backward_with_input")]
+fn mlp_backward_after_a_borrowed_forward_is_refused() {
+    use gac_nn::{Activation, Mlp};
+    let mut mlp = Mlp::<f32>::new(
+        "m",
+        &[4, 8, 2],
+        Activation::LEAKY,
+        Activation::Tanh,
+        &mut rand_chacha::ChaCha8Rng::seed_from_u64(1),
+    );
+    mlp.forward_train_borrowed(&[0.5; 12], 3);
+    mlp.backward(&[1.0; 6], None);
+}
+
+#[test]
 fn gru_inference_gives_the_training_outputs() {
     // Inference writes only h' (not the gates the backward pass reads): the same arithmetic, so
     // the same bits, split or not.
