@@ -272,9 +272,11 @@ impl<T: Scalar> AiqnActor<T> {
         let p0 = buf(p0, h);
         self.prev_emb.forward_into(cos0, 1, p0);
         LEAKY.apply(p0);
+        // c0 = W_prev p0 as a column: one dot product per contiguous row of W_ih (as the row
+        // p0 W_prev^T the product walked W_ih down its columns, 800 values apart: measured in
+        // BENCHMARKS.md, session 6, 0.2 ms a call).
         let c0 = buf(c0, g);
-        c0.fill(T::zero());
-        matmul(MatMut::row_major(c0, 1, g), MatRef::row_major(p0, 1, h), self.w_prev().t(), false);
+        matmul(MatMut::row_major(c0, g, 1), self.w_prev(), MatRef::row_major(p0, h, 1), false);
     }
 
     /// Samples `per_state` actions for each of `n_states` states (`[n_states, obs]`), with taus
@@ -310,13 +312,17 @@ impl<T: Scalar> AiqnActor<T> {
             }
             let cos = buf(&mut sc.cos, rows * nc);
             self.cos.forward_into(tau_col, cos);
-            let t = buf(&mut sc.t, rows * h);
-            self.tau_emb.forward_into(cos, rows, t);
-            let u = buf(&mut sc.u, rows * h);
-            for ((u, &hv), &tv) in u.iter_mut().zip(&sc.h[..rows * h]).zip(t.iter()) {
-                *u = hv * tv;
-            }
-            let a = self.head.infer(u, rows, &mut sc.head);
+            // u = h * t, from each band of the tau embedding t while it is in cache.
+            let u = par::DisjointRows::new(buf(&mut sc.u, rows * h), h);
+            let hs = &sc.h[..rows * h];
+            self.tau_emb.forward_bands(cos, rows, &mut sc.t, &|range, t| {
+                // SAFETY: every band or part comes with rows of its own.
+                let u = unsafe { u.rows(range.clone()) };
+                for ((u, &hv), &tv) in u.iter_mut().zip(&hs[range.start * h..range.end * h]).zip(t) {
+                    *u = hv * tv;
+                }
+            });
+            let a = self.head.infer(&sc.u[..rows * h], rows, &mut sc.head);
             for (r, &v) in a.iter().enumerate() {
                 out[r * dims + d] = v;
             }
@@ -330,12 +336,19 @@ impl<T: Scalar> AiqnActor<T> {
             }
             let cos = buf(&mut sc.cos, rows * nc);
             self.cos.forward_into(prev, cos);
-            let p = buf(&mut sc.p, rows * h);
-            self.prev_emb.forward_into(cos, rows, p);
-            LEAKY.apply(p);
+            let p = par::DisjointRows::new(buf(&mut sc.p, rows * h), h);
+            self.prev_emb.forward_bands(cos, rows, &mut sc.t, &|range, band| {
+                // SAFETY: as above.
+                LEAKY.apply_into(band, unsafe { p.rows(range) })
+            });
             // gi = state's projection (per state, not gathered into the rows) + p W_prev^T.
             let gi = buf(&mut sc.gi_own, rows * g);
-            matmul(MatMut::row_major(gi, rows, g), MatRef::row_major(p, rows, h), self.w_prev().t(), false);
+            matmul(
+                MatMut::row_major(gi, rows, g),
+                MatRef::row_major(&sc.p[..rows * h], rows, h),
+                self.w_prev().t(),
+                false,
+            );
             let h_next = buf(&mut sc.h_next, rows * h);
             self.gru.step_shared_infer(gi, &sc.state_proj, per_state, rows, &sc.h[..rows * h], &mut sc.gh, h_next);
             std::mem::swap(&mut sc.h, &mut sc.h_next);
@@ -399,14 +412,17 @@ impl<T: Scalar> AiqnActor<T> {
             }
             let cos_prev = buf(&mut tr.cos_prev, rest * rows * nc);
             self.cos.forward_into(prev, cos_prev);
-            let p = buf(&mut tr.p, rest * rows * h);
-            self.prev_emb.forward_into(cos_prev, rest * rows, p);
-            LEAKY.apply(p);
+            let p = par::DisjointRows::new(buf(&mut tr.p, rest * rows * h), h);
+            // (`tr.dp`, the backward's buffer of the same shape, is the fallback's scratch.)
+            self.prev_emb.forward_bands(cos_prev, rest * rows, &mut tr.dp, &|range, band| {
+                // SAFETY: every band or part comes with rows of its own.
+                LEAKY.apply_into(band, unsafe { p.rows(range) })
+            });
             // gi = p W_prev^T here; the state's projection is added in the gates.
             let gi = tr.gru_rest.projection_mut(rest, rows, h);
             matmul(
                 MatMut::row_major(gi, rest * rows, g),
-                MatRef::row_major(p, rest * rows, h),
+                MatRef::row_major(&tr.p[..rest * rows * h], rest * rows, h),
                 self.w_prev().t(),
                 false,
             );
@@ -425,13 +441,18 @@ impl<T: Scalar> AiqnActor<T> {
         to_step_major(taus, rows, dims, tau_sm);
         let cos_tau = buf(&mut tr.cos_tau, dims * rows * nc);
         self.cos.forward_into(tau_sm, cos_tau);
-        let t = buf(&mut tr.t, dims * rows * h);
-        self.tau_emb.forward_into(cos_tau, dims * rows, t);
-        let u = buf(&mut tr.u, dims * rows * h);
+        // The tau embedding t (kept for the backward) and u = g * t, from each band of t while
+        // it is in cache.
+        let t = par::DisjointRows::new(buf(&mut tr.t, dims * rows * h), h);
+        let u = par::DisjointRows::new(buf(&mut tr.u, dims * rows * h), h);
         let hidden = HiddenRows::new(&tr.h1_rows, &tr.gru_rest, rows, h, rest);
-        par::for_rows(u, h, dims * rows, h, |r, u| {
-            for (i, u) in r.zip(u.chunks_exact_mut(h)) {
-                for ((u, &gv), &tv) in u.iter_mut().zip(hidden.row(i)).zip(&t[i * h..(i + 1) * h]) {
+        // (`tr.dt`, the backward's buffer of the same shape, is the fallback's scratch.)
+        self.tau_emb.forward_bands(cos_tau, dims * rows, &mut tr.dt, &|range, band| {
+            // SAFETY: every band or part comes with rows of its own.
+            let (t, u) = unsafe { (t.rows(range.clone()), u.rows(range.clone())) };
+            t.copy_from_slice(band);
+            for (i, (u, t)) in range.zip(u.chunks_exact_mut(h).zip(t.chunks_exact(h))) {
+                for ((u, &gv), &tv) in u.iter_mut().zip(hidden.row(i)).zip(t) {
                     *u = gv * tv;
                 }
             }

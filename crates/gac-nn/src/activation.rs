@@ -28,6 +28,39 @@ impl Activation {
         }
     }
 
+    /// The activation of one value (as [`Activation::apply`] computes it).
+    #[inline]
+    pub fn of<T: Scalar>(self, v: T) -> T {
+        match self {
+            Activation::Identity => v,
+            Activation::Relu => v.max(T::zero()),
+            Activation::LeakyRelu(slope) => {
+                if v < T::zero() {
+                    v * T::of(slope)
+                } else {
+                    v
+                }
+            }
+            Activation::Tanh => v.tanh_act(),
+        }
+    }
+
+    /// `dst = act(src)` on this thread alone, element by element as [`Activation::apply`] (the
+    /// same bits): for the parts of [`crate::par`] and the bands of
+    /// [`crate::kernel::matmul_bands`], which must not split again.
+    pub fn apply_into<T: Scalar>(self, src: &[T], dst: &mut [T]) {
+        assert_eq!(src.len(), dst.len(), "activation: {} values into {}", src.len(), dst.len());
+        match self {
+            Activation::Identity => dst.copy_from_slice(src),
+            Activation::Relu => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v.max(T::zero())),
+            Activation::LeakyRelu(slope) => {
+                let s = T::of(slope);
+                dst.iter_mut().zip(src).for_each(|(d, &v)| *d = if v < T::zero() { v * s } else { v })
+            }
+            Activation::Tanh => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v.tanh_act()),
+        }
+    }
+
     fn apply_serial<T: Scalar>(self, x: &mut [T]) {
         match self {
             Activation::Identity => {}

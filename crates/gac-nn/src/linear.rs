@@ -76,6 +76,23 @@ impl<T: Scalar> Linear<T> {
         );
     }
 
+    /// `y = x W^T + b` handed to `f` band by band ([`matmul_bands`], `scratch` its fallback
+    /// buffer) instead of stored: for a caller that turns each band into something else at once
+    /// (an activation, a product with another row) while it is in cache.
+    #[track_caller]
+    pub fn forward_bands(&self, x: &[T], rows: usize, scratch: &mut Vec<T>, f: BandFn<'_, T>) {
+        let (i, o) = (self.in_features, self.out_features);
+        assert!(x.len() >= rows * i, "Linear {}: input holds {} values, need {rows}x{i}", self.weight.name, x.len());
+        matmul_bands(
+            scratch,
+            MatRef::row_major(&x[..rows * i], rows, i),
+            MatRef::row_major(&self.weight.value, o, i).t(),
+            Some(&self.bias.value),
+            4 * o,
+            f,
+        );
+    }
+
     /// Backward given the input the forward saw: `dW += dy^T x`, `db += sum_rows dy`, and
     /// `dx (+)= dy W` when asked (`accumulate_dx` adds into `dx` instead of overwriting it).
     #[track_caller]

@@ -5,6 +5,7 @@ use rand::Rng;
 use crate::activation::Activation;
 use crate::kernel::BandFn;
 use crate::linear::Linear;
+use crate::par::DisjointRows;
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
 use crate::{ensure_len, Mode};
@@ -68,6 +69,20 @@ impl<T: Scalar> Mlp<T> {
         self.layers.last().expect("an Mlp has layers").out_features
     }
 
+    /// The layer from which the forward runs fused: with a single output (the critics, the
+    /// value network, the actor's head) the last hidden layer's product goes in bands, each
+    /// band's activation and its dot products with the output row taken while it is in cache
+    /// (BENCHMARKS.md, session 6: the activation pass and the 1-column product were passes over
+    /// the whole hidden layer). `layers.len()` when nothing is fused.
+    fn scalar_head_from(&self) -> usize {
+        let n = self.layers.len();
+        if n >= 2 && self.layers[n - 1].out_features == 1 {
+            n - 2
+        } else {
+            n
+        }
+    }
+
     fn activation(&self, l: usize) -> Activation {
         if l + 1 == self.layers.len() {
             self.output
@@ -101,7 +116,8 @@ impl<T: Scalar> Mlp<T> {
             ensure_len(&mut self.input, rows * n_in);
             crate::par::copy(&mut self.input[..rows * n_in], &x[..rows * n_in]);
         }
-        for l in 0..self.layers.len() {
+        let fused = self.scalar_head_from();
+        for l in 0..fused {
             let out_len = rows * self.layers[l].out_features;
             let act = self.activation(l);
             let (before, rest) = self.acts.split_at_mut(l);
@@ -110,6 +126,29 @@ impl<T: Scalar> Mlp<T> {
             let input = if l == 0 { x } else { &before[l - 1][..] };
             self.layers[l].forward_into(input, rows, &mut out[..out_len]);
             act.apply(&mut out[..out_len]);
+        }
+        if fused < self.layers.len() {
+            // The last hidden layer in bands: each band's activation kept (the backward reads
+            // it) and its dot products with the output row taken while it is in cache.
+            let l = fused;
+            let width = self.layers[l].out_features;
+            let (act, out_act) = (self.hidden, self.output);
+            let (before, rest) = self.acts.split_at_mut(l);
+            let (hidden, y) = rest.split_at_mut(1);
+            ensure_len(&mut hidden[0], rows * width);
+            ensure_len(&mut y[0], rows);
+            let (hidden, y) =
+                (DisjointRows::new(&mut hidden[0][..rows * width], width), DisjointRows::new(&mut y[0][..rows], 1));
+            let last = &self.layers[l + 1];
+            let (w, b) = (&last.weight.value[..width], last.bias.value[0]);
+            let input = if l == 0 { x } else { &before[l - 1][..] };
+            self.layers[l].forward_bands(input, rows, &mut self.grad_a, &|range, band| {
+                // SAFETY: every band or part comes with rows of its own.
+                let (hidden, y) = unsafe { (hidden.rows(range.clone()), y.rows(range)) };
+                for ((y, pre), kept) in y.iter_mut().zip(band.chunks_exact(width)).zip(hidden.chunks_exact_mut(width)) {
+                    *y = out_act.of(hidden_dot::<T, true>(act, pre, w, kept) + b);
+                }
+            });
         }
         let last = self.acts.last().expect("an Mlp has layers");
         &last[..rows * self.out_features()]
@@ -180,10 +219,29 @@ impl<T: Scalar> Mlp<T> {
         let widest = self.layers.iter().map(|l| l.out_features).max().unwrap_or(0);
         ensure_len(&mut scratch.a, rows * widest);
         ensure_len(&mut scratch.b, rows * widest);
+        let fused = self.scalar_head_from();
         for (l, layer) in self.layers.iter().enumerate() {
             let out_len = rows * layer.out_features;
             let (src, dst) = if l % 2 == 0 { (&scratch.b, &mut scratch.a) } else { (&scratch.a, &mut scratch.b) };
             let input = if l == 0 { x } else { &src[..rows * layer.in_features] };
+            if l == fused {
+                // The last hidden layer in bands, as in the training forward (the same bits),
+                // its activation not stored; the output goes to a buffer of its own.
+                let width = layer.out_features;
+                let (act, out_act) = (self.hidden, self.output);
+                let last = &self.layers[l + 1];
+                let (w, b) = (&last.weight.value[..width], last.bias.value[0]);
+                ensure_len(&mut scratch.out, rows);
+                let ys = DisjointRows::new(&mut scratch.out[..rows], 1);
+                layer.forward_bands(input, rows, dst, &|range, band| {
+                    // SAFETY: every band or part comes with rows of its own.
+                    let ys = unsafe { ys.rows(range) };
+                    for (y, pre) in ys.iter_mut().zip(band.chunks_exact(width)) {
+                        *y = out_act.of(hidden_dot::<T, false>(act, pre, w, &mut []) + b);
+                    }
+                });
+                return &scratch.out[..rows];
+            }
             layer.forward_into(input, rows, &mut dst[..out_len]);
             self.activation(l).apply(&mut dst[..out_len]);
         }
@@ -201,11 +259,62 @@ impl<T: Scalar> Mlp<T> {
     }
 }
 
+/// `sum_j act(pre[j]) w[j]` in a fixed order (16 running sums, then a fixed tree), writing
+/// `act(pre[j])` into `kept` when `KEEP`: the fused scalar head's dot product, the same bits in
+/// the training forward and in inference.
+#[inline]
+fn hidden_dot<T: Scalar, const KEEP: bool>(act: Activation, pre: &[T], w: &[T], kept: &mut [T]) -> T {
+    match act {
+        Activation::Identity => act_dot::<T, KEEP>(|v| v, pre, w, kept),
+        Activation::Relu => act_dot::<T, KEEP>(|v| v.max(T::zero()), pre, w, kept),
+        Activation::LeakyRelu(slope) => {
+            let s = T::of(slope);
+            act_dot::<T, KEEP>(move |v| if v < T::zero() { v * s } else { v }, pre, w, kept)
+        }
+        Activation::Tanh => act_dot::<T, KEEP>(|v| v.tanh_act(), pre, w, kept),
+    }
+}
+
+#[inline(always)]
+fn act_dot<T: Scalar, const KEEP: bool>(f: impl Fn(T) -> T, pre: &[T], w: &[T], kept: &mut [T]) -> T {
+    const LANES: usize = 16;
+    let n = pre.len();
+    let (w, kept) = (&w[..n], if KEEP { &mut kept[..n] } else { kept });
+    let mut acc = [T::zero(); LANES];
+    let full = n / LANES * LANES;
+    for c in (0..full).step_by(LANES) {
+        for l in 0..LANES {
+            let v = f(pre[c + l]);
+            if KEEP {
+                kept[c + l] = v;
+            }
+            acc[l] += v * w[c + l];
+        }
+    }
+    for j in full..n {
+        let v = f(pre[j]);
+        if KEEP {
+            kept[j] = v;
+        }
+        acc[j - full] += v * w[j];
+    }
+    let mut width = LANES;
+    while width > 1 {
+        width /= 2;
+        for l in 0..width {
+            acc[l] += acc[l + width];
+        }
+    }
+    acc[0]
+}
+
 /// Buffers for [`Mlp::infer`]; they grow to the largest batch seen.
 #[derive(Clone, Debug, Default)]
 pub struct MlpScratch<T> {
     a: Vec<T>,
     b: Vec<T>,
+    /// The output of a scalar head (see [`Mlp::scalar_head_from`]).
+    out: Vec<T>,
 }
 
 impl<T: Scalar> Module<T> for Mlp<T> {

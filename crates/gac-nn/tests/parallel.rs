@@ -174,6 +174,53 @@ fn mlp_backward_after_a_borrowed_forward_is_refused() {
 }
 
 #[test]
+fn mlp_scalar_head_is_the_same_in_training_and_inference_and_right() {
+    // With one output the last hidden layer runs in bands, its activation and the dot product
+    // with the output row taken band by band (16 running sums in a fixed order): inference and
+    // the training forward must give the same bits on 1 and 2 threads, in f32 and bf16, and the
+    // value must be the layers' own arithmetic (checked in f64 from the kept activations).
+    use gac_nn::{Activation, Mlp, MlpScratch};
+    let rows = 3000;
+    let x: Vec<f32> = test_values(rows * 64, 27, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
+    for precision in [kernel::Precision::F32, kernel::Precision::Bf16] {
+        let mut outs = Vec::new();
+        for threads in [1, 2] {
+            let mut mlp = Mlp::<f32>::new(
+                "m",
+                &[64, 128, 37, 1],
+                Activation::LEAKY,
+                Activation::Tanh,
+                &mut rand_chacha::ChaCha8Rng::seed_from_u64(29),
+            );
+            let (train, infer) = kernel::with_precision(precision, || {
+                kernel::with_threads(threads, || {
+                    let train = mlp.forward(&x, rows, Mode::Train).to_vec();
+                    let infer = mlp.infer(&x, rows, &mut MlpScratch::default()).to_vec();
+                    (train, infer)
+                })
+            });
+            assert_eq!(bits(&train), bits(&infer), "{precision:?}, {threads} thread(s)");
+            // The last layer by hand from a plain forward of the hidden layers.
+            let mut hidden = x.clone();
+            for layer in &mlp.layers[..2] {
+                let mut out = vec![0.0f32; rows * layer.out_features];
+                kernel::with_precision(precision, || layer.forward_into(&hidden, rows, &mut out));
+                Activation::LEAKY.apply(&mut out);
+                hidden = out;
+            }
+            let (w, b) = (&mlp.layers[2].weight.value, mlp.layers[2].bias.value[0]);
+            for r in 0..rows {
+                let dot: f64 = hidden[r * 37..(r + 1) * 37].iter().zip(w).map(|(&h, &w)| h as f64 * w as f64).sum();
+                let want = (dot + b as f64).tanh();
+                assert!((train[r] as f64 - want).abs() < 1e-5, "{precision:?} row {r}: {} against {want}", train[r]);
+            }
+            outs.push(bits(&train));
+        }
+        assert_eq!(outs[0], outs[1], "{precision:?}: 1 against 2 threads");
+    }
+}
+
+#[test]
 fn gru_inference_gives_the_training_outputs() {
     // Inference writes only h' (not the gates the backward pass reads): the same arithmetic, so
     // the same bits, split or not.
