@@ -551,6 +551,49 @@ fn gate_row<T: Scalar, const SHARED: bool, const KEEP: bool>(
     keep: [&mut [T]; 4],
     hn: &mut [T],
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if avx512() {
+        // SAFETY: the CPU has AVX-512F (checked at run time).
+        return unsafe { gate_row_avx512::<T, SHARED, KEEP>(gi, shared, gh, hp, keep, hn) };
+    }
+    gate_row_body::<T, SHARED, KEEP>(gi, shared, gh, hp, keep, hn)
+}
+
+/// Whether the gates may run on 16 lanes: the build's baseline is AVX2, and the gates' sigmoid
+/// and tanh are bound by arithmetic once gh comes from the product's bands.
+#[cfg(target_arch = "x86_64")]
+fn avx512() -> bool {
+    static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *HAS.get_or_init(|| std::is_x86_feature_detected!("avx512f"))
+}
+
+/// [`gate_row`] compiled for AVX-512: the same operations in the same order on each element,
+/// so the same bits.
+///
+/// # Safety
+/// The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gate_row_avx512<T: Scalar, const SHARED: bool, const KEEP: bool>(
+    gi: &[T],
+    shared: &[T],
+    gh: &[T],
+    hp: &[T],
+    keep: [&mut [T]; 4],
+    hn: &mut [T],
+) {
+    gate_row_body::<T, SHARED, KEEP>(gi, shared, gh, hp, keep, hn)
+}
+
+#[inline(always)]
+fn gate_row_body<T: Scalar, const SHARED: bool, const KEEP: bool>(
+    gi: &[T],
+    shared: &[T],
+    gh: &[T],
+    hp: &[T],
+    keep: [&mut [T]; 4],
+    hn: &mut [T],
+) {
     let hd = hp.len();
     let (gi_r, gi_z, gi_n) = gate_parts(gi, hd);
     let (gh_r, gh_z, gh_n) = gate_parts(gh, hd);
@@ -589,5 +632,37 @@ impl<T: Scalar> Module<T> for Gru<T> {
         f(&mut self.weight_hh);
         f(&mut self.bias_ih);
         f(&mut self.bias_hh);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn gates_give_the_same_bits_on_avx512_as_on_the_avx2_baseline() {
+        // The AVX-512 gate loop runs where the CPU has it; every other machine runs the
+        // baseline's: both must compute the same bits, or results would depend on the machine.
+        if !avx512() {
+            return;
+        }
+        let hd = 403; // not a multiple of 16: the loops' tails too
+        let v = |n: usize, seed: u64| -> Vec<f32> {
+            crate::gradcheck::test_values(n, seed, -4.0, 4.0).into_iter().map(|x| x as f32).collect()
+        };
+        let (gi, shared, gh, hp) = (v(3 * hd, 1), v(3 * hd, 2), v(3 * hd, 3), v(hd, 4));
+        let run = |wide: bool| {
+            let mut out: [Vec<f32>; 5] = std::array::from_fn(|_| vec![0.0f32; hd]);
+            let [r, z, n, ghn, hn] = out.each_mut().map(|v| &mut v[..]);
+            if wide {
+                // SAFETY: avx512() said yes.
+                unsafe { gate_row_avx512::<f32, true, true>(&gi, &shared, &gh, &hp, [r, z, n, ghn], hn) }
+            } else {
+                gate_row_body::<f32, true, true>(&gi, &shared, &gh, &hp, [r, z, n, ghn], hn)
+            }
+            out.concat().iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(run(true), run(false));
     }
 }

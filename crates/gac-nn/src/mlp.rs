@@ -279,16 +279,27 @@ fn hidden_dot<T: Scalar, const KEEP: bool>(act: Activation, pre: &[T], w: &[T], 
 fn act_dot<T: Scalar, const KEEP: bool>(f: impl Fn(T) -> T, pre: &[T], w: &[T], kept: &mut [T]) -> T {
     const LANES: usize = 16;
     let n = pre.len();
-    let (w, kept) = (&w[..n], if KEEP { &mut kept[..n] } else { kept });
-    let mut acc = [T::zero(); LANES];
+    let w = &w[..n];
     let full = n / LANES * LANES;
-    for c in (0..full).step_by(LANES) {
-        for l in 0..LANES {
-            let v = f(pre[c + l]);
-            if KEEP {
-                kept[c + l] = v;
+    let mut acc = [T::zero(); LANES];
+    // Fixed-size chunks, so that the lane loop has no bounds checks and vectorises.
+    let chunks = pre[..full].chunks_exact(LANES).zip(w[..full].chunks_exact(LANES));
+    if KEEP {
+        for ((p, wv), k) in chunks.zip(kept[..full].chunks_exact_mut(LANES)) {
+            let (p, wv, k): (&[T; LANES], &[T; LANES], &mut [T; LANES]) =
+                (p.try_into().unwrap(), wv.try_into().unwrap(), k.try_into().unwrap());
+            for l in 0..LANES {
+                let v = f(p[l]);
+                k[l] = v;
+                acc[l] += v * wv[l];
             }
-            acc[l] += v * w[c + l];
+        }
+    } else {
+        for (p, wv) in chunks {
+            let (p, wv): (&[T; LANES], &[T; LANES]) = (p.try_into().unwrap(), wv.try_into().unwrap());
+            for l in 0..LANES {
+                acc[l] += f(p[l]) * wv[l];
+            }
         }
     }
     for j in full..n {
