@@ -379,7 +379,9 @@ impl<T: Scalar> Gru<T> {
         ensure_len(&mut c.dgi, steps * rows * g);
         ensure_len(&mut c.dgh, steps * rows * g);
         ensure_len(&mut c.dh, bh);
-        c.dh[..bh].fill(T::zero());
+        if steps == 0 {
+            c.dh[..bh].fill(T::zero());
+        }
         for t in (0..steps).rev() {
             let h_prev = &c.h[t * bh..(t + 1) * bh];
             let dout_t = &dout[t * bh..(t + 1) * bh];
@@ -394,7 +396,13 @@ impl<T: Scalar> Gru<T> {
             par::run(states, |(range, dgi, dgh, dh)| {
                 let k = range.start * hd..range.end * hd;
                 let [r, z, n, ghn] = gates.map(|v| &v[k.clone()]);
-                gate_grad_rows(hd, [r, z, n, ghn], &h_prev[k.clone()], &dout_t[k], dgi, dgh, dh)
+                let (h_prev, dout) = (&h_prev[k.clone()], &dout_t[k]);
+                // The last step has no carry from a later one: dh is not read (nor zeroed first).
+                if t + 1 == steps {
+                    gate_grad_rows::<T, false>(hd, [r, z, n, ghn], h_prev, dout, dgi, dgh, dh)
+                } else {
+                    gate_grad_rows::<T, true>(hd, [r, z, n, ghn], h_prev, dout, dgi, dgh, dh)
+                }
             });
             let needs_carry = t > 0 || (dh0.is_some() && !c.h0_zero);
             if needs_carry {
@@ -439,9 +447,9 @@ impl<T: Scalar> Gru<T> {
 }
 
 /// The gradients of some rows of one step's gates: given the cached gates and `d loss / d h'`
-/// (`dh`, the carry from the later step, plus `dout`), writes `dgi`, `dgh` (`3H` a row) and the
+/// (`dh`, the carry from the later step, read only with `CARRY`, plus `dout`), writes `dgi`, `dgh` (`3H` a row) and the
 /// direct part of `d loss / d h` (`dh`, overwritten; the path through `W_hh` is the caller's).
-fn gate_grad_rows<T: Scalar>(
+fn gate_grad_rows<T: Scalar, const CARRY: bool>(
     hd: usize,
     gates: [&[T]; 4],
     h_prev: &[T],
@@ -468,7 +476,7 @@ fn gate_grad_rows<T: Scalar>(
         let (dgh_r, rest) = dgh.split_at_mut(hd);
         let (dgh_z, dgh_n) = rest.split_at_mut(hd);
         for j in 0..hd {
-            let d = dh[j] + dout[j];
+            let d = if CARRY { dh[j] + dout[j] } else { dout[j] };
             let (r, z, n) = (r[j], z[j], n[j]);
             let dn_pre = d * (T::one() - z) * (T::one() - n * n);
             let dz_pre = d * (hp[j] - n) * z * (T::one() - z);
