@@ -273,8 +273,7 @@ impl<T: Scalar> AiqnActor<T> {
         self.prev_emb.forward_into(cos0, 1, p0);
         LEAKY.apply(p0);
         // c0 = W_prev p0 as a column: one dot product per contiguous row of W_ih (as the row
-        // p0 W_prev^T the product walked W_ih down its columns, 800 values apart: measured in
-        // BENCHMARKS.md, session 6, 0.2 ms a call).
+        // p0 W_prev^T the product walks W_ih down its columns, 800 values apart).
         let c0 = buf(c0, g);
         matmul(MatMut::row_major(c0, g, 1), self.w_prev(), MatRef::row_major(p0, h, 1), false);
     }

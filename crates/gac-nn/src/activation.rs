@@ -4,6 +4,33 @@
 use crate::scalar::Scalar;
 use crate::{ensure_len, Mode};
 
+/// Evaluates `$body` with `$f` bound to the activation `$act` as a closure of one value
+/// ([`Activation::of`] of a variant fixed in each arm, which folds): the variant is matched once,
+/// outside the loops in `$body`, so that they vectorise.
+macro_rules! with_elementwise {
+    ($act:expr, $f:ident => $body:expr) => {
+        match $act {
+            $crate::activation::Activation::Identity => {
+                let $f = |v| $crate::activation::Activation::Identity.of(v);
+                $body
+            }
+            $crate::activation::Activation::Relu => {
+                let $f = |v| $crate::activation::Activation::Relu.of(v);
+                $body
+            }
+            $crate::activation::Activation::LeakyRelu(slope) => {
+                let $f = move |v| $crate::activation::Activation::LeakyRelu(slope).of(v);
+                $body
+            }
+            $crate::activation::Activation::Tanh => {
+                let $f = |v| $crate::activation::Activation::Tanh.of(v);
+                $body
+            }
+        }
+    };
+}
+pub(crate) use with_elementwise;
+
 /// The activation kinds gac uses.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum Activation {
@@ -28,8 +55,9 @@ impl Activation {
         }
     }
 
-    /// The activation of one value (as [`Activation::apply`] computes it).
-    #[inline]
+    /// The activation of one value: the one definition of each kind, which every loop here
+    /// applies through [`with_elementwise`].
+    #[inline(always)]
     pub fn of<T: Scalar>(self, v: T) -> T {
         match self {
             Activation::Identity => v,
@@ -50,31 +78,11 @@ impl Activation {
     /// [`crate::kernel::matmul_bands`], which must not split again.
     pub fn apply_into<T: Scalar>(self, src: &[T], dst: &mut [T]) {
         assert_eq!(src.len(), dst.len(), "activation: {} values into {}", src.len(), dst.len());
-        match self {
-            Activation::Identity => dst.copy_from_slice(src),
-            Activation::Relu => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v.max(T::zero())),
-            Activation::LeakyRelu(slope) => {
-                let s = T::of(slope);
-                dst.iter_mut().zip(src).for_each(|(d, &v)| *d = if v < T::zero() { v * s } else { v })
-            }
-            Activation::Tanh => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v.tanh_act()),
-        }
+        with_elementwise!(self, f => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = f(v)))
     }
 
     fn apply_serial<T: Scalar>(self, x: &mut [T]) {
-        match self {
-            Activation::Identity => {}
-            Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(T::zero())),
-            Activation::LeakyRelu(slope) => {
-                let s = T::of(slope);
-                x.iter_mut().for_each(|v| {
-                    if *v < T::zero() {
-                        *v *= s
-                    }
-                })
-            }
-            Activation::Tanh => x.iter_mut().for_each(|v| *v = v.tanh_act()),
-        }
+        with_elementwise!(self, f => x.iter_mut().for_each(|v| *v = f(*v)))
     }
 
     /// Turns `d loss / d y` into `d loss / d x` in place, given the forward output `y`.

@@ -418,10 +418,19 @@ fn run_amx_with(
     bias: Option<&[f32]>,
     a_sums: Option<&mut [f32]>,
 ) {
-    let threads =
-        if work(c.rows, c.cols, a.cols) < BF16_PARALLEL_THRESHOLD.load(Ordering::Relaxed) { 1 } else { threads() };
-    BF16_CALLS.fetch_add(1, Ordering::Relaxed);
+    let threads = amx_call_threads(c.rows, c.cols, a.cols);
     crate::amx::matmul(c, a, b, accumulate, bias, a_sums, threads)
+}
+
+/// The threads an AMX product of `m x n x k` runs on (one below the parallel threshold); counts
+/// the call for [`bf16_calls`].
+fn amx_call_threads(m: usize, n: usize, k: usize) -> usize {
+    BF16_CALLS.fetch_add(1, Ordering::Relaxed);
+    if work(m, n, k) < BF16_PARALLEL_THRESHOLD.load(Ordering::Relaxed) {
+        1
+    } else {
+        threads()
+    }
 }
 
 static FROZEN_SCOPES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
@@ -644,9 +653,7 @@ pub(crate) fn matmul_bands_f32(
 ) {
     let (m, n, k) = (a.rows, b.cols, a.cols);
     if n > 0 && uses_bf16(m, n, k) {
-        let threads = if work(m, n, k) < BF16_PARALLEL_THRESHOLD.load(Ordering::Relaxed) { 1 } else { threads() };
-        BF16_CALLS.fetch_add(1, Ordering::Relaxed);
-        return crate::amx::matmul_bands(a, b, bias, f, threads);
+        return crate::amx::matmul_bands(a, b, bias, f, amx_call_threads(m, n, k));
     }
     matmul_bands_by_parts(scratch, a, b, bias, row_work, f)
 }

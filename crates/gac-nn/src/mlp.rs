@@ -128,27 +128,17 @@ impl<T: Scalar> Mlp<T> {
             act.apply(&mut out[..out_len]);
         }
         if fused < self.layers.len() {
-            // The last hidden layer in bands: each band's activation kept (the backward reads
-            // it) and its dot products with the output row taken while it is in cache.
+            // The last hidden layer's activation is kept: the backward reads it.
             let l = fused;
             let width = self.layers[l].out_features;
-            let (act, out_act) = (self.hidden, self.output);
             let (before, rest) = self.acts.split_at_mut(l);
             let (hidden, y) = rest.split_at_mut(1);
             ensure_len(&mut hidden[0], rows * width);
             ensure_len(&mut y[0], rows);
-            let (hidden, y) =
-                (DisjointRows::new(&mut hidden[0][..rows * width], width), DisjointRows::new(&mut y[0][..rows], 1));
-            let last = &self.layers[l + 1];
-            let (w, b) = (&last.weight.value[..width], last.bias.value[0]);
             let input = if l == 0 { x } else { &before[l - 1][..] };
-            self.layers[l].forward_bands(input, rows, &mut self.grad_a, &|range, band| {
-                // SAFETY: every band or part comes with rows of its own.
-                let (hidden, y) = unsafe { (hidden.rows(range.clone()), y.rows(range)) };
-                for ((y, pre), kept) in y.iter_mut().zip(band.chunks_exact(width)).zip(hidden.chunks_exact_mut(width)) {
-                    *y = out_act.of(hidden_dot::<T, true>(act, pre, w, kept) + b);
-                }
-            });
+            let (kept, ys) = (&mut hidden[0][..rows * width], &mut y[0][..rows]);
+            let layers = (&self.layers[l], &self.layers[l + 1]);
+            scalar_head(layers, (self.hidden, self.output), input, rows, &mut self.grad_a, Some(kept), ys);
         }
         let last = self.acts.last().expect("an Mlp has layers");
         &last[..rows * self.out_features()]
@@ -225,21 +215,11 @@ impl<T: Scalar> Mlp<T> {
             let (src, dst) = if l % 2 == 0 { (&scratch.b, &mut scratch.a) } else { (&scratch.a, &mut scratch.b) };
             let input = if l == 0 { x } else { &src[..rows * layer.in_features] };
             if l == fused {
-                // The last hidden layer in bands, as in the training forward (the same bits),
-                // its activation not stored; the output goes to a buffer of its own.
-                let width = layer.out_features;
-                let (act, out_act) = (self.hidden, self.output);
-                let last = &self.layers[l + 1];
-                let (w, b) = (&last.weight.value[..width], last.bias.value[0]);
+                // As in the training forward (the same bits), the activation not stored; the
+                // output goes to a buffer of its own.
                 ensure_len(&mut scratch.out, rows);
-                let ys = DisjointRows::new(&mut scratch.out[..rows], 1);
-                layer.forward_bands(input, rows, dst, &|range, band| {
-                    // SAFETY: every band or part comes with rows of its own.
-                    let ys = unsafe { ys.rows(range) };
-                    for (y, pre) in ys.iter_mut().zip(band.chunks_exact(width)) {
-                        *y = out_act.of(hidden_dot::<T, false>(act, pre, w, &mut []) + b);
-                    }
-                });
+                let layers = (layer, &self.layers[l + 1]);
+                scalar_head(layers, (self.hidden, self.output), input, rows, dst, None, &mut scratch.out[..rows]);
                 return &scratch.out[..rows];
             }
             layer.forward_into(input, rows, &mut dst[..out_len]);
@@ -259,20 +239,49 @@ impl<T: Scalar> Mlp<T> {
     }
 }
 
+/// The fused last two layers of a single-output Mlp (see [`Mlp::scalar_head_from`]): the hidden
+/// layer's product on `input` in bands ([`Linear::forward_bands`], `scratch` its fallback
+/// buffer), and per row `out_act(act(h) . w + b)` into `ys`, `act(h)` kept in `kept` when given.
+fn scalar_head<T: Scalar>(
+    (hidden, last): (&Linear<T>, &Linear<T>),
+    (act, out_act): (Activation, Activation),
+    input: &[T],
+    rows: usize,
+    scratch: &mut Vec<T>,
+    kept: Option<&mut [T]>,
+    ys: &mut [T],
+) {
+    let width = hidden.out_features;
+    let (w, b) = (&last.weight.value[..width], last.bias.value[0]);
+    let kept = kept.map(|k| DisjointRows::new(k, width));
+    let ys = DisjointRows::new(ys, 1);
+    hidden.forward_bands(input, rows, scratch, &|range, band| {
+        // SAFETY: every band or part comes with rows of its own.
+        let ys = unsafe { ys.rows(range.clone()) };
+        let pres = band.chunks_exact(width);
+        match &kept {
+            Some(kept) => {
+                // SAFETY: as above.
+                let kept = unsafe { kept.rows(range) };
+                for ((y, pre), kept) in ys.iter_mut().zip(pres).zip(kept.chunks_exact_mut(width)) {
+                    *y = out_act.of(hidden_dot::<T, true>(act, pre, w, kept) + b);
+                }
+            }
+            None => {
+                for (y, pre) in ys.iter_mut().zip(pres) {
+                    *y = out_act.of(hidden_dot::<T, false>(act, pre, w, &mut []) + b);
+                }
+            }
+        }
+    });
+}
+
 /// `sum_j act(pre[j]) w[j]` in a fixed order (16 running sums, then a fixed tree), writing
 /// `act(pre[j])` into `kept` when `KEEP`: the fused scalar head's dot product, the same bits in
 /// the training forward and in inference.
 #[inline]
 fn hidden_dot<T: Scalar, const KEEP: bool>(act: Activation, pre: &[T], w: &[T], kept: &mut [T]) -> T {
-    match act {
-        Activation::Identity => act_dot::<T, KEEP>(|v| v, pre, w, kept),
-        Activation::Relu => act_dot::<T, KEEP>(|v| v.max(T::zero()), pre, w, kept),
-        Activation::LeakyRelu(slope) => {
-            let s = T::of(slope);
-            act_dot::<T, KEEP>(move |v| if v < T::zero() { v * s } else { v }, pre, w, kept)
-        }
-        Activation::Tanh => act_dot::<T, KEEP>(|v| v.tanh_act(), pre, w, kept),
-    }
+    crate::activation::with_elementwise!(act, f => act_dot::<T, KEEP>(f, pre, w, kept))
 }
 
 #[inline(always)]
