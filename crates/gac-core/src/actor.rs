@@ -66,6 +66,13 @@ fn scatter_add_rows_par<T: Scalar>(src: &[T], w: usize, row_state: &[usize], dst
     });
 }
 
+/// `acc += v`, element by element.
+fn add_into<T: Scalar>(acc: &mut [T], v: &[T]) {
+    for (a, &x) in acc.iter_mut().zip(v) {
+        *a += x;
+    }
+}
+
 /// `[rows, dims]` (candidate-major) into `[dims, rows]` (step-major, row `d * rows + r`).
 fn to_step_major<T: Copy>(src: &[T], rows: usize, dims: usize, dst: &mut [T]) {
     for d in 0..dims {
@@ -85,27 +92,31 @@ fn from_step_major<T: Copy>(src: &[T], rows: usize, dims: usize, dst: &mut [T]) 
 }
 
 /// The hidden states that feed the head in a training pass, by step-major row `d * R + r`:
-/// step 1's rows (one per candidate, gathered from its state) then the GRU's later steps, read
+/// step 1's (one per state, each candidate reading its state's) then the GRU's later steps, read
 /// where they are rather than copied into one buffer (a pass over 20 MB at paper sizes).
 struct HiddenRows<'a, T> {
     first: &'a [T],
+    row_state: &'a [usize],
     later: &'a [T],
     rows: usize,
     hidden: usize,
 }
 
 impl<'a, T: Scalar> HiddenRows<'a, T> {
-    /// Step 1's gathered rows `h1_rows` and the later steps of `gru_rest` (`rest` of them).
-    fn new(h1_rows: &'a [T], gru_rest: &'a GruCache<T>, rows: usize, hidden: usize, rest: usize) -> Self {
+    /// Step 1's states `h1` (`[n_states, H]`), the candidates' states, and the later steps of
+    /// `gru_rest` (`rest` of them).
+    fn new(h1: &'a [T], row_state: &'a [usize], gru_rest: &'a GruCache<T>, hidden: usize, rest: usize) -> Self {
+        let rows = row_state.len();
         let later = if rest > 0 { &gru_rest.outputs()[..rest * rows * hidden] } else { &[][..] };
-        Self { first: &h1_rows[..rows * hidden], later, rows, hidden }
+        Self { first: h1, row_state, later, rows, hidden }
     }
 
     #[inline]
     fn row(&self, i: usize) -> &'a [T] {
         let h = self.hidden;
         if i < self.rows {
-            &self.first[i * h..(i + 1) * h]
+            let s = self.row_state[i];
+            &self.first[s * h..(s + 1) * h]
         } else {
             &self.later[(i - self.rows) * h..(i - self.rows + 1) * h]
         }
@@ -181,7 +192,6 @@ struct AiqnTrain<T> {
     c0: Vec<T>,
     gru_first: GruCache<T>,
     gru_rest: GruCache<T>,
-    h1_rows: Vec<T>,
     prev: Vec<T>,
     cos_prev: Vec<T>,
     p: Vec<T>,
@@ -302,9 +312,10 @@ impl<T: Scalar> AiqnActor<T> {
             }
         }
         self.gru.forward_projected_with(&mut sc.gru_first, 1, n_states, None, Mode::Infer);
-        let hbuf = buf(&mut sc.h, rows * h);
-        gather_rows(sc.gru_first.outputs(), h, (0..rows).map(|r| r / per_state), hbuf);
+        // Every sample of a state starts from the state's h1: the first step's rows read it there
+        // (and its recurrent product is one row per state) instead of a copy per sample.
         for d in 0..dims {
+            let (hs, h_per) = if d == 0 { (sc.gru_first.outputs(), per_state) } else { (&sc.h[..rows * h], 1) };
             let tau_col = buf(&mut sc.tau_col, rows);
             for (t, r) in tau_col.iter_mut().zip(0..rows) {
                 *t = taus[r * dims + d];
@@ -313,12 +324,14 @@ impl<T: Scalar> AiqnActor<T> {
             self.cos.forward_into(tau_col, cos);
             // u = h * t, from each band of the tau embedding t while it is in cache.
             let u = par::DisjointRows::new(buf(&mut sc.u, rows * h), h);
-            let hs = &sc.h[..rows * h];
             self.tau_emb.forward_bands(cos, rows, &mut sc.t, &|range, t| {
                 // SAFETY: every band or part comes with rows of its own.
                 let u = unsafe { u.rows(range.clone()) };
-                for ((u, &hv), &tv) in u.iter_mut().zip(&hs[range.start * h..range.end * h]).zip(t) {
-                    *u = hv * tv;
+                for ((r, u), t) in range.zip(u.chunks_exact_mut(h)).zip(t.chunks_exact(h)) {
+                    let hr = &hs[r / h_per * h..(r / h_per + 1) * h];
+                    for ((u, &hv), &tv) in u.iter_mut().zip(hr).zip(t) {
+                        *u = hv * tv;
+                    }
                 }
             });
             let a = self.head.infer(&sc.u[..rows * h], rows, &mut sc.head);
@@ -349,7 +362,8 @@ impl<T: Scalar> AiqnActor<T> {
                 false,
             );
             let h_next = buf(&mut sc.h_next, rows * h);
-            self.gru.step_shared_infer(gi, &sc.state_proj, per_state, rows, &sc.h[..rows * h], &mut sc.gh, h_next);
+            let hs = if d == 0 { &sc.gru_first.outputs()[..n_states * h] } else { &sc.h[..rows * h] };
+            self.gru.step_shared_infer(gi, &sc.state_proj, per_state, rows, hs, d == 0, &mut sc.gh, h_next);
             std::mem::swap(&mut sc.h, &mut sc.h_next);
         }
     }
@@ -398,8 +412,6 @@ impl<T: Scalar> AiqnActor<T> {
             }
         }
         self.gru.forward_projected_with(&mut tr.gru_first, 1, n_states, None, Mode::Train);
-        let h1 = buf(&mut tr.h1_rows, rows * h);
-        gather_rows(tr.gru_first.outputs(), h, row_state.iter().copied(), h1);
         // Steps 1..D on every candidate, teacher-forced on the target's previous coordinate.
         let rest = dims - 1;
         if rest > 0 {
@@ -429,7 +441,7 @@ impl<T: Scalar> AiqnActor<T> {
                 &mut tr.gru_rest,
                 rest,
                 rows,
-                Some(&tr.h1_rows[..rows * h]),
+                Some(tr.gru_first.outputs()),
                 Mode::Train,
                 &tr.state_proj,
                 row_state,
@@ -444,7 +456,7 @@ impl<T: Scalar> AiqnActor<T> {
         // it is in cache.
         let t = par::DisjointRows::new(buf(&mut tr.t, dims * rows * h), h);
         let u = par::DisjointRows::new(buf(&mut tr.u, dims * rows * h), h);
-        let hidden = HiddenRows::new(&tr.h1_rows, &tr.gru_rest, rows, h, rest);
+        let hidden = HiddenRows::new(tr.gru_first.outputs(), &tr.row_state, &tr.gru_rest, h, rest);
         // (`tr.dt`, the backward's buffer of the same shape, is the fallback's scratch.)
         self.tau_emb.forward_bands(cos_tau, dims * rows, &mut tr.dt, &|range, band| {
             // SAFETY: every band or part comes with rows of its own.
@@ -484,7 +496,7 @@ impl<T: Scalar> AiqnActor<T> {
         let dg = par::DisjointRows::new(buf(&mut tr.dg, m * h), h);
         let dt = par::DisjointRows::new(buf(&mut tr.dt, m * h), h);
         let t = &tr.t[..m * h];
-        let hidden = HiddenRows::new(&tr.h1_rows, &tr.gru_rest, rows, h, dims - 1);
+        let hidden = HiddenRows::new(tr.gru_first.outputs(), &tr.row_state, &tr.gru_rest, h, dims - 1);
         self.head.backward_with_input_bands(&tr.u[..m * h], da, &|range, du| {
             // SAFETY: every band or part comes with rows of its own.
             let (dg, dt) = unsafe { (dg.rows(range.clone()), dt.rows(range.clone())) };
@@ -508,13 +520,13 @@ impl<T: Scalar> AiqnActor<T> {
         let dstate_proj = buf(&mut tr.dstate_proj, n_states * g);
         dstate_proj.fill(T::zero());
         if rest > 0 {
-            let dh0 = buf(&mut tr.dh0, rows * h);
+            // The later steps start from each state's h1: the GRU sums their gradients per state.
+            let dh0 = buf(&mut tr.dh0, n_states * h);
             self.gru.backward_projected_with(&mut tr.gru_rest, &dg[rows * h..m * h], Some(dh0));
-            scatter_add_rows_par(dh0, h, &tr.row_state, dh1);
+            let groups = tr.gru_rest.groups();
+            add_into(&mut dh1[..groups * h], &dh0[..groups * h]);
+            add_into(&mut dstate_proj[..groups * g], tr.gru_rest.shared_grad());
             let dgi = tr.gru_rest.projection_grad();
-            for step in dgi.chunks_exact(rows * g) {
-                scatter_add_rows_par(step, g, &tr.row_state, dstate_proj);
-            }
             // Previous-action block of W_ih, b_ih, and the previous-action embedding.
             let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);
             matmul_tn_column_sums(

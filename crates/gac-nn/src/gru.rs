@@ -53,6 +53,17 @@ pub struct GruCache<T> {
     dgi: Vec<T>,
     dgh: Vec<T>,
     dh: Vec<T>,
+    /// A grouped run ([`Gru::forward_projected_shared_with`]): each row's group, how many groups
+    /// (one more than the largest), the initial states per group (when given), and the
+    /// backward's sums per group: of the first step's dgh, of its direct dh, and of dgi over all
+    /// steps (the gradient of the shared projection).
+    row_state: Vec<usize>,
+    groups: usize,
+    grouped: bool,
+    h0_groups: Vec<T>,
+    dgh0_groups: Vec<T>,
+    dh0_groups: Vec<T>,
+    dshared: Vec<T>,
     steps: usize,
     rows: usize,
     hidden: usize,
@@ -83,6 +94,18 @@ impl<T: Scalar> GruCache<T> {
     /// `d loss / d gi` of the last backward pass, `[steps, rows, 3H]`.
     pub fn projection_grad(&self) -> &[T] {
         &self.dgi[..self.steps * self.rows * 3 * self.hidden]
+    }
+
+    /// The number of groups of the last grouped run: one more than its largest row group.
+    pub fn groups(&self) -> usize {
+        self.groups
+    }
+
+    /// After the backward pass of a grouped run: `d loss / d shared`, `[groups, 3H]`, i.e. for
+    /// each group the sum of [`GruCache::projection_grad`]'s rows of that group over all steps.
+    pub fn shared_grad(&self) -> &[T] {
+        assert!(self.grouped, "GRU: shared_grad after a run without groups");
+        &self.dshared[..self.groups * 3 * self.hidden]
     }
 }
 
@@ -168,14 +191,19 @@ impl<T: Scalar> Gru<T> {
         h0: Option<&[T]>,
         mode: Mode,
     ) {
+        cache.grouped = false;
         self.forward_projected_impl(cache, steps, rows, h0, mode, None)
     }
 
-    /// [`Gru::forward_projected_with`] where row `b`'s input projection at every step is the
-    /// cache's plus `shared[row_state[b]]` (`shared` `[groups, 3H]`): the state's share of the
-    /// autoregressive actor's projection, added in the gates instead of gathered into every row
-    /// and step. The gradient with respect to `shared[s]` is the sum of the projection gradient's
-    /// rows of group `s` ([`GruCache::projection_grad`]).
+    /// [`Gru::forward_projected_with`] where row `b` belongs to group `row_state[b]`: its input
+    /// projection at every step is the cache's plus `shared[row_state[b]]` (`shared`
+    /// `[groups, 3H]`) and its initial state is `h0[row_state[b]]` (`h0` `[groups, H]`, or zeros):
+    /// the state's share of the autoregressive actor's projection, added in the gates instead
+    /// of gathered into every row and step, and the state's first hidden state, whose recurrent
+    /// product `h0 W_hh^T` is then one row per group instead of one per row. The backward pass
+    /// gives `d loss / d h0` per group and, in [`GruCache::shared_grad`], `d loss / d shared`;
+    /// its sums per group are thread-count independent when `row_state` is sorted (rows come
+    /// group by group) and run on one thread otherwise.
     #[allow(clippy::too_many_arguments)]
     pub fn forward_projected_shared_with(
         &self,
@@ -189,11 +217,16 @@ impl<T: Scalar> Gru<T> {
     ) {
         let g = 3 * self.hidden;
         assert!(row_state.len() >= rows, "GRU: {} row groups for {rows} rows", row_state.len());
-        assert!(
-            row_state[..rows].iter().all(|&s| (s + 1) * g <= shared.len()),
-            "GRU: a row's group lies past the shared projections"
-        );
-        self.forward_projected_impl(cache, steps, rows, h0, mode, Some((shared, &row_state[..rows])))
+        let groups = row_state[..rows].iter().max().map_or(0, |&s| s + 1);
+        assert!(groups * g <= shared.len(), "GRU: a row's group lies past the shared projections");
+        if let Some(h0) = h0 {
+            assert!(h0.len() >= groups * self.hidden, "GRU: h0 holds {} values, need {groups} groups", h0.len());
+        }
+        cache.grouped = true;
+        cache.groups = groups;
+        cache.row_state.clear();
+        cache.row_state.extend_from_slice(&row_state[..rows]);
+        self.forward_projected_impl(cache, steps, rows, h0, mode, Some((shared, Group::Of(&row_state[..rows]))))
     }
 
     fn forward_projected_impl(
@@ -203,7 +236,7 @@ impl<T: Scalar> Gru<T> {
         rows: usize,
         h0: Option<&[T]>,
         mode: Mode,
-        shared: Option<(&[T], &[usize])>,
+        shared: Option<(&[T], Group<'_>)>,
     ) {
         let hd = self.hidden;
         let (bh, g) = (rows * hd, 3 * hd);
@@ -221,7 +254,13 @@ impl<T: Scalar> Gru<T> {
         for buf in [&mut c.r, &mut c.z, &mut c.n, &mut c.ghn] {
             ensure_len(buf, gate_len);
         }
+        // A grouped run keeps h0 per group (block 0 of c.h is then unused).
+        let h0_groups = c.grouped && h0.is_some();
         match h0 {
+            Some(h0) if h0_groups => {
+                ensure_len(&mut c.h0_groups, c.groups * hd);
+                c.h0_groups[..c.groups * hd].copy_from_slice(&h0[..c.groups * hd]);
+            }
             Some(h0) => {
                 assert!(h0.len() >= bh, "GRU: h0 holds {} values, need {rows}x{hd}", h0.len());
                 c.h[..bh].copy_from_slice(&h0[..bh]);
@@ -238,14 +277,30 @@ impl<T: Scalar> Gru<T> {
             let [r, z, n, ghn] = [&mut c.r, &mut c.z, &mut c.n, &mut c.ghn]
                 .map(|buf| par::DisjointRows::new(&mut buf[gate_off..gate_off + gates_len], hd));
             let hn = par::DisjointRows::new(&mut h_next[..bh], hd);
-            let gates = |range: std::ops::Range<usize>, gh: &[T]| {
+            let gates = |range: std::ops::Range<usize>, prev: Prev<'_, T>| {
                 // SAFETY: every band or part is called with rows of its own.
                 let out = [&r, &z, &n, &ghn].map(|d| if keep { unsafe { d.rows(range.clone()) } } else { &mut [][..] });
                 // SAFETY: as above.
                 let hn = unsafe { hn.rows(range.clone()) };
-                gate_rows(hd, range, gi_t, shared, gh, h_prev, out, hn, keep)
+                gate_rows(hd, range, gi_t, shared, prev, out, hn, keep)
             };
-            if t == 0 && c.h0_zero {
+            if t == 0 && h0_groups {
+                // gh = h0 W_hh^T + b_hh once per group; each row's gates read its group's.
+                let gq = c.groups;
+                ensure_len(&mut c.gh, gq * g);
+                matmul_bias(
+                    MatMut::row_major(&mut c.gh[..gq * g], gq, g),
+                    MatRef::row_major(&c.h0_groups[..gq * hd], gq, hd),
+                    MatRef::row_major(&self.weight_hh.value, g, hd).t(),
+                    &self.bias_hh.value,
+                );
+                let (gh, h) = (&c.gh[..gq * g], &c.h0_groups[..gq * hd]);
+                let group = Group::Of(&c.row_state[..rows]);
+                let parts = par::parts(rows, 12 * hd);
+                par::run((0..parts).map(|i| par::part_rows(rows, parts, i)), |range| {
+                    gates(range, Prev::Groups { gh, h, group })
+                });
+            } else if t == 0 && c.h0_zero {
                 // h = 0: the product is skipped, gh is the bias.
                 ensure_len(&mut c.gh, rows * g);
                 for row in c.gh[..rows * g].chunks_exact_mut(g) {
@@ -255,7 +310,7 @@ impl<T: Scalar> Gru<T> {
                 let parts = par::parts(rows, 12 * hd);
                 par::run((0..parts).map(|i| par::part_rows(rows, parts, i)), |range| {
                     let ghr = &gh[range.start * g..range.end * g];
-                    gates(range, ghr)
+                    gates(range, Prev::Rows { gh: ghr, h: h_prev })
                 });
             } else {
                 // gh = h W_hh^T + b_hh, band by band into the gates: gh is not stored whole.
@@ -265,7 +320,7 @@ impl<T: Scalar> Gru<T> {
                     MatRef::row_major(&self.weight_hh.value, g, hd).t(),
                     Some(&self.bias_hh.value),
                     12 * hd,
-                    &gates,
+                    &|range, gh| gates(range, Prev::Rows { gh, h: h_prev }),
                 );
             }
         }
@@ -274,9 +329,12 @@ impl<T: Scalar> Gru<T> {
     /// One inference step of `rows` sequences whose input projection has a part shared by
     /// groups of `per` consecutive rows: `gi[b] = gi_own[b] + gi_shared[b / per]` (`gi_own`
     /// `[rows, 3H]`, `gi_shared` `[rows / per, 3H]`, `b_ih` already in one of them). Writes
-    /// h' (`[rows, H]`) into `h_next` from `h_prev` and keeps `gh` in `gh_buf`; nothing is
-    /// cached. The autoregressive sampler's steps: the shared part is the state's projection,
-    /// which a gather into every row would write and read once more (measured in BENCHMARKS.md).
+    /// h' (`[rows, H]`) into `h_next` from `h_prev`, which holds one row per sequence
+    /// (`[rows, H]`) or, with `h_prev_grouped`, one per group (`[rows / per, H]`: the groups'
+    /// sequences start from the same state, so `h W_hh^T` is one row per group); nothing is
+    /// cached, `gh_buf` is scratch. The autoregressive sampler's steps: the shared part is the
+    /// state's projection, which a gather into every row would write and read once more
+    /// (measured in BENCHMARKS.md).
     #[allow(clippy::too_many_arguments)]
     pub fn step_shared_infer(
         &self,
@@ -285,38 +343,50 @@ impl<T: Scalar> Gru<T> {
         per: usize,
         rows: usize,
         h_prev: &[T],
+        h_prev_grouped: bool,
         gh_buf: &mut Vec<T>,
         h_next: &mut [T],
     ) {
         let hd = self.hidden;
         let (bh, g) = (rows * hd, 3 * hd);
         assert!(per > 0 && rows.is_multiple_of(per), "GRU shared step: {rows} rows in groups of {per}");
+        let gq = rows / per;
         assert!(
-            gi_own.len() >= rows * g && gi_shared.len() >= rows / per * g,
+            gi_own.len() >= rows * g && gi_shared.len() >= gq * g,
             "GRU shared step: projections for {rows} rows missing"
         );
-        assert!(h_prev.len() >= bh && h_next.len() >= bh, "GRU shared step: h holds too few values");
+        let h_len = if h_prev_grouped { gq * hd } else { bh };
+        assert!(h_prev.len() >= h_len && h_next.len() >= bh, "GRU shared step: h holds too few values");
         let hn = par::DisjointRows::new(&mut h_next[..bh], hd);
-        let gates = |range: std::ops::Range<usize>, gh: &[T]| {
+        let shared = Some((gi_shared, Group::Every(per)));
+        let gates = |range: std::ops::Range<usize>, prev: Prev<'_, T>| {
             // SAFETY: every band or part is called with rows of its own.
             let hn = unsafe { hn.rows(range.clone()) };
-            for (i, b) in range.enumerate() {
-                let (own, shared, ghb) =
-                    (&gi_own[b * g..(b + 1) * g], &gi_shared[b / per * g..(b / per + 1) * g], &gh[i * g..(i + 1) * g]);
-                let no_keep = [&mut [][..], &mut [][..], &mut [][..], &mut [][..]];
-                let (hp, hn) = (&h_prev[b * hd..(b + 1) * hd], &mut hn[i * hd..(i + 1) * hd]);
-                gate_row::<T, true, false>(own, shared, ghb, hp, no_keep, hn);
-            }
+            let no_keep = [&mut [][..], &mut [][..], &mut [][..], &mut [][..]];
+            gate_rows(hd, range, gi_own, shared, prev, no_keep, hn, false)
         };
-        // gh = h W_hh^T + b_hh, band by band into the gates: gh is not stored whole.
-        matmul_bands(
-            gh_buf,
-            MatRef::row_major(&h_prev[..bh], rows, hd),
-            MatRef::row_major(&self.weight_hh.value, g, hd).t(),
-            Some(&self.bias_hh.value),
-            12 * hd,
-            &gates,
-        );
+        let w_hh = MatRef::row_major(&self.weight_hh.value, g, hd).t();
+        if h_prev_grouped {
+            ensure_len(gh_buf, gq * g);
+            let (gh, h) = (&mut gh_buf[..gq * g], &h_prev[..gq * hd]);
+            matmul_bias(MatMut::row_major(gh, gq, g), MatRef::row_major(h, gq, hd), w_hh, &self.bias_hh.value);
+            let gh = &gh_buf[..gq * g];
+            let parts = par::parts(rows, 12 * hd);
+            par::run((0..parts).map(|i| par::part_rows(rows, parts, i)), |range| {
+                gates(range, Prev::Groups { gh, h, group: Group::Every(per) })
+            });
+        } else {
+            // gh = h W_hh^T + b_hh, band by band into the gates: gh is not stored whole.
+            let h = &h_prev[..bh];
+            matmul_bands(
+                gh_buf,
+                MatRef::row_major(h, rows, hd),
+                w_hh,
+                Some(&self.bias_hh.value),
+                12 * hd,
+                &|range, gh| gates(range, Prev::Rows { gh, h }),
+            );
+        }
     }
 
     /// Backpropagation through time for the last training-mode [`Gru::forward`].
@@ -369,42 +439,100 @@ impl<T: Scalar> Gru<T> {
     /// The recurrent part of the backward pass of the run in `cache`: accumulates the gradients
     /// of `weight_hh` and `bias_hh` and leaves `d loss / d gi` (`[steps, rows, 3H]`, the
     /// gradient with respect to the input projections) in [`GruCache::projection_grad`], from
-    /// which the caller forms the `weight_ih`/`bias_ih` gradients.
+    /// which the caller forms the `weight_ih`/`bias_ih` gradients. After a grouped run with an
+    /// initial state, `dh0` is per group (`[groups, H]`), and [`GruCache::shared_grad`] holds
+    /// the shared projection's gradient.
     pub fn backward_projected_with(&mut self, cache: &mut GruCache<T>, dout: &[T], dh0: Option<&mut [T]>) {
         let c = cache;
         assert!(c.cached, "Gru backward without a training-mode forward");
         let (steps, rows, hd) = (c.steps, c.rows, self.hidden);
         let (bh, g) = (rows * hd, 3 * hd);
         assert!(dout.len() >= steps * bh, "GRU backward: dout holds {} values, need {}", dout.len(), steps * bh);
+        let (grouped, gq) = (c.grouped, c.groups);
+        // The first step of a grouped run with h0 sums its dgh and direct dh per group: the
+        // products with W_hh then take one row per group.
+        let h0_groups = grouped && !c.h0_zero;
         ensure_len(&mut c.dgi, steps * rows * g);
         ensure_len(&mut c.dgh, steps * rows * g);
         ensure_len(&mut c.dh, bh);
+        for (buf, len) in [(&mut c.dshared, gq * g), (&mut c.dgh0_groups, gq * g), (&mut c.dh0_groups, gq * hd)] {
+            if grouped {
+                ensure_len(buf, len);
+                buf[..len].fill(T::zero());
+            }
+        }
         if steps == 0 {
             c.dh[..bh].fill(T::zero());
         }
+        let parts = par::parts(rows, 16 * hd);
         for t in (0..steps).rev() {
-            let h_prev = &c.h[t * bh..(t + 1) * bh];
+            let first_grouped = t == 0 && h0_groups;
+            let h_prev = if first_grouped { &c.h0_groups[..gq * hd] } else { &c.h[t * bh..(t + 1) * bh] };
             let dout_t = &dout[t * bh..(t + 1) * bh];
             let (o, go) = (t * bh, t * rows * g);
             let gates = [&c.r[o..o + bh], &c.z[o..o + bh], &c.n[o..o + bh], &c.ghn[o..o + bh]];
-            let parts = par::parts(rows, 16 * hd);
-            let states = par::split_rows(&mut c.dgi[go..go + rows * g], g, rows, parts)
-                .zip(par::split_rows(&mut c.dgh[go..go + rows * g], g, rows, parts))
-                .zip(par::split_rows(&mut c.dh[..bh], hd, rows, parts))
-                .enumerate()
-                .map(|(i, ((dgi, dgh), dh))| (par::part_rows(rows, parts, i), dgi, dgh, dh));
-            par::run(states, |(range, dgi, dgh, dh)| {
+            let dgi = par::DisjointRows::new(&mut c.dgi[go..go + rows * g], g);
+            // The first grouped step's dgh rows go to their group's sum, not to c.dgh.
+            let dgh =
+                par::DisjointRows::new(if first_grouped { &mut [][..] } else { &mut c.dgh[go..go + rows * g] }, g);
+            let dh = par::DisjointRows::new(&mut c.dh[..bh], hd);
+            let sums = [&mut c.dshared, &mut c.dgh0_groups].map(|v| par::DisjointRows::new(&mut v[..], g));
+            let dh_sums = par::DisjointRows::new(&mut c.dh0_groups[..], hd);
+            let row_state = &c.row_state[..if grouped { rows } else { 0 }];
+            let carry = t + 1 < steps;
+            let part = |range: std::ops::Range<usize>| {
+                if range.is_empty() {
+                    return;
+                }
                 let k = range.start * hd..range.end * hd;
                 let [r, z, n, ghn] = gates.map(|v| &v[k.clone()]);
-                let (h_prev, dout) = (&h_prev[k.clone()], &dout_t[k]);
-                // The last step has no carry from a later one: dh is not read (nor zeroed first).
-                if t + 1 == steps {
-                    gate_grad_rows::<T, false>(hd, [r, z, n, ghn], h_prev, dout, dgi, dgh, dh)
-                } else {
-                    gate_grad_rows::<T, true>(hd, [r, z, n, ghn], h_prev, dout, dgi, dgh, dh)
+                let dout = &dout_t[k];
+                // SAFETY: the parts' row ranges are disjoint, and so are their groups (the
+                // ranges are cut at group boundaries, or there is one part).
+                let (dgi, dh) = unsafe { (dgi.rows(range.clone()), dh.rows(range.clone())) };
+                // A part of several is cut at group boundaries (row_state sorted): its groups
+                // are those of its first to its last row; a single part owns them all.
+                let groups = match (grouped, range.len() == rows) {
+                    (false, _) => 0..0,
+                    (true, true) => 0..gq,
+                    (true, false) => row_state[range.start]..row_state[range.end - 1] + 1,
+                };
+                if !grouped {
+                    // SAFETY: as above.
+                    let (dgh, h_prev) = (unsafe { dgh.rows(range.clone()) }, &h_prev[range.start * hd..range.end * hd]);
+                    return gate_grad_rows(hd, carry, [r, z, n, ghn], h_prev, dout, dgi, dgh, dh);
                 }
-            });
-            let needs_carry = t > 0 || (dh0.is_some() && !c.h0_zero);
+                // SAFETY: as above.
+                let [dshared, dgh0] = sums.each_ref().map(|v| unsafe { v.rows(groups.clone()) });
+                // SAFETY: as above.
+                let dh0 = unsafe { dh_sums.rows(groups.clone()) };
+                let mut dgh_row = if first_grouped { vec![T::zero(); g] } else { Vec::new() };
+                for (i, b) in range.clone().enumerate() {
+                    let s = row_state[b] - groups.start;
+                    let (ri, rg) = (i * hd..(i + 1) * hd, i * g..(i + 1) * g);
+                    let hp = if first_grouped {
+                        &h_prev[row_state[b] * hd..(row_state[b] + 1) * hd]
+                    } else {
+                        &h_prev[b * hd..(b + 1) * hd]
+                    };
+                    // SAFETY: as above.
+                    let dgh_b = if first_grouped { &mut dgh_row[..] } else { unsafe { dgh.rows(b..b + 1) } };
+                    let gates = [&r[ri.clone()], &z[ri.clone()], &n[ri.clone()], &ghn[ri.clone()]];
+                    let (dgi_b, dh_b) = (&mut dgi[rg], &mut dh[ri.clone()]);
+                    gate_grad_rows(hd, carry, gates, hp, &dout[ri], dgi_b, dgh_b, dh_b);
+                    add_into(&mut dshared[s * g..(s + 1) * g], dgi_b);
+                    if first_grouped {
+                        add_into(&mut dgh0[s * g..(s + 1) * g], dgh_b);
+                        add_into(&mut dh0[s * hd..(s + 1) * hd], dh_b);
+                    }
+                }
+            };
+            if grouped {
+                par::run(group_parts(row_state, rows, parts), part);
+            } else {
+                par::run((0..parts).map(|i| par::part_rows(rows, parts, i)), part);
+            }
+            let needs_carry = t > 0 || (dh0.is_some() && !c.h0_zero && !h0_groups);
             if needs_carry {
                 matmul(
                     MatMut::row_major(&mut c.dh[..bh], rows, hd),
@@ -414,23 +542,45 @@ impl<T: Scalar> Gru<T> {
                 );
             }
         }
+        let w_hh = MatRef::row_major(&self.weight_hh.value, g, hd);
         if let Some(dh0) = dh0 {
-            if c.h0_zero {
-                // h0 = 0 is not an input then, but its gradient is still well defined.
-                matmul(
-                    MatMut::row_major(&mut c.dh[..bh], rows, hd),
-                    MatRef::row_major(&c.dgh[..rows * g], rows, g),
-                    MatRef::row_major(&self.weight_hh.value, g, hd),
-                    true,
-                );
+            if h0_groups {
+                // d loss / d h0 per group: the summed direct part plus (summed dgh) W_hh.
+                let dh0 = &mut dh0[..gq * hd];
+                dh0.copy_from_slice(&c.dh0_groups[..gq * hd]);
+                if steps > 0 {
+                    let dgh0 = MatRef::row_major(&c.dgh0_groups[..gq * g], gq, g);
+                    matmul(MatMut::row_major(dh0, gq, hd), dgh0, w_hh, true);
+                }
+            } else {
+                if c.h0_zero {
+                    // h0 = 0 is not an input then, but its gradient is still well defined.
+                    matmul(
+                        MatMut::row_major(&mut c.dh[..bh], rows, hd),
+                        MatRef::row_major(&c.dgh[..rows * g], rows, g),
+                        w_hh,
+                        true,
+                    );
+                }
+                dh0[..bh].copy_from_slice(&c.dh[..bh]);
             }
-            dh0[..bh].copy_from_slice(&c.dh[..bh]);
         }
         // dW_hh += sum_t dgh_t^T h_{t-1}, one product, and b_hh's gradient (all steps, row
-        // by row) summed with it; the h0 = 0 block adds nothing to dW_hh, only to b_hh, first.
-        let first = if c.h0_zero { 1 } else { 0 };
-        if first == 1 {
+        // by row) summed with it; the h0 = 0 block adds nothing to dW_hh, only to b_hh, first;
+        // a grouped h0 block adds its per-group sums, first.
+        let first = if c.h0_zero || h0_groups { 1 } else { 0 };
+        if steps > 0 && c.h0_zero {
             par::add_column_sums(&mut self.bias_hh.grad, &c.dgh[..rows * g]);
+        }
+        if steps > 0 && h0_groups {
+            matmul_tn_column_sums(
+                MatMut::row_major(&mut self.weight_hh.grad, g, hd),
+                &c.dgh0_groups[..gq * g],
+                gq,
+                MatRef::row_major(&c.h0_groups[..gq * hd], gq, hd),
+                true,
+                &mut self.bias_hh.grad,
+            );
         }
         if steps > first {
             let n_rows = (steps - first) * rows;
@@ -446,10 +596,55 @@ impl<T: Scalar> Gru<T> {
     }
 }
 
+/// `acc += v`, element by element.
+#[inline]
+fn add_into<T: Scalar>(acc: &mut [T], v: &[T]) {
+    for (a, &x) in acc.iter_mut().zip(v) {
+        *a += x;
+    }
+}
+
+/// The row ranges of `parts` parts over `rows` rows of groups `row_state`, cut at group
+/// boundaries so that each group's rows lie in one part (`row_state` sorted); one part
+/// otherwise. A group's sums are then added in row order by one thread, whatever the thread
+/// count.
+fn group_parts(row_state: &[usize], rows: usize, parts: usize) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+    let rs = &row_state[..rows];
+    let parts = if rs.is_sorted() { parts } else { 1 };
+    let start =
+        move |r: usize| if r == 0 || r >= rs.len() { r.min(rs.len()) } else { rs.partition_point(|&s| s < rs[r]) };
+    (0..parts).map(move |i| {
+        let r = par::part_rows(rs.len(), parts, i);
+        start(r.start)..start(r.end)
+    })
+}
+
 /// The gradients of some rows of one step's gates: given the cached gates and `d loss / d h'`
-/// (`dh`, the carry from the later step, read only with `CARRY`, plus `dout`), writes `dgi`, `dgh` (`3H` a row) and the
-/// direct part of `d loss / d h` (`dh`, overwritten; the path through `W_hh` is the caller's).
-fn gate_grad_rows<T: Scalar, const CARRY: bool>(
+/// (`dh`, the carry from the later step, read only with `carry`, plus `dout`), writes `dgi`,
+/// `dgh` (`3H` a row) and the direct part of `d loss / d h` (`dh`, overwritten; the path through
+/// `W_hh` is the caller's).
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn gate_grad_rows<T: Scalar>(
+    hd: usize,
+    carry: bool,
+    gates: [&[T]; 4],
+    h_prev: &[T],
+    dout: &[T],
+    dgi: &mut [T],
+    dgh: &mut [T],
+    dh: &mut [T],
+) {
+    if carry {
+        gate_grad_rows_impl::<T, true>(hd, gates, h_prev, dout, dgi, dgh, dh)
+    } else {
+        gate_grad_rows_impl::<T, false>(hd, gates, h_prev, dout, dgi, dgh, dh)
+    }
+}
+
+/// [`gate_grad_rows`] with the carry known at compile time: the last step has no carry from a
+/// later one, so dh is not read (nor zeroed first).
+fn gate_grad_rows_impl<T: Scalar, const CARRY: bool>(
     hd: usize,
     gates: [&[T]; 4],
     h_prev: &[T],
@@ -493,17 +688,42 @@ fn gate_grad_rows<T: Scalar, const CARRY: bool>(
     }
 }
 
-/// The gates of rows `range` of one step; `gh` holds those rows of gh, `out` those rows of r, z,
+/// Which group a row belongs to: a table (`row_state`), or `b / per` for rows that come in
+/// groups of `per`.
+#[derive(Clone, Copy)]
+enum Group<'a> {
+    Of(&'a [usize]),
+    Every(usize),
+}
+
+impl Group<'_> {
+    #[inline]
+    fn of(self, b: usize) -> usize {
+        match self {
+            Group::Of(rs) => rs[b],
+            Group::Every(per) => b / per,
+        }
+    }
+}
+
+/// The previous step's side of the gates: gh of the rows being computed (a band) and h of every
+/// row, or gh and h once per group.
+#[derive(Clone, Copy)]
+enum Prev<'a, T> {
+    Rows { gh: &'a [T], h: &'a [T] },
+    Groups { gh: &'a [T], h: &'a [T], group: Group<'a> },
+}
+
+/// The gates of rows `range` of one step (`prev`: see [`Prev`]); `out` holds those rows of r, z,
 /// n and gh_n (written only if `keep_gates`), `hn` those of h'. With `shared`, row `b`'s
-/// projection is `gi[b] + shared.0[shared.1[b]]`.
+/// projection is `gi[b] + shared.0[group of b]`.
 #[allow(clippy::too_many_arguments)]
 fn gate_rows<T: Scalar>(
     hd: usize,
     range: std::ops::Range<usize>,
     gi: &[T],
-    shared: Option<(&[T], &[usize])>,
-    gh: &[T],
-    h_prev: &[T],
+    shared: Option<(&[T], Group<'_>)>,
+    prev: Prev<'_, T>,
     out: [&mut [T]; 4],
     hn: &mut [T],
     keep_gates: bool,
@@ -512,7 +732,14 @@ fn gate_rows<T: Scalar>(
     let [rs, zs, ns, ghns] = out;
     for (i, b) in range.enumerate() {
         let o = i * hd..(i + 1) * hd;
-        let (gi, gh, hp) = (&gi[b * g..(b + 1) * g], &gh[i * g..(i + 1) * g], &h_prev[b * hd..(b + 1) * hd]);
+        let (gh, hp) = match prev {
+            Prev::Rows { gh, h } => (&gh[i * g..(i + 1) * g], &h[b * hd..(b + 1) * hd]),
+            Prev::Groups { gh, h, group } => {
+                let s = group.of(b);
+                (&gh[s * g..(s + 1) * g], &h[s * hd..(s + 1) * hd])
+            }
+        };
+        let gi = &gi[b * g..(b + 1) * g];
         let hn = &mut hn[o.clone()];
         let keep = if keep_gates {
             [&mut rs[o.clone()], &mut zs[o.clone()], &mut ns[o.clone()], &mut ghns[o]]
@@ -520,8 +747,9 @@ fn gate_rows<T: Scalar>(
             [&mut [][..], &mut [][..], &mut [][..], &mut [][..]]
         };
         match (shared, keep_gates) {
-            (Some((sh, row_state)), keep_gates) => {
-                let sh = &sh[row_state[b] * g..(row_state[b] + 1) * g];
+            (Some((sh, group)), keep_gates) => {
+                let s = group.of(b);
+                let sh = &sh[s * g..(s + 1) * g];
                 if keep_gates {
                     gate_row::<T, true, true>(gi, sh, gh, hp, keep, hn)
                 } else {
@@ -646,6 +874,27 @@ impl<T: Scalar> Module<T> for Gru<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn group_parts_cut_only_at_group_boundaries() {
+        // Each group's rows must lie in one part (the parts add into their groups' sums at
+        // once); the parts cover the rows in order. Unsorted groups give one part.
+        let sorted: Vec<usize> = (0..1000).map(|r| r * r / 7000).collect();
+        for parts in 1..=7 {
+            let ranges: Vec<_> = group_parts(&sorted, 1000, parts).collect();
+            assert_eq!(ranges.len(), parts);
+            assert_eq!((ranges[0].start, ranges[parts - 1].end), (0, 1000));
+            for w in ranges.windows(2) {
+                assert_eq!(w[0].end, w[1].start);
+                let b = w[1].start;
+                assert!(b == 0 || b == 1000 || sorted[b - 1] != sorted[b], "{parts} parts cut group {}", sorted[b]);
+            }
+            assert!(parts == 1 || ranges.iter().filter(|r| !r.is_empty()).count() > 1, "{parts} parts: one did all");
+        }
+        let mut shuffled = sorted.clone();
+        shuffled.swap(10, 900);
+        assert_eq!(group_parts(&shuffled, 1000, 4).collect::<Vec<_>>(), vec![0..1000]);
+    }
 
     #[test]
     #[cfg(target_arch = "x86_64")]

@@ -240,101 +240,133 @@ fn gru_inference_gives_the_training_outputs() {
 #[test]
 fn shared_projection_step_equals_the_gathered_step() {
     // step_shared_infer adds a per-group projection inside the gates instead of gathering it into
-    // every row: in f64 the same as one step on the gathered projection up to rounding order,
-    // and in f32 the same bits on 1 and 2 threads.
+    // every row, and with h_prev_grouped reads one previous state per group: in f64 the same as
+    // one step on the gathered projection and states up to rounding order, and in f32 the same
+    // bits on 1 and 2 threads.
     let (rows, per, hidden) = (700, 7, 40);
     let g = 3 * hidden;
     let own = test_values(rows * g, 21, -1.0, 1.0);
     let shared = test_values(rows / per * g, 22, -1.0, 1.0);
-    let h0 = test_values(rows * hidden, 23, -0.8, 0.8);
+    let h_rows = test_values(rows * hidden, 23, -0.8, 0.8);
+    let h_groups = test_values(rows / per * hidden, 25, -0.8, 0.8);
+    let gathered: Vec<f64> =
+        (0..rows).flat_map(|b| h_groups[b / per * hidden..(b / per + 1) * hidden].to_vec()).collect();
     let gru = Gru::<f64>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(24));
-    let mut cache = gac_nn::GruCache::new();
-    let gi = cache.projection_mut(1, rows, hidden);
-    for (b, row) in gi.chunks_exact_mut(g).enumerate() {
-        for (j, x) in row.iter_mut().enumerate() {
-            *x = own[b * g + j] + shared[b / per * g + j];
+    for (h0, grouped) in [(&h_rows, false), (&h_groups, true)] {
+        let reference_h0 = if grouped { &gathered } else { &h_rows };
+        let mut cache = gac_nn::GruCache::new();
+        let gi = cache.projection_mut(1, rows, hidden);
+        for (b, row) in gi.chunks_exact_mut(g).enumerate() {
+            for (j, x) in row.iter_mut().enumerate() {
+                *x = own[b * g + j] + shared[b / per * g + j];
+            }
         }
-    }
-    gru.forward_projected_with(&mut cache, 1, rows, Some(&h0), Mode::Infer);
-    let (mut gh, mut h1) = (Vec::new(), vec![0.0; rows * hidden]);
-    gru.step_shared_infer(&own, &shared, per, rows, &h0, &mut gh, &mut h1);
-    let moved = h1.iter().zip(&h0).filter(|(a, b)| (*a - *b).abs() > 1e-3).count();
-    assert!(moved > rows * hidden / 2, "the step changed only {moved} values");
-    for (a, b) in h1.iter().zip(cache.outputs()) {
-        assert!((a - b).abs() <= 1e-14, "{a} vs {b}");
+        gru.forward_projected_with(&mut cache, 1, rows, Some(reference_h0), Mode::Infer);
+        let (mut gh, mut h1) = (Vec::new(), vec![0.0; rows * hidden]);
+        gru.step_shared_infer(&own, &shared, per, rows, h0, grouped, &mut gh, &mut h1);
+        let moved = h1.iter().zip(reference_h0).filter(|(a, b)| (*a - *b).abs() > 1e-3).count();
+        assert!(moved > rows * hidden / 2, "the step changed only {moved} values");
+        for (a, b) in h1.iter().zip(cache.outputs()) {
+            assert!((a - b).abs() <= 1e-14, "grouped {grouped}: {a} vs {b}");
+        }
     }
     let gru32 = Gru::<f32>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(24));
     let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    let (own32, shared32, h032) = (f(&own), f(&shared), f(&h0));
-    let run = |threads: usize| {
-        kernel::with_threads(threads, || {
-            let (mut gh, mut h1) = (Vec::new(), vec![0.0f32; rows * hidden]);
-            gru32.step_shared_infer(&own32, &shared32, per, rows, &h032, &mut gh, &mut h1);
-            bits(&h1)
-        })
-    };
-    assert_eq!(run(1), run(2));
+    let (own32, shared32) = (f(&own), f(&shared));
+    for (h0, grouped) in [(f(&h_rows), false), (f(&h_groups), true)] {
+        let run = |threads: usize| {
+            kernel::with_threads(threads, || {
+                let (mut gh, mut h1) = (Vec::new(), vec![0.0f32; rows * hidden]);
+                gru32.step_shared_infer(&own32, &shared32, per, rows, &h0, grouped, &mut gh, &mut h1);
+                bits(&h1)
+            })
+        };
+        assert_eq!(run(1), run(2), "grouped {grouped}");
+    }
+}
+
+/// Rows `[rows, w]` summed into their groups `[groups, w]`, in row order.
+fn group_sums(v: &[f64], w: usize, row_state: &[usize], groups: usize) -> Vec<f64> {
+    let mut out = vec![0.0; groups * w];
+    for (row, &s) in v.chunks_exact(w).zip(row_state.iter().cycle()) {
+        out[s * w..(s + 1) * w].iter_mut().zip(row).for_each(|(o, &x)| *o += x);
+    }
+    out
 }
 
 #[test]
-fn shared_projection_training_run_equals_the_gathered_run() {
-    // forward_projected_shared_with (the state's projection added in the gates) against the same
-    // run on gathered projections: outputs and every gradient of the backward pass agree in f64
-    // up to rounding order; in f32 the split run gives the bits of one thread.
+fn grouped_training_run_equals_the_gathered_run() {
+    // forward_projected_shared_with (the state's projection added in the gates, each row starting
+    // from its group's h0) against the same run on gathered projections and initial states: the
+    // outputs, the projection gradient and the parameter gradients agree in f64 up to rounding
+    // order, the per-group dh0 and shared_grad equal the gathered run's sums per group, whether
+    // the rows come group by group (split at group boundaries) or in any order (one part); in
+    // f32 the forward and backward give the bits of one thread on two.
     let (steps, rows, hidden) = (2, 600, 40);
     let g = 3 * hidden;
-    let row_state: Vec<usize> = (0..rows).map(|r| r * r / (rows * 9)).collect();
-    let groups = row_state[rows - 1] + 1;
+    let sorted: Vec<usize> = (0..rows).map(|r| r * r / (rows * 9)).collect();
+    let shuffled: Vec<usize> = (0..rows).map(|r| sorted[(r * 7919) % rows]).collect();
+    let groups = sorted[rows - 1] + 1;
     let own = test_values(steps * rows * g, 31, -1.0, 1.0);
     let shared = test_values(groups * g, 32, -1.0, 1.0);
-    let h0 = test_values(rows * hidden, 33, -0.8, 0.8);
+    let h0 = test_values(groups * hidden, 33, -0.8, 0.8);
     let w = test_values(steps * rows * hidden, 34, -1.0, 1.0);
-    let run = |gathered: bool| {
+    let run = |gathered: bool, row_state: &[usize]| {
         let mut gru = Gru::<f64>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(35));
         let mut cache = gac_nn::GruCache::new();
         let gi = cache.projection_mut(steps, rows, hidden);
         gi.copy_from_slice(&own);
+        let mut dh0 = vec![0.0; rows * hidden];
         if gathered {
             for (i, row) in gi.chunks_exact_mut(g).enumerate() {
                 let s = row_state[i % rows];
                 row.iter_mut().zip(&shared[s * g..(s + 1) * g]).for_each(|(x, &v)| *x += v);
             }
-            gru.forward_projected_with(&mut cache, steps, rows, Some(&h0), Mode::Train);
+            let h0_rows: Vec<f64> = row_state.iter().flat_map(|&s| h0[s * hidden..(s + 1) * hidden].to_vec()).collect();
+            gru.forward_projected_with(&mut cache, steps, rows, Some(&h0_rows), Mode::Train);
         } else {
-            gru.forward_projected_shared_with(&mut cache, steps, rows, Some(&h0), Mode::Train, &shared, &row_state);
+            gru.forward_projected_shared_with(&mut cache, steps, rows, Some(&h0), Mode::Train, &shared, row_state);
         }
         let out = cache.outputs().to_vec();
-        let mut dh0 = vec![0.0; rows * hidden];
         gru.backward_projected_with(&mut cache, &w, Some(&mut dh0));
-        let mut all = vec![out, dh0, cache.projection_grad().to_vec()];
+        let dgi = cache.projection_grad().to_vec();
+        let (dh0, dshared) = if gathered {
+            (group_sums(&dh0, hidden, row_state, groups), group_sums(&dgi, g, row_state, groups))
+        } else {
+            assert_eq!(cache.groups(), groups);
+            (dh0[..groups * hidden].to_vec(), cache.shared_grad().to_vec())
+        };
+        let mut all = vec![out, dh0, dshared, dgi];
         gru.visit_params(&mut |p| all.push(p.grad.clone()));
         all
     };
-    let (a, b) = (run(false), run(true));
-    assert!(a[0].iter().zip(&h0).filter(|(x, y)| (*x - *y).abs() > 1e-3).count() > rows * hidden / 2);
-    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
-        for (u, v) in x.iter().zip(y) {
-            assert!((u - v).abs() <= 1e-12 * v.abs().max(1.0), "tensor {i}: {u} vs {v}");
+    for row_state in [&sorted, &shuffled] {
+        let (a, b) = (run(false, row_state), run(true, row_state));
+        assert!(a[0].iter().zip(&w).filter(|(x, _)| x.abs() > 1e-3).count() > rows * hidden / 2);
+        assert!(a[2].iter().filter(|x| x.abs() > 1e-6).count() > groups * g / 2, "shared gradient flowed");
+        for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+            assert_eq!(x.len(), y.len(), "tensor {i}");
+            for (u, v) in x.iter().zip(y) {
+                assert!((u - v).abs() <= 1e-12 * v.abs().max(1.0), "tensor {i}: {u} vs {v}");
+            }
         }
     }
-    let gru32 = Gru::<f32>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(35));
     let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    let (own32, shared32, h032) = (f(&own), f(&shared), f(&h0));
+    let (own32, shared32, h032, w32) = (f(&own), f(&shared), f(&h0), f(&w));
     let threads = |n: usize| {
         kernel::with_threads(n, || {
+            let mut gru32 = Gru::<f32>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(35));
             let mut cache = gac_nn::GruCache::new();
             cache.projection_mut(steps, rows, hidden).copy_from_slice(&own32);
-            gru32.forward_projected_shared_with(
-                &mut cache,
-                steps,
-                rows,
-                Some(&h032),
-                Mode::Train,
-                &shared32,
-                &row_state,
-            );
-            bits(cache.outputs())
+            gru32.forward_projected_shared_with(&mut cache, steps, rows, Some(&h032), Mode::Train, &shared32, &sorted);
+            let out = bits(cache.outputs());
+            let mut dh0 = vec![0.0f32; groups * hidden];
+            gru32.backward_projected_with(&mut cache, &w32, Some(&mut dh0));
+            let mut all = vec![out, bits(&dh0), bits(cache.shared_grad()), bits(cache.projection_grad())];
+            gru32.visit_params(&mut |p| all.push(bits(&p.grad)));
+            all
         })
     };
+    assert!(kernel::with_threads(2, || gac_nn::par::parts(rows, 16 * hidden)) >= 2, "must split");
     assert_eq!(threads(1), threads(2));
 }
