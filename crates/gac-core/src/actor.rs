@@ -16,7 +16,9 @@
 use gac_nn::kernel::{matmul, matmul_bias, matmul_tn_column_sums, MatMut, MatRef};
 use gac_nn::par::{self, add_column_sums};
 use gac_nn::param::{Module, Param};
-use gac_nn::{Activation, CosineEmbedding, Gru, GruCache, Linear, Mlp, MlpScratch, Mode, Scalar};
+use gac_nn::{
+    Activation, CosineEmbedding, Gru, GruCache, Linear, Mlp, MlpScratch, Mode, Projection, Scalar, StepScratch,
+};
 use rand::Rng;
 
 use crate::config::{ActorKind, GacConfig};
@@ -132,8 +134,7 @@ pub struct SampleScratch<T> {
     c0: Vec<T>,
     p0: Vec<T>,
     gru_first: GruCache<T>,
-    gi_own: Vec<T>,
-    gh: Vec<T>,
+    step: StepScratch<T>,
     h: Vec<T>,
     h_next: Vec<T>,
     tau_col: Vec<T>,
@@ -353,17 +354,12 @@ impl<T: Scalar> AiqnActor<T> {
                 // SAFETY: as above.
                 LEAKY.apply_into(band, unsafe { p.rows(range) })
             });
-            // gi = state's projection (per state, not gathered into the rows) + p W_prev^T.
-            let gi = buf(&mut sc.gi_own, rows * g);
-            matmul(
-                MatMut::row_major(gi, rows, g),
-                MatRef::row_major(&sc.p[..rows * h], rows, h),
-                self.w_prev().t(),
-                false,
-            );
+            // gi = state's projection (per state, not gathered into the rows) + p W_prev^T; on
+            // the first step (h per state) the product runs band by band into the gates.
+            let gi = Projection::Product(MatRef::row_major(&sc.p[..rows * h], rows, h), self.w_prev().t());
             let h_next = buf(&mut sc.h_next, rows * h);
             let hs = if d == 0 { &sc.gru_first.outputs()[..n_states * h] } else { &sc.h[..rows * h] };
-            self.gru.step_shared_infer(gi, &sc.state_proj, per_state, rows, hs, d == 0, &mut sc.gh, h_next);
+            self.gru.step_shared_infer(gi, &sc.state_proj, per_state, rows, hs, d == 0, &mut sc.step, h_next);
             std::mem::swap(&mut sc.h, &mut sc.h_next);
         }
     }
@@ -429,14 +425,18 @@ impl<T: Scalar> AiqnActor<T> {
                 // SAFETY: every band or part comes with rows of its own.
                 LEAKY.apply_into(band, unsafe { p.rows(range) })
             });
-            // gi = p W_prev^T here; the state's projection is added in the gates.
+            // gi = p W_prev^T here; the state's projection is added in the gates. The first of
+            // these steps (h per state) takes its product band by band into the gates.
             let gi = tr.gru_rest.projection_mut(rest, rows, h);
-            matmul(
-                MatMut::row_major(gi, rest * rows, g),
-                MatRef::row_major(&tr.p[..rest * rows * h], rest * rows, h),
-                self.w_prev().t(),
-                false,
-            );
+            let later = (rest - 1) * rows;
+            if later > 0 {
+                matmul(
+                    MatMut::row_major(&mut gi[rows * g..], later, g),
+                    MatRef::row_major(&tr.p[rows * h..rest * rows * h], later, h),
+                    self.w_prev().t(),
+                    false,
+                );
+            }
             self.gru.forward_projected_shared_with(
                 &mut tr.gru_rest,
                 rest,
@@ -445,6 +445,7 @@ impl<T: Scalar> AiqnActor<T> {
                 Mode::Train,
                 &tr.state_proj,
                 row_state,
+                Some((MatRef::row_major(&tr.p[..rows * h], rows, h), self.w_prev().t())),
             );
         }
         // Hidden state of every (dimension, candidate), its tau embedding, and the head.

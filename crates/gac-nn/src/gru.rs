@@ -192,7 +192,7 @@ impl<T: Scalar> Gru<T> {
         mode: Mode,
     ) {
         cache.grouped = false;
-        self.forward_projected_impl(cache, steps, rows, h0, mode, None)
+        self.forward_projected_impl(cache, steps, rows, h0, mode, None, None)
     }
 
     /// [`Gru::forward_projected_with`] where row `b` belongs to group `row_state[b]`: its input
@@ -203,7 +203,10 @@ impl<T: Scalar> Gru<T> {
     /// product `h0 W_hh^T` is then one row per group instead of one per row. The backward pass
     /// gives `d loss / d h0` per group and, in [`GruCache::shared_grad`], `d loss / d shared`;
     /// its sums per group are thread-count independent when `row_state` is sorted (rows come
-    /// group by group) and run on one thread otherwise.
+    /// group by group) and run on one thread otherwise. With `first = Some((x, w))` the first
+    /// step's own projection is the product `x w` (`[rows, 3H]`) instead of the cache's step 0,
+    /// which then need not be filled; with h0 per group it runs band by band into the gates and
+    /// is never stored.
     #[allow(clippy::too_many_arguments)]
     pub fn forward_projected_shared_with(
         &self,
@@ -214,8 +217,12 @@ impl<T: Scalar> Gru<T> {
         mode: Mode,
         shared: &[T],
         row_state: &[usize],
+        first: Option<(MatRef<'_, T>, MatRef<'_, T>)>,
     ) {
         let g = 3 * self.hidden;
+        if let Some((x, w)) = first {
+            assert!(x.rows() == rows && w.cols() == g, "GRU: the first step's product is not {rows}x{g}");
+        }
         assert!(row_state.len() >= rows, "GRU: {} row groups for {rows} rows", row_state.len());
         let groups = row_state[..rows].iter().max().map_or(0, |&s| s + 1);
         assert!(groups * g <= shared.len(), "GRU: a row's group lies past the shared projections");
@@ -226,7 +233,7 @@ impl<T: Scalar> Gru<T> {
         cache.groups = groups;
         cache.row_state.clear();
         cache.row_state.extend_from_slice(&row_state[..rows]);
-        self.forward_projected_impl(cache, steps, rows, h0, mode, Some((shared, Group::Of(&row_state[..rows]))))
+        self.forward_projected_impl(cache, steps, rows, h0, mode, Some((shared, Group::Of(&row_state[..rows]))), first)
     }
 
     fn forward_projected_impl(
@@ -237,6 +244,7 @@ impl<T: Scalar> Gru<T> {
         h0: Option<&[T]>,
         mode: Mode,
         shared: Option<(&[T], Group<'_>)>,
+        first: Option<(MatRef<'_, T>, MatRef<'_, T>)>,
     ) {
         let hd = self.hidden;
         let (bh, g) = (rows * hd, 3 * hd);
@@ -267,6 +275,12 @@ impl<T: Scalar> Gru<T> {
             }
             None => c.h[..bh].fill(T::zero()),
         }
+        // The first step's own projection as a product: band by band into the gates when h0 is
+        // per group (never stored), else stored as step 0 of the projections.
+        let first = first.filter(|_| steps > 0);
+        if let (Some((x, w)), false) = (first, h0_groups) {
+            matmul(MatMut::row_major(&mut c.gi[..rows * g], rows, g), x, w, false);
+        }
         let keep = c.cached;
         for t in 0..steps {
             let (h_prev, h_next) = c.h.split_at_mut((t + 1) * bh);
@@ -277,12 +291,12 @@ impl<T: Scalar> Gru<T> {
             let [r, z, n, ghn] = [&mut c.r, &mut c.z, &mut c.n, &mut c.ghn]
                 .map(|buf| par::DisjointRows::new(&mut buf[gate_off..gate_off + gates_len], hd));
             let hn = par::DisjointRows::new(&mut h_next[..bh], hd);
-            let gates = |range: std::ops::Range<usize>, prev: Prev<'_, T>| {
+            let gates = |range: std::ops::Range<usize>, gi: (&[T], usize), prev: Prev<'_, T>| {
                 // SAFETY: every band or part is called with rows of its own.
                 let out = [&r, &z, &n, &ghn].map(|d| if keep { unsafe { d.rows(range.clone()) } } else { &mut [][..] });
                 // SAFETY: as above.
                 let hn = unsafe { hn.rows(range.clone()) };
-                gate_rows(hd, range, gi_t, shared, prev, out, hn, keep)
+                gate_rows(hd, range, gi, shared, prev, out, hn, keep)
             };
             if t == 0 && h0_groups {
                 // gh = h0 W_hh^T + b_hh once per group; each row's gates read its group's.
@@ -295,11 +309,20 @@ impl<T: Scalar> Gru<T> {
                     &self.bias_hh.value,
                 );
                 let (gh, h) = (&c.gh[..gq * g], &c.h0_groups[..gq * hd]);
-                let group = Group::Of(&c.row_state[..rows]);
-                let parts = par::parts(rows, 12 * hd);
-                par::run((0..parts).map(|i| par::part_rows(rows, parts, i)), |range| {
-                    gates(range, Prev::Groups { gh, h, group })
-                });
+                let prev = Prev::Groups { gh, h, group: Group::Of(&c.row_state[..rows]) };
+                match first {
+                    // (The backward's dgi buffer is the fallback's scratch.)
+                    Some((x, w)) => matmul_bands(&mut c.dgi, x, w, None, 12 * hd, &|range, gi| {
+                        let row0 = range.start;
+                        gates(range, (gi, row0), prev)
+                    }),
+                    None => {
+                        let parts = par::parts(rows, 12 * hd);
+                        par::run((0..parts).map(|i| par::part_rows(rows, parts, i)), |range| {
+                            gates(range, (gi_t, 0), prev)
+                        });
+                    }
+                }
             } else if t == 0 && c.h0_zero {
                 // h = 0: the product is skipped, gh is the bias.
                 ensure_len(&mut c.gh, rows * g);
@@ -310,7 +333,7 @@ impl<T: Scalar> Gru<T> {
                 let parts = par::parts(rows, 12 * hd);
                 par::run((0..parts).map(|i| par::part_rows(rows, parts, i)), |range| {
                     let ghr = &gh[range.start * g..range.end * g];
-                    gates(range, Prev::Rows { gh: ghr, h: h_prev })
+                    gates(range, (gi_t, 0), Prev::Rows { gh: ghr, h: h_prev })
                 });
             } else {
                 // gh = h W_hh^T + b_hh, band by band into the gates: gh is not stored whole.
@@ -320,7 +343,7 @@ impl<T: Scalar> Gru<T> {
                     MatRef::row_major(&self.weight_hh.value, g, hd).t(),
                     Some(&self.bias_hh.value),
                     12 * hd,
-                    &|range, gh| gates(range, Prev::Rows { gh, h: h_prev }),
+                    &|range, gh| gates(range, (gi_t, 0), Prev::Rows { gh, h: h_prev }),
                 );
             }
         }
@@ -328,54 +351,72 @@ impl<T: Scalar> Gru<T> {
 
     /// One inference step of `rows` sequences whose input projection has a part shared by
     /// groups of `per` consecutive rows: `gi[b] = gi_own[b] + gi_shared[b / per]` (`gi_own`
-    /// `[rows, 3H]`, `gi_shared` `[rows / per, 3H]`, `b_ih` already in one of them). Writes
-    /// h' (`[rows, H]`) into `h_next` from `h_prev`, which holds one row per sequence
-    /// (`[rows, H]`) or, with `h_prev_grouped`, one per group (`[rows / per, H]`: the groups'
-    /// sequences start from the same state, so `h W_hh^T` is one row per group); nothing is
-    /// cached, `gh_buf` is scratch. The autoregressive sampler's steps: the shared part is the
-    /// state's projection, which a gather into every row would write and read once more
-    /// (measured in BENCHMARKS.md).
+    /// `[rows, 3H]`, see [`Projection`]; `gi_shared` `[rows / per, 3H]`; `b_ih` already in one of
+    /// them). Writes h' (`[rows, H]`) into `h_next` from `h_prev`, which holds one row per
+    /// sequence (`[rows, H]`) or, with `h_prev_grouped`, one per group (`[rows / per, H]`: the
+    /// groups' sequences start from the same state, so `h W_hh^T` is one row per group, and a
+    /// [`Projection::Product`] then runs band by band into the gates); nothing is cached. The
+    /// autoregressive sampler's steps: the shared part is the state's projection, which a
+    /// gather into every row would write and read once more (measured in BENCHMARKS.md).
     #[allow(clippy::too_many_arguments)]
     pub fn step_shared_infer(
         &self,
-        gi_own: &[T],
+        gi_own: Projection<'_, T>,
         gi_shared: &[T],
         per: usize,
         rows: usize,
         h_prev: &[T],
         h_prev_grouped: bool,
-        gh_buf: &mut Vec<T>,
+        scratch: &mut StepScratch<T>,
         h_next: &mut [T],
     ) {
         let hd = self.hidden;
         let (bh, g) = (rows * hd, 3 * hd);
         assert!(per > 0 && rows.is_multiple_of(per), "GRU shared step: {rows} rows in groups of {per}");
         let gq = rows / per;
-        assert!(
-            gi_own.len() >= rows * g && gi_shared.len() >= gq * g,
-            "GRU shared step: projections for {rows} rows missing"
-        );
+        let own_rows = match gi_own {
+            Projection::Rows(gi) => gi.len() >= rows * g,
+            Projection::Product(x, w) => x.rows() == rows && w.cols() == g,
+        };
+        assert!(own_rows && gi_shared.len() >= gq * g, "GRU shared step: projections for {rows} rows missing");
         let h_len = if h_prev_grouped { gq * hd } else { bh };
         assert!(h_prev.len() >= h_len && h_next.len() >= bh, "GRU shared step: h holds too few values");
         let hn = par::DisjointRows::new(&mut h_next[..bh], hd);
         let shared = Some((gi_shared, Group::Every(per)));
-        let gates = |range: std::ops::Range<usize>, prev: Prev<'_, T>| {
+        let gates = |range: std::ops::Range<usize>, gi: (&[T], usize), prev: Prev<'_, T>| {
             // SAFETY: every band or part is called with rows of its own.
             let hn = unsafe { hn.rows(range.clone()) };
             let no_keep = [&mut [][..], &mut [][..], &mut [][..], &mut [][..]];
-            gate_rows(hd, range, gi_own, shared, prev, no_keep, hn, false)
+            gate_rows(hd, range, gi, shared, prev, no_keep, hn, false)
         };
         let w_hh = MatRef::row_major(&self.weight_hh.value, g, hd).t();
+        let StepScratch { gh: gh_buf, gi: gi_buf } = scratch;
         if h_prev_grouped {
             ensure_len(gh_buf, gq * g);
             let (gh, h) = (&mut gh_buf[..gq * g], &h_prev[..gq * hd]);
             matmul_bias(MatMut::row_major(gh, gq, g), MatRef::row_major(h, gq, hd), w_hh, &self.bias_hh.value);
             let gh = &gh_buf[..gq * g];
-            let parts = par::parts(rows, 12 * hd);
-            par::run((0..parts).map(|i| par::part_rows(rows, parts, i)), |range| {
-                gates(range, Prev::Groups { gh, h, group: Group::Every(per) })
-            });
+            let prev = Prev::Groups { gh, h, group: Group::Every(per) };
+            match gi_own {
+                Projection::Rows(gi) => {
+                    let parts = par::parts(rows, 12 * hd);
+                    par::run((0..parts).map(|i| par::part_rows(rows, parts, i)), |range| gates(range, (gi, 0), prev));
+                }
+                // gi_own band by band into the gates: it is not stored whole.
+                Projection::Product(x, w) => matmul_bands(gi_buf, x, w, None, 12 * hd, &|range, gi| {
+                    let first = range.start;
+                    gates(range, (gi, first), prev)
+                }),
+            }
         } else {
+            let gi = match gi_own {
+                Projection::Rows(gi) => &gi[..rows * g],
+                Projection::Product(x, w) => {
+                    ensure_len(gi_buf, rows * g);
+                    matmul(MatMut::row_major(&mut gi_buf[..rows * g], rows, g), x, w, false);
+                    &gi_buf[..rows * g]
+                }
+            };
             // gh = h W_hh^T + b_hh, band by band into the gates: gh is not stored whole.
             let h = &h_prev[..bh];
             matmul_bands(
@@ -384,7 +425,7 @@ impl<T: Scalar> Gru<T> {
                 w_hh,
                 Some(&self.bias_hh.value),
                 12 * hd,
-                &|range, gh| gates(range, Prev::Rows { gh, h }),
+                &|range, gh| gates(range, (gi, 0), Prev::Rows { gh, h }),
             );
         }
     }
@@ -688,6 +729,21 @@ fn gate_grad_rows_impl<T: Scalar, const CARRY: bool>(
     }
 }
 
+/// A step's own input projection `[rows, 3H]`: rows already computed, or the product `x w` of
+/// the step's input and the transposed input weights.
+#[derive(Clone, Copy)]
+pub enum Projection<'a, T> {
+    Rows(&'a [T]),
+    Product(MatRef<'a, T>, MatRef<'a, T>),
+}
+
+/// The scratch of [`Gru::step_shared_infer`]: gh, and gi where it is computed. Buffers only grow.
+#[derive(Clone, Debug, Default)]
+pub struct StepScratch<T> {
+    gh: Vec<T>,
+    gi: Vec<T>,
+}
+
 /// Which group a row belongs to: a table (`row_state`), or `b / per` for rows that come in
 /// groups of `per`.
 #[derive(Clone, Copy)]
@@ -714,14 +770,14 @@ enum Prev<'a, T> {
     Groups { gh: &'a [T], h: &'a [T], group: Group<'a> },
 }
 
-/// The gates of rows `range` of one step (`prev`: see [`Prev`]); `out` holds those rows of r, z,
-/// n and gh_n (written only if `keep_gates`), `hn` those of h'. With `shared`, row `b`'s
-/// projection is `gi[b] + shared.0[group of b]`.
+/// The gates of rows `range` of one step (`prev`: see [`Prev`]); `gi.0` holds the projections
+/// of rows `gi.1..`, `out` those rows of r, z, n and gh_n (written only if `keep_gates`), `hn`
+/// those of h'. With `shared`, row `b`'s projection is `gi[b] + shared.0[group of b]`.
 #[allow(clippy::too_many_arguments)]
 fn gate_rows<T: Scalar>(
     hd: usize,
     range: std::ops::Range<usize>,
-    gi: &[T],
+    (gi, gi_first): (&[T], usize),
     shared: Option<(&[T], Group<'_>)>,
     prev: Prev<'_, T>,
     out: [&mut [T]; 4],
@@ -739,7 +795,7 @@ fn gate_rows<T: Scalar>(
                 (&gh[s * g..(s + 1) * g], &h[s * hd..(s + 1) * hd])
             }
         };
-        let gi = &gi[b * g..(b + 1) * g];
+        let gi = &gi[(b - gi_first) * g..(b - gi_first + 1) * g];
         let hn = &mut hn[o.clone()];
         let keep = if keep_gates {
             [&mut rs[o.clone()], &mut zs[o.clone()], &mut ns[o.clone()], &mut ghns[o]]

@@ -29,7 +29,7 @@ pub use activation::{Activation, ActivationLayer};
 pub use adam::{clip_grad_norm, hard_copy, polyak_update, Adam, AdamConfig};
 pub use cosine::CosineEmbedding;
 pub use error::NnError;
-pub use gru::{Gru, GruCache};
+pub use gru::{Gru, GruCache, Projection, StepScratch};
 pub use linear::Linear;
 pub use mlp::{Mlp, MlpScratch};
 pub use param::{Module, Param};

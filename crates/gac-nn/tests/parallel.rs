@@ -5,8 +5,9 @@
 //! gradient must equal the 1-thread run bit for bit.
 
 use gac_nn::gradcheck::test_values;
+use gac_nn::kernel::{MatMut, MatRef};
 use gac_nn::param::Module;
-use gac_nn::{kernel, CosineEmbedding, Gru, Mode};
+use gac_nn::{kernel, CosineEmbedding, Gru, Mode, Projection, StepScratch};
 use rand::SeedableRng;
 
 fn bits(v: &[f32]) -> Vec<u32> {
@@ -240,18 +241,23 @@ fn gru_inference_gives_the_training_outputs() {
 #[test]
 fn shared_projection_step_equals_the_gathered_step() {
     // step_shared_infer adds a per-group projection inside the gates instead of gathering it into
-    // every row, and with h_prev_grouped reads one previous state per group: in f64 the same as
-    // one step on the gathered projection and states up to rounding order, and in f32 the same
-    // bits on 1 and 2 threads.
-    let (rows, per, hidden) = (700, 7, 40);
+    // every row, with h_prev_grouped reads one previous state per group, and takes its own
+    // projection as rows or as a product (band by band when grouped): in f64 the same as one
+    // step on the gathered projection and states up to rounding order, and in f32 the same bits
+    // from rows as from the product, on 1 and 2 threads.
+    let (rows, per, hidden, input) = (700, 7, 40, 24);
     let g = 3 * hidden;
-    let own = test_values(rows * g, 21, -1.0, 1.0);
+    let x = test_values(rows * input, 21, -1.0, 1.0);
+    let w = test_values(input * g, 26, -0.3, 0.3);
+    let own: Vec<f64> =
+        (0..rows * g).map(|e| (0..input).map(|i| x[e / g * input + i] * w[i * g + e % g]).sum()).collect();
     let shared = test_values(rows / per * g, 22, -1.0, 1.0);
     let h_rows = test_values(rows * hidden, 23, -0.8, 0.8);
     let h_groups = test_values(rows / per * hidden, 25, -0.8, 0.8);
     let gathered: Vec<f64> =
         (0..rows).flat_map(|b| h_groups[b / per * hidden..(b / per + 1) * hidden].to_vec()).collect();
     let gru = Gru::<f64>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(24));
+    let (xm, wm) = (MatRef::row_major(&x, rows, input), MatRef::row_major(&w, input, g));
     for (h0, grouped) in [(&h_rows, false), (&h_groups, true)] {
         let reference_h0 = if grouped { &gathered } else { &h_rows };
         let mut cache = gac_nn::GruCache::new();
@@ -262,26 +268,52 @@ fn shared_projection_step_equals_the_gathered_step() {
             }
         }
         gru.forward_projected_with(&mut cache, 1, rows, Some(reference_h0), Mode::Infer);
-        let (mut gh, mut h1) = (Vec::new(), vec![0.0; rows * hidden]);
-        gru.step_shared_infer(&own, &shared, per, rows, h0, grouped, &mut gh, &mut h1);
-        let moved = h1.iter().zip(reference_h0).filter(|(a, b)| (*a - *b).abs() > 1e-3).count();
-        assert!(moved > rows * hidden / 2, "the step changed only {moved} values");
-        for (a, b) in h1.iter().zip(cache.outputs()) {
-            assert!((a - b).abs() <= 1e-14, "grouped {grouped}: {a} vs {b}");
+        for projection in [Projection::Rows(&own), Projection::Product(xm, wm)] {
+            let mut h1 = vec![0.0; rows * hidden];
+            gru.step_shared_infer(projection, &shared, per, rows, h0, grouped, &mut StepScratch::default(), &mut h1);
+            let moved = h1.iter().zip(reference_h0).filter(|(a, b)| (*a - *b).abs() > 1e-3).count();
+            assert!(moved > rows * hidden / 2, "the step changed only {moved} values");
+            for (a, b) in h1.iter().zip(cache.outputs()) {
+                assert!((a - b).abs() <= 1e-13, "grouped {grouped}: {a} vs {b}");
+            }
         }
     }
     let gru32 = Gru::<f32>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(24));
     let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    let (own32, shared32) = (f(&own), f(&shared));
+    let (x32, w32, shared32) = (f(&x), f(&w), f(&shared));
+    let mut own32 = vec![0.0f32; rows * g];
+    kernel::matmul(
+        MatMut::row_major(&mut own32, rows, g),
+        MatRef::row_major(&x32, rows, input),
+        MatRef::row_major(&w32, input, g),
+        false,
+    );
     for (h0, grouped) in [(f(&h_rows), false), (f(&h_groups), true)] {
-        let run = |threads: usize| {
+        let run = |threads: usize, product: bool| {
             kernel::with_threads(threads, || {
-                let (mut gh, mut h1) = (Vec::new(), vec![0.0f32; rows * hidden]);
-                gru32.step_shared_infer(&own32, &shared32, per, rows, &h0, grouped, &mut gh, &mut h1);
+                let projection = if product {
+                    Projection::Product(MatRef::row_major(&x32, rows, input), MatRef::row_major(&w32, input, g))
+                } else {
+                    Projection::Rows(&own32)
+                };
+                let mut h1 = vec![0.0f32; rows * hidden];
+                gru32.step_shared_infer(
+                    projection,
+                    &shared32,
+                    per,
+                    rows,
+                    &h0,
+                    grouped,
+                    &mut StepScratch::default(),
+                    &mut h1,
+                );
                 bits(&h1)
             })
         };
-        assert_eq!(run(1), run(2), "grouped {grouped}");
+        let one = run(1, false);
+        for (threads, product) in [(2, false), (1, true), (2, true)] {
+            assert_eq!(one, run(threads, product), "grouped {grouped}, {threads} threads, product {product}");
+        }
     }
 }
 
@@ -300,18 +332,26 @@ fn grouped_training_run_equals_the_gathered_run() {
     // from its group's h0) against the same run on gathered projections and initial states: the
     // outputs, the projection gradient and the parameter gradients agree in f64 up to rounding
     // order, the per-group dh0 and shared_grad equal the gathered run's sums per group, whether
-    // the rows come group by group (split at group boundaries) or in any order (one part); in
-    // f32 the forward and backward give the bits of one thread on two.
-    let (steps, rows, hidden) = (2, 600, 40);
+    // the rows come group by group (split at group boundaries) or in any order (one part), and
+    // whether the first step's own projection is in the cache or given as a product (then the
+    // cache's step 0 is not read); in f32 the forward and backward give the bits of one thread
+    // on two, with the product or the stored rows.
+    let (steps, rows, hidden, input) = (2, 600, 40, 24);
     let g = 3 * hidden;
+    let x = test_values(rows * input, 36, -1.0, 1.0);
+    let wx = test_values(input * g, 37, -0.3, 0.3);
     let sorted: Vec<usize> = (0..rows).map(|r| r * r / (rows * 9)).collect();
     let shuffled: Vec<usize> = (0..rows).map(|r| sorted[(r * 7919) % rows]).collect();
     let groups = sorted[rows - 1] + 1;
-    let own = test_values(steps * rows * g, 31, -1.0, 1.0);
+    let mut own = test_values(steps * rows * g, 31, -1.0, 1.0);
+    for (e, v) in own[..rows * g].iter_mut().enumerate() {
+        *v = (0..input).map(|i| x[e / g * input + i] * wx[i * g + e % g]).sum();
+    }
     let shared = test_values(groups * g, 32, -1.0, 1.0);
     let h0 = test_values(groups * hidden, 33, -0.8, 0.8);
     let w = test_values(steps * rows * hidden, 34, -1.0, 1.0);
-    let run = |gathered: bool, row_state: &[usize]| {
+    let product = Some((MatRef::row_major(&x, rows, input), MatRef::row_major(&wx, input, g)));
+    let run = |gathered: bool, row_state: &[usize], first: Option<(MatRef<'_, f64>, MatRef<'_, f64>)>| {
         let mut gru = Gru::<f64>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(35));
         let mut cache = gac_nn::GruCache::new();
         let gi = cache.projection_mut(steps, rows, hidden);
@@ -325,7 +365,19 @@ fn grouped_training_run_equals_the_gathered_run() {
             let h0_rows: Vec<f64> = row_state.iter().flat_map(|&s| h0[s * hidden..(s + 1) * hidden].to_vec()).collect();
             gru.forward_projected_with(&mut cache, steps, rows, Some(&h0_rows), Mode::Train);
         } else {
-            gru.forward_projected_shared_with(&mut cache, steps, rows, Some(&h0), Mode::Train, &shared, row_state);
+            if first.is_some() {
+                gi[..rows * g].fill(f64::NAN);
+            }
+            gru.forward_projected_shared_with(
+                &mut cache,
+                steps,
+                rows,
+                Some(&h0),
+                Mode::Train,
+                &shared,
+                row_state,
+                first,
+            );
         }
         let out = cache.outputs().to_vec();
         gru.backward_projected_with(&mut cache, &w, Some(&mut dh0));
@@ -340,8 +392,8 @@ fn grouped_training_run_equals_the_gathered_run() {
         gru.visit_params(&mut |p| all.push(p.grad.clone()));
         all
     };
-    for row_state in [&sorted, &shuffled] {
-        let (a, b) = (run(false, row_state), run(true, row_state));
+    for (row_state, first) in [(&sorted, None), (&shuffled, None), (&sorted, product), (&shuffled, product)] {
+        let (a, b) = (run(false, row_state, first), run(true, row_state, None));
         assert!(a[0].iter().zip(&w).filter(|(x, _)| x.abs() > 1e-3).count() > rows * hidden / 2);
         assert!(a[2].iter().filter(|x| x.abs() > 1e-6).count() > groups * g / 2, "shared gradient flowed");
         for (i, (x, y)) in a.iter().zip(&b).enumerate() {
@@ -352,13 +404,30 @@ fn grouped_training_run_equals_the_gathered_run() {
         }
     }
     let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    let (own32, shared32, h032, w32) = (f(&own), f(&shared), f(&h0), f(&w));
-    let threads = |n: usize| {
+    let (own32, shared32, h032, w32, x32, wx32) = (f(&own), f(&shared), f(&h0), f(&w), f(&x), f(&wx));
+    let mut own32 = own32;
+    kernel::matmul(
+        MatMut::row_major(&mut own32[..rows * g], rows, g),
+        MatRef::row_major(&x32, rows, input),
+        MatRef::row_major(&wx32, input, g),
+        false,
+    );
+    let threads = |n: usize, product: bool| {
         kernel::with_threads(n, || {
             let mut gru32 = Gru::<f32>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(35));
             let mut cache = gac_nn::GruCache::new();
             cache.projection_mut(steps, rows, hidden).copy_from_slice(&own32);
-            gru32.forward_projected_shared_with(&mut cache, steps, rows, Some(&h032), Mode::Train, &shared32, &sorted);
+            let first = product.then(|| (MatRef::row_major(&x32, rows, input), MatRef::row_major(&wx32, input, g)));
+            gru32.forward_projected_shared_with(
+                &mut cache,
+                steps,
+                rows,
+                Some(&h032),
+                Mode::Train,
+                &shared32,
+                &sorted,
+                first,
+            );
             let out = bits(cache.outputs());
             let mut dh0 = vec![0.0f32; groups * hidden];
             gru32.backward_projected_with(&mut cache, &w32, Some(&mut dh0));
@@ -368,5 +437,8 @@ fn grouped_training_run_equals_the_gathered_run() {
         })
     };
     assert!(kernel::with_threads(2, || gac_nn::par::parts(rows, 16 * hidden)) >= 2, "must split");
-    assert_eq!(threads(1), threads(2));
+    let one = threads(1, false);
+    for (n, product) in [(2, false), (1, true), (2, true)] {
+        assert_eq!(one, threads(n, product), "{n} threads, product {product}");
+    }
 }
