@@ -4,26 +4,26 @@
 use crate::scalar::Scalar;
 use crate::{ensure_len, Mode};
 
-/// Evaluates `$body` with `$f` bound to the activation `$act` as a closure of one value
-/// ([`Activation::of`] of a variant fixed in each arm, which folds): the variant is matched once,
-/// outside the loops in `$body`, so that they vectorise.
+/// Evaluates `$body` with `$a` bound to the activation `$act` as a value of a variant fixed in
+/// each arm, so that [`Activation::of`] and [`Activation::grad_of`] on it fold: the variant is
+/// matched once, outside the loops in `$body`, so that they vectorise.
 macro_rules! with_elementwise {
-    ($act:expr, $f:ident => $body:expr) => {
+    ($act:expr, $a:ident => $body:expr) => {
         match $act {
             $crate::activation::Activation::Identity => {
-                let $f = |v| $crate::activation::Activation::Identity.of(v);
+                let $a = $crate::activation::Activation::Identity;
                 $body
             }
             $crate::activation::Activation::Relu => {
-                let $f = |v| $crate::activation::Activation::Relu.of(v);
+                let $a = $crate::activation::Activation::Relu;
                 $body
             }
             $crate::activation::Activation::LeakyRelu(slope) => {
-                let $f = move |v| $crate::activation::Activation::LeakyRelu(slope).of(v);
+                let $a = $crate::activation::Activation::LeakyRelu(slope);
                 $body
             }
             $crate::activation::Activation::Tanh => {
-                let $f = |v| $crate::activation::Activation::Tanh.of(v);
+                let $a = $crate::activation::Activation::Tanh;
                 $body
             }
         }
@@ -73,16 +73,40 @@ impl Activation {
         }
     }
 
+    /// The gradient with respect to the input from the output `y` and the gradient `g` with
+    /// respect to the output (what [`Activation::backward_in_place`] does to each element).
+    #[inline(always)]
+    pub fn grad_of<T: Scalar>(self, y: T, g: T) -> T {
+        match self {
+            Activation::Identity => g,
+            Activation::Relu => {
+                if y <= T::zero() {
+                    T::zero()
+                } else {
+                    g
+                }
+            }
+            Activation::LeakyRelu(slope) => {
+                if y < T::zero() {
+                    g * T::of(slope)
+                } else {
+                    g
+                }
+            }
+            Activation::Tanh => g * (T::one() - y * y),
+        }
+    }
+
     /// `dst = act(src)` on this thread alone, element by element as [`Activation::apply`] (the
     /// same bits): for the parts of [`crate::par`] and the bands of
     /// [`crate::kernel::matmul_bands`], which must not split again.
     pub fn apply_into<T: Scalar>(self, src: &[T], dst: &mut [T]) {
         assert_eq!(src.len(), dst.len(), "activation: {} values into {}", src.len(), dst.len());
-        with_elementwise!(self, f => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = f(v)))
+        with_elementwise!(self, a => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = a.of(v)))
     }
 
     fn apply_serial<T: Scalar>(self, x: &mut [T]) {
-        with_elementwise!(self, f => x.iter_mut().for_each(|v| *v = f(*v)))
+        with_elementwise!(self, a => x.iter_mut().for_each(|v| *v = a.of(*v)))
     }
 
     /// Turns `d loss / d y` into `d loss / d x` in place, given the forward output `y`.
@@ -95,22 +119,8 @@ impl Activation {
     }
 
     fn backward_serial<T: Scalar>(self, y: &[T], grad: &mut [T]) {
-        match self {
-            Activation::Identity => {}
-            Activation::Relu => grad.iter_mut().zip(y).for_each(|(g, &y)| {
-                if y <= T::zero() {
-                    *g = T::zero()
-                }
-            }),
-            Activation::LeakyRelu(slope) => {
-                let s = T::of(slope);
-                grad.iter_mut().zip(y).for_each(|(g, &y)| {
-                    if y < T::zero() {
-                        *g *= s
-                    }
-                })
-            }
-            Activation::Tanh => grad.iter_mut().zip(y).for_each(|(g, &y)| *g *= T::one() - y * y),
+        if self != Activation::Identity {
+            with_elementwise!(self, a => grad.iter_mut().zip(y).for_each(|(g, &y)| *g = a.grad_of(y, *g)))
         }
     }
 }

@@ -2,9 +2,10 @@
 
 use rand::Rng;
 
-use crate::activation::Activation;
+use crate::activation::{with_elementwise, Activation};
 use crate::kernel::BandFn;
 use crate::linear::Linear;
+use crate::par;
 use crate::par::DisjointRows;
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
@@ -184,10 +185,42 @@ impl<T: Scalar> Mlp<T> {
         ensure_len(&mut self.grad_b, rows * widest);
         self.grad_a[..rows * n_out].copy_from_slice(&dy[..rows * n_out]);
         let mut dx = dx;
-        for l in (0..self.layers.len()).rev() {
+        let n = self.layers.len();
+        // A single-output last layer: its d loss / d input is the outer product of a column and
+        // its weight row, so that and the hidden activation's backward are one pass (which reads
+        // the hidden activations once and writes the hidden gradient once).
+        let fused = self.scalar_head_from() + 1;
+        if fused < n {
+            let i = self.layers[fused].in_features;
+            self.activation(fused).backward_in_place(&self.acts[fused][..rows], &mut self.grad_a[..rows]);
+            self.layers[fused].backward_from(
+                &self.acts[fused - 1][..rows * i],
+                &self.grad_a[..rows],
+                rows,
+                None,
+                false,
+            );
+            let (w, y, g) =
+                (&self.layers[fused].weight.value[..i], &self.acts[fused - 1][..rows * i], &self.grad_a[..rows]);
+            let act = self.activation(fused - 1);
+            par::for_rows(&mut self.grad_b[..rows * i], i, rows, i, |range, out| {
+                with_elementwise!(act, a => {
+                    for (r, out) in range.zip(out.chunks_exact_mut(i)) {
+                        let (y, s) = (&y[r * i..(r + 1) * i], g[r]);
+                        for ((o, &y), &w) in out.iter_mut().zip(y).zip(w) {
+                            *o = a.grad_of(y, s * w);
+                        }
+                    }
+                })
+            });
+            std::mem::swap(&mut self.grad_a, &mut self.grad_b);
+        }
+        for l in (0..self.layers.len().min(fused)).rev() {
             let (o, i) = (self.layers[l].out_features, self.layers[l].in_features);
             let act = self.activation(l);
-            act.backward_in_place(&self.acts[l][..rows * o], &mut self.grad_a[..rows * o]);
+            if l + 1 != fused {
+                act.backward_in_place(&self.acts[l][..rows * o], &mut self.grad_a[..rows * o]);
+            }
             let input = if l == 0 { &x[..rows * i] } else { &self.acts[l - 1][..rows * i] };
             if let (0, Some(f)) = (l, dx_bands) {
                 self.layers[0].backward_from_bands(input, &self.grad_a[..rows * o], rows, &mut self.grad_b, f);
@@ -281,7 +314,7 @@ fn scalar_head<T: Scalar>(
 /// the training forward and in inference.
 #[inline]
 fn hidden_dot<T: Scalar, const KEEP: bool>(act: Activation, pre: &[T], w: &[T], kept: &mut [T]) -> T {
-    crate::activation::with_elementwise!(act, f => act_dot::<T, KEEP>(f, pre, w, kept))
+    crate::activation::with_elementwise!(act, a => act_dot::<T, KEEP>(|v| a.of(v), pre, w, kept))
 }
 
 #[inline(always)]

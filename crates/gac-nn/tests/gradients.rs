@@ -138,22 +138,29 @@ fn gru_projected_path_equals_plain_path() {
 
 #[test]
 fn mlp_gradients() {
-    let (rows, sizes) = (6, [5, 7, 4, 3]);
-    let x = test_values(rows * sizes[0], 50, -1.0, 1.0);
-    for (hidden, output) in [(Activation::LEAKY, Activation::Identity), (Activation::Tanh, Activation::Tanh)] {
+    // Also with one output, whose last layer's backward is fused with the hidden activation's.
+    let rows = 6;
+    let x = test_values(rows * 5, 50, -1.0, 1.0);
+    let kinds = [
+        (Activation::LEAKY, Activation::Identity),
+        (Activation::Tanh, Activation::Tanh),
+        (Activation::Relu, Activation::Tanh),
+    ];
+    for ((hidden, output), sizes) in kinds.into_iter().flat_map(|k| [(k, [5, 7, 4, 3]), (k, [5, 7, 4, 1])]) {
         let mut mlp = Mlp::<f64>::new("q", &sizes, hidden, output, &mut rng(3));
         let xc = x.clone();
         check_params("mlp params", &mut mlp, &mut |m| m.forward(&xc, rows, Mode::Train).to_vec(), &mut |m, w| {
             m.backward(w, None)
         });
-        let w = test_values(rows * 3, 51, -1.0, 1.0);
+        let w = test_values(rows * sizes[3], 51, -1.0, 1.0);
         mlp.forward(&x, rows, Mode::Train);
         let mut dx = vec![0.0; x.len()];
         mlp.backward(&w, Some(&mut dx));
         let mut loss = |x: &[f64]| dot(mlp.clone().forward(x, rows, Mode::Infer), &w);
         check("mlp input", &mut loss, &x, &dx, TOL);
     }
-    let names = Mlp::<f64>::new("q1", &sizes, Activation::LEAKY, Activation::Identity, &mut rng(3)).param_names();
+    let names =
+        Mlp::<f64>::new("q1", &[5, 7, 4, 3], Activation::LEAKY, Activation::Identity, &mut rng(3)).param_names();
     assert_eq!(names, ["q1.0.weight", "q1.0.bias", "q1.2.weight", "q1.2.bias", "q1.4.weight", "q1.4.bias"]);
 }
 
