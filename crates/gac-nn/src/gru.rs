@@ -43,7 +43,7 @@ pub struct Gru<T> {
 pub struct GruCache<T> {
     input: Vec<T>,
     gi: Vec<T>,
-    /// Hidden states `[steps + 1, rows, H]`, the first block being h0.
+    /// Hidden states `[steps + 1, rows, H]`, the first block being h0 (unused when h0 is per group).
     h: Vec<T>,
     r: Vec<T>,
     z: Vec<T>,
