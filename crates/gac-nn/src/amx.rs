@@ -14,7 +14,8 @@
 //! rows are taken in groups whose partial sums (kept in an aligned per-thread scratch between
 //! chunks) fit in L2 beside that chunk of B. Shorter inner dimensions run as one chunk, which
 //! measured faster. Each output block is 2 x 2 tiles (32 x 32 f32), which with two A and two B
-//! tiles uses all eight tile registers.
+//! tiles uses all eight tile registers. B's tiles are loaded with the T1 hint (`tileloaddt1`:
+//! cached in L2, not L1), so that the streaming B strips do not evict the A panel from L1.
 //!
 //! Determinism: the chunks of k depend only on k and on whether A is row-major, and every output
 //! element is accumulated over them in the same order whichever thread owns its block, so results
@@ -1245,7 +1246,10 @@ mod imp {
         load: bool,
     ) {
         // tmm0..3: the C tiles (00, 01, 10, 11); tmm4, tmm5: A; tmm6, tmm7: B. The tile registers
-        // are not known to the compiler, which never uses them in this crate's code.
+        // are not known to the compiler, which never uses them in this crate's code. B's tiles
+        // load with the T1 hint (kept in L2, not L1): each B strip is read once per row block,
+        // and in L1 it would evict the A panel, which every column block reads again (at k = 416
+        // the two are 2 x 26 KB against a 48 KB L1; BENCHMARKS.md, session 7).
         // SAFETY: as documented on the function.
         unsafe {
             let s16 = src.cast::<u8>().add(16 * src_stride);
@@ -1265,9 +1269,9 @@ mod imp {
                 "tilezero tmm3",
                 "4:",
                 "tileloadd tmm4, [{a0} + {s64}*1]",
-                "tileloadd tmm6, [{b0} + {s64}*1]",
+                "tileloaddt1 tmm6, [{b0} + {s64}*1]",
                 "tileloadd tmm5, [{a1} + {s64}*1]",
-                "tileloadd tmm7, [{b1} + {s64}*1]",
+                "tileloaddt1 tmm7, [{b1} + {s64}*1]",
                 "tdpbf16ps tmm0, tmm4, tmm6",
                 "tdpbf16ps tmm1, tmm4, tmm7",
                 "tdpbf16ps tmm2, tmm5, tmm6",
