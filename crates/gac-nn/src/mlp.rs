@@ -188,21 +188,18 @@ impl<T: Scalar> Mlp<T> {
         let n = self.layers.len();
         // A single-output last layer: its d loss / d input is the outer product of a column and
         // its weight row, so that and the hidden activation's backward are one pass (which reads
-        // the hidden activations once and writes the hidden gradient once).
-        let fused = self.scalar_head_from() + 1;
-        if fused < n {
-            let i = self.layers[fused].in_features;
-            self.activation(fused).backward_in_place(&self.acts[fused][..rows], &mut self.grad_a[..rows]);
-            self.layers[fused].backward_from(
-                &self.acts[fused - 1][..rows * i],
-                &self.grad_a[..rows],
-                rows,
-                None,
-                false,
-            );
+        // the hidden activations once and writes the hidden gradient once). The plain loop below
+        // runs the other layers.
+        let fused = self.scalar_head_from() < n;
+        let plain = if fused { n - 1 } else { n };
+        if fused {
+            let last = plain;
+            let i = self.layers[last].in_features;
+            self.activation(last).backward_in_place(&self.acts[last][..rows], &mut self.grad_a[..rows]);
+            self.layers[last].backward_from(&self.acts[last - 1][..rows * i], &self.grad_a[..rows], rows, None, false);
             let (w, y, g) =
-                (&self.layers[fused].weight.value[..i], &self.acts[fused - 1][..rows * i], &self.grad_a[..rows]);
-            let act = self.activation(fused - 1);
+                (&self.layers[last].weight.value[..i], &self.acts[last - 1][..rows * i], &self.grad_a[..rows]);
+            let act = self.activation(last - 1);
             par::for_rows(&mut self.grad_b[..rows * i], i, rows, i, |range, out| {
                 with_elementwise!(act, a => {
                     for (r, out) in range.zip(out.chunks_exact_mut(i)) {
@@ -215,10 +212,11 @@ impl<T: Scalar> Mlp<T> {
             });
             std::mem::swap(&mut self.grad_a, &mut self.grad_b);
         }
-        for l in (0..self.layers.len().min(fused)).rev() {
+        for l in (0..plain).rev() {
             let (o, i) = (self.layers[l].out_features, self.layers[l].in_features);
             let act = self.activation(l);
-            if l + 1 != fused {
+            // (The fused pass applied the last hidden activation's backward already.)
+            if !(fused && l + 1 == plain) {
                 act.backward_in_place(&self.acts[l][..rows * o], &mut self.grad_a[..rows * o]);
             }
             let input = if l == 0 { &x[..rows * i] } else { &self.acts[l - 1][..rows * i] };
