@@ -3,6 +3,7 @@
 //! All of them work on flat parameter and gradient slices; a [`Module`] only supplies them in
 //! its fixed visiting order.
 
+use crate::par;
 use crate::param::{Module, Param};
 use crate::scalar::Scalar;
 
@@ -78,13 +79,50 @@ pub fn adam_update<T: Scalar>(config: &AdamConfig, step: u64, value: &mut [T], g
     let step_size = T::of(config.lr / bias1);
     let (one_minus_b1, b2_t, one_minus_b2) = (T::of(1.0 - b1), T::of(b2), T::of(1.0 - b2));
     let (inv_bias2_sqrt, eps) = (T::of(1.0 / bias2_sqrt), T::of(config.eps));
-    for (((p, &g), m), v) in value.iter_mut().zip(grad).zip(m.iter_mut()).zip(v.iter_mut()) {
-        // PyTorch: exp_avg.lerp_(grad, 1 - beta1); exp_avg_sq.mul_(beta2).addcmul_(grad, grad, 1 - beta2)
-        *m += (g - *m) * one_minus_b1;
-        *v = *v * b2_t + g * g * one_minus_b2;
-        let denom = v.sqrt() * inv_bias2_sqrt + eps;
-        *p -= step_size * *m / denom;
+    let len = value.len();
+    assert!(grad.len() == len && m.len() == len && v.len() == len, "adam_update: slices differ in length");
+    // Element-wise, so the parts compute the bits of one loop whatever the thread count.
+    let parts = par::parts(len, ADAM_ELEMENT_WORK);
+    let slices = par::split_rows(value, 1, len, parts)
+        .zip(par::split_rows(m, 1, len, parts))
+        .zip(par::split_rows(v, 1, len, parts))
+        .enumerate();
+    par::run(slices, |(i, ((value, m), v))| {
+        let grad = &grad[par::part_rows(len, parts, i)];
+        for (((p, &g), m), v) in value.iter_mut().zip(grad).zip(m.iter_mut()).zip(v.iter_mut()) {
+            // PyTorch: exp_avg.lerp_(grad, 1 - beta1); exp_avg_sq.mul_(beta2).addcmul_(grad, grad, 1 - beta2)
+            *m += (g - *m) * one_minus_b1;
+            *v = *v * b2_t + g * g * one_minus_b2;
+            let denom = v.sqrt() * inv_bias2_sqrt + eps;
+            *p -= step_size * *m / denom;
+        }
+    });
+}
+
+/// The work of one Adam element in [`par::parts`]' units (simple element updates): a square
+/// root and a division besides the moments.
+const ADAM_ELEMENT_WORK: usize = 8;
+
+/// The sum of squares of `g` in f64, in 8 running sums and then a fixed tree: the same order
+/// whatever the thread count, and a loop the compiler vectorises (one running sum waited on
+/// every addition's latency: about 2 ms a paper-preset iteration for the actor's gradients).
+fn sum_of_squares<T: Scalar>(g: &[T]) -> f64 {
+    const LANES: usize = 8;
+    let mut acc = [0.0f64; LANES];
+    let chunks = g.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for c in chunks {
+        let c: &[T; LANES] = c.try_into().unwrap();
+        for l in 0..LANES {
+            let x = c[l].as_f64();
+            acc[l] += x * x;
+        }
     }
+    let mut sum = ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]));
+    for &x in rest {
+        sum += x.as_f64() * x.as_f64();
+    }
+    sum
 }
 
 /// `torch.nn.utils.clip_grad_norm_`: scales all gradients by `max_norm / (norm + 1e-6)` when
@@ -92,13 +130,16 @@ pub fn adam_update<T: Scalar>(config: &AdamConfig, step: u64, value: &mut [T], g
 pub fn clip_grad_norm<T: Scalar>(module: &mut dyn Module<T>, max_norm: f64) -> f64 {
     let mut sum_sq = 0.0f64;
     module.visit_params(&mut |p| {
-        sum_sq += p.grad.iter().map(|g| g.as_f64() * g.as_f64()).sum::<f64>();
+        sum_sq += sum_of_squares(&p.grad);
     });
     let norm = sum_sq.sqrt();
     let coef = max_norm / (norm + 1e-6);
     if coef < 1.0 {
         let c = T::of(coef);
-        module.visit_params_mut(&mut |p| p.grad.iter_mut().for_each(|g| *g *= c));
+        module.visit_params_mut(&mut |p| {
+            let len = p.grad.len();
+            par::for_rows(&mut p.grad, 1, len, 1, |_, g| g.iter_mut().for_each(|g| *g *= c));
+        });
     }
     norm
 }
@@ -107,9 +148,12 @@ pub fn clip_grad_norm<T: Scalar>(module: &mut dyn Module<T>, max_norm: f64) -> f
 pub fn polyak_update<T: Scalar>(target: &mut dyn Module<T>, source: &dyn Module<T>, tau: f64) {
     let (keep, take) = (T::of(1.0 - tau), T::of(tau));
     zip_values(target, source, "polyak_update", &mut |t, s| {
-        for (t, &s) in t.iter_mut().zip(s) {
-            *t = *t * keep + s * take;
-        }
+        let len = t.len();
+        par::for_rows(t, 1, len, 2, |rows, t| {
+            for (t, &s) in t.iter_mut().zip(&s[rows]) {
+                *t = *t * keep + s * take;
+            }
+        });
     });
 }
 
