@@ -844,19 +844,11 @@ fn gate_row<T: Scalar, const SHARED: bool, const KEEP: bool>(
     hn: &mut [T],
 ) {
     #[cfg(target_arch = "x86_64")]
-    if avx512() {
+    if crate::avx512() {
         // SAFETY: the CPU has AVX-512F (checked at run time).
         return unsafe { gate_row_avx512::<T, SHARED, KEEP>(gi, shared, gh, hp, keep, hn) };
     }
     gate_row_body::<T, SHARED, KEEP>(gi, shared, gh, hp, keep, hn)
-}
-
-/// Whether the gates may run on 16 lanes: the build's baseline is AVX2, and the gates' sigmoid
-/// and tanh are bound by arithmetic once gh comes from the product's bands.
-#[cfg(target_arch = "x86_64")]
-fn avx512() -> bool {
-    static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *HAS.get_or_init(|| std::is_x86_feature_detected!("avx512f"))
 }
 
 /// [`gate_row`] compiled for AVX-512: the same operations in the same order on each element,
@@ -957,7 +949,7 @@ mod tests {
     fn gates_give_the_same_bits_on_avx512_as_on_the_avx2_baseline() {
         // The AVX-512 gate loop runs where the CPU has it; every other machine runs the
         // baseline's: both must compute the same bits, or results would depend on the machine.
-        if !avx512() {
+        if !crate::avx512() {
             return;
         }
         let hd = 403; // not a multiple of 16: the loops' tails too

@@ -44,6 +44,15 @@ pub enum Mode {
     Infer,
 }
 
+/// Whether element-wise loops may run on 16 lanes (the GRU gates, the scalar heads): the build's
+/// baseline is AVX2, and those loops are bound by arithmetic once their inputs come from the
+/// products' bands.
+#[cfg(target_arch = "x86_64")]
+pub(crate) fn avx512() -> bool {
+    static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *HAS.get_or_init(|| std::is_x86_feature_detected!("avx512f"))
+}
+
 /// Grows `buf` to at least `len` elements without shrinking, so steady-state calls never allocate.
 #[inline]
 pub(crate) fn ensure_len<T: Copy + Default>(buf: &mut Vec<T>, len: usize) {

@@ -21,6 +21,16 @@ fn fma(a: f32, b: f32, c: f32) -> f32 {
     }
 }
 
+/// `a * b + c` for the layers' scalars, fused where the target has FMA, as [`fma`].
+#[inline(always)]
+pub(crate) fn mul_add<T: num_traits::Float>(a: T, b: T, c: T) -> T {
+    if cfg!(target_feature = "fma") {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
 /// e^x for f32, Cephes-style: x = n ln2 + r with |r| <= ln2 / 2, a degree-6 polynomial for
 /// e^r, and 2^n put into the exponent bits. Clamped to [-87, 88] (no denormals, no inf).
 ///

@@ -55,6 +55,17 @@ pub trait Scalar:
     ) {
         crate::kernel::matmul_bands_by_parts(scratch, a, b, bias, row_work, f)
     }
+    /// The rows of a fused scalar head, likewise (see `mlp::head_rows`).
+    fn head_rows_dispatch<const KEEP: bool>(
+        acts: (crate::Activation, crate::Activation),
+        pres: &[Self],
+        w: &[Self],
+        b: Self,
+        kept: &mut [Self],
+        ys: &mut [Self],
+    ) {
+        crate::mlp::head_rows_body::<Self, KEEP>(acts, pres, w, b, kept, ys)
+    }
 }
 
 impl Scalar for f32 {
@@ -104,6 +115,16 @@ impl Scalar for f32 {
         f: crate::kernel::BandFn<'_, Self>,
     ) {
         crate::kernel::matmul_bands_f32(scratch, a, b, bias, row_work, f)
+    }
+    fn head_rows_dispatch<const KEEP: bool>(
+        acts: (crate::Activation, crate::Activation),
+        pres: &[Self],
+        w: &[Self],
+        b: Self,
+        kept: &mut [Self],
+        ys: &mut [Self],
+    ) {
+        crate::mlp::head_rows_f32::<KEEP>(acts, pres, w, b, kept, ys)
     }
 }
 
