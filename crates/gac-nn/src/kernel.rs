@@ -305,9 +305,11 @@ pub const DEFAULT_BF16_MIN_WORK: usize = 0;
 pub const DEFAULT_BF16_MIN_DIM: usize = 16;
 /// Work below which AMX products run on the calling thread ([`set_bf16_parallel_threshold`]):
 /// the tile kernel finishes a product several times sooner than the f32 kernels, so splitting
-/// pays later. BENCHMARKS.md: 128 x 1200 x 400 (61M) took 341 us on one thread and 667 us on
-/// two; 1024 x 300 x 400 (123M) broke even (on a machine with about one core of other load).
-pub const DEFAULT_BF16_PARALLEL_THRESHOLD: usize = 2 * 1024 * 300 * 400;
+/// pays later. Measured with the helper thread (BENCHMARKS.md, session 8; packing included):
+/// the critics' 128 x 300 x 400 (15M) took 43 us on one thread and 63 on two, the actor's
+/// per-state 128 x 1200 x 400 (61M) 204 against 160, 128 x 400 x 1200 250 against 162. (Before
+/// the helper thread, rayon's fork made 61M twice as slow on two threads.)
+pub const DEFAULT_BF16_PARALLEL_THRESHOLD: usize = 32 * 1024 * 1024;
 static BF16_PARALLEL_THRESHOLD: AtomicUsize = AtomicUsize::new(DEFAULT_BF16_PARALLEL_THRESHOLD);
 
 /// AMX products with `m * n * k` below this run single-threaded.
