@@ -105,7 +105,8 @@ impl Activation {
         with_elementwise!(self, a => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = a.of(v)))
     }
 
-    fn apply_serial<T: Scalar>(self, x: &mut [T]) {
+    /// [`Activation::apply`] on this thread alone (the same bits).
+    pub(crate) fn apply_serial<T: Scalar>(self, x: &mut [T]) {
         with_elementwise!(self, a => x.iter_mut().for_each(|v| *v = a.of(*v)))
     }
 

@@ -21,6 +21,7 @@ use std::sync::atomic::{AtomicBool, AtomicU8, AtomicUsize, Ordering};
 
 pub use crate::amx::{bf16_to_f32, f32_to_bf16, round_to_bf16, Precision};
 
+use crate::activation::Activation;
 use crate::scalar::Scalar;
 
 /// A read-only strided matrix view over a slice: element (i, j) is `data[i * rs + j * cs]`.
@@ -127,6 +128,12 @@ impl<'a, T> MatMut<'a, T> {
     }
     pub(crate) fn as_mut_ptr(&mut self) -> *mut T {
         self.data.as_mut_ptr()
+    }
+    /// The elements of a contiguous row-major view, in order.
+    #[track_caller]
+    pub(crate) fn into_contiguous(self) -> &'a mut [T] {
+        assert!(self.cs == 1 && self.rs == self.cols, "a contiguous row-major view is needed here");
+        &mut self.data[..self.rows * self.cols]
     }
 }
 
@@ -583,7 +590,167 @@ pub(crate) fn matmul_bias_f32(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<
     if uses_bf16(c.rows, c.cols, a.cols) {
         return run_amx_with(c, a, b, false, Some(bias), None);
     }
+    #[cfg(target_arch = "x86_64")]
+    if a.cols <= SHORT_K_MAX && a.cs == 1 && c.cs == 1 && c.rs == c.cols && crate::avx512() {
+        return short_k_bias(c, a, b, bias, Activation::Identity);
+    }
     matmul_bias_by_rows(c, a, b, bias)
+}
+
+/// `c = act(a b + bias)`, c row-major and contiguous: a dense layer's forward with its
+/// activation. Panics as [`matmul_bias`] does. The bits are those of [`matmul_bias`] followed by
+/// [`Activation::apply`]; on the short-inner-size path the activation runs on each row while it
+/// is in L1 (the sampler's critics: a pass over 2.4 MB a block less).
+#[track_caller]
+pub fn matmul_bias_act<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<'_, T>, bias: &[T], act: Activation) {
+    check_shapes(&c, &a, &b);
+    assert_eq!(bias.len(), c.cols, "matmul_bias_act: {} bias values for {} columns", bias.len(), c.cols);
+    assert!(c.cs == 1 && c.rs == c.cols, "matmul_bias_act: c must be row-major and contiguous");
+    if c.rows == 0 || c.cols == 0 {
+        return;
+    }
+    T::matmul_bias_act_dispatch(c, a, b, bias, act)
+}
+
+/// The portable [`matmul_bias_act`]: [`matmul_bias`], then the activation.
+pub(crate) fn matmul_bias_then_act<T: Scalar>(
+    c: MatMut<'_, T>,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    bias: &[T],
+    act: Activation,
+) {
+    let (rows, cols) = (c.rows, c.cols);
+    let data = c.into_contiguous();
+    matmul_bias(MatMut::row_major(&mut *data, rows, cols), a, b, bias);
+    act.apply(data);
+}
+
+pub(crate) fn matmul_bias_act_f32(
+    c: MatMut<'_, f32>,
+    a: MatRef<'_, f32>,
+    b: MatRef<'_, f32>,
+    bias: &[f32],
+    act: Activation,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if a.cols > 0 && a.cols <= SHORT_K_MAX && a.cs == 1 && !uses_bf16(c.rows, c.cols, a.cols) && crate::avx512() {
+        return short_k_bias(c, a, b, bias, act);
+    }
+    matmul_bias_then_act(c, a, b, bias, act)
+}
+
+/// Inner sizes up to which a layer's forward in f32 runs [`short_k_bias`]: the critics' first
+/// layer ([state, action], 14 inputs at Hopper sizes) on the sampler's 1536 rows a block.
+const SHORT_K_MAX: usize = 16;
+
+thread_local! {
+    static SHORT_K_B: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `c = act(a b + bias)` for a short inner size k, row by row on AVX-512 registers: each row's
+/// outputs start from the bias and take k fused multiply-adds with the rows of b (copied
+/// contiguous first, `k x n`, a few KB in L1), and each part's rows take the activation while
+/// they are in cache. gemm's path copied the bias into every row of c first, ran a general
+/// kernel whose blocking is for long k, and the activation was a pass of its own: with the
+/// activation about 8% of the sampler at the paper preset (BENCHMARKS.md, session 8). Rows are
+/// independent: the same bits for any split.
+#[cfg(target_arch = "x86_64")]
+fn short_k_bias(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, bias: &[f32], act: Activation) {
+    let (m, n, k) = (c.rows, c.cols, a.cols);
+    SHORT_K_B.with(|buf| {
+        let mut bt = buf.borrow_mut();
+        crate::ensure_len(&mut bt, k * n);
+        for kk in 0..k {
+            for (j, v) in bt[kk * n..(kk + 1) * n].iter_mut().enumerate() {
+                *v = b.data[kk * b.rs + j * b.cs];
+            }
+        }
+        let bt = &bt[..k * n];
+        crate::par::for_rows(c.data, n, m, n * k, |rows, out| {
+            // SAFETY: the CPU has AVX-512F (the caller checked); `out` holds rows `rows` of c,
+            // `a` rows of k values at stride a.rs, `bt` k rows of n, `bias` n values.
+            unsafe { short_k_rows(out, rows, a, bt, bias, act) }
+        });
+    });
+}
+
+/// Rows `rows` of [`short_k_bias`] into `out` (row-major, n = bias.len() a row): up to 8 full
+/// vectors of 16 outputs at a time in registers over all k, then the last partial vector
+/// masked; then the row's activation.
+///
+/// # Safety
+/// The CPU must have AVX-512F; shapes as in [`short_k_bias`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn short_k_rows(
+    out: &mut [f32],
+    rows: std::ops::Range<usize>,
+    a: MatRef<'_, f32>,
+    bt: &[f32],
+    bias: &[f32],
+    act: Activation,
+) {
+    let (n, k) = (bias.len(), a.cols);
+    assert!(out.len() >= rows.len() * n && bt.len() >= k * n && a.data.len() >= (rows.end - 1) * a.rs + k);
+    let full = n / 16;
+    for (i, r) in rows.enumerate() {
+        let x = &a.data[r * a.rs..r * a.rs + k];
+        let y = &mut out[i * n..(i + 1) * n];
+        let mut v0 = 0;
+        // SAFETY (all calls): vectors v0.. of the row lie inside y, bias and each row of bt.
+        unsafe {
+            while v0 < full {
+                let nv = (full - v0).min(8);
+                match nv {
+                    8 => short_k_vectors::<8>(x, bt, bias, y, 16 * v0, u16::MAX),
+                    7 => short_k_vectors::<7>(x, bt, bias, y, 16 * v0, u16::MAX),
+                    6 => short_k_vectors::<6>(x, bt, bias, y, 16 * v0, u16::MAX),
+                    5 => short_k_vectors::<5>(x, bt, bias, y, 16 * v0, u16::MAX),
+                    4 => short_k_vectors::<4>(x, bt, bias, y, 16 * v0, u16::MAX),
+                    3 => short_k_vectors::<3>(x, bt, bias, y, 16 * v0, u16::MAX),
+                    2 => short_k_vectors::<2>(x, bt, bias, y, 16 * v0, u16::MAX),
+                    _ => short_k_vectors::<1>(x, bt, bias, y, 16 * v0, u16::MAX),
+                }
+                v0 += nv;
+            }
+            if n % 16 != 0 {
+                short_k_vectors::<1>(x, bt, bias, y, 16 * full, (1u16 << (n % 16)) - 1);
+            }
+        }
+        act.apply_serial(y);
+    }
+}
+
+/// `V` vectors of one row of [`short_k_rows`] from column `j`, the lanes of `mask` in the last.
+///
+/// # Safety
+/// AVX-512F; the masked lanes of columns `j..j + 16 V` lie inside `y`, `bias` and each of the
+/// `x.len()` rows of `bt` (`bias.len()` values each).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn short_k_vectors<const V: usize>(x: &[f32], bt: &[f32], bias: &[f32], y: &mut [f32], j: usize, mask: u16) {
+    use std::arch::x86_64::*;
+    let n = bias.len();
+    let lanes = |v: usize| if v + 1 == V { mask } else { u16::MAX };
+    // SAFETY: as documented on the function.
+    unsafe {
+        let mut acc = [_mm512_setzero_ps(); V];
+        for (v, acc) in acc.iter_mut().enumerate() {
+            *acc = _mm512_maskz_loadu_ps(lanes(v), bias.as_ptr().add(j + 16 * v));
+        }
+        for (kk, &xv) in x.iter().enumerate() {
+            let xv = _mm512_set1_ps(xv);
+            let row = bt.as_ptr().add(kk * n + j);
+            for (v, acc) in acc.iter_mut().enumerate() {
+                *acc = _mm512_fmadd_ps(xv, _mm512_maskz_loadu_ps(lanes(v), row.add(16 * v)), *acc);
+            }
+        }
+        for (v, acc) in acc.iter().enumerate() {
+            _mm512_mask_storeu_ps(y.as_mut_ptr().add(j + 16 * v), lanes(v), *acc);
+        }
+    }
 }
 
 /// The consumer of [`matmul_bands`]: `f(rows, c_rows)`.
@@ -802,6 +969,45 @@ mod tests {
                 );
                 for (got, want) in c64.iter().zip(&want) {
                     assert!((got - want).abs() < 1e-12);
+                }
+            }
+        }
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn short_inner_products_with_a_bias_match_the_reference() {
+        if !crate::avx512() {
+            return;
+        }
+        // Inner sizes 1..=16, widths around the 16-lane vectors and the 8-vector passes, a
+        // strided a (a column block of a wider matrix) and b as the transposed weight.
+        for (m, n, k) in [(1, 1, 1), (7, 16, 14), (37, 400, 14), (5, 129, 16), (3, 300, 11), (40, 17, 3)] {
+            let a64 = pseudo(m * (k + 3), 1);
+            let w64 = pseudo(n * k, 2);
+            let bias64 = pseudo(n, 3);
+            let a_view = MatRef::row_major(&a64, m, k + 3).cols_range(2, k);
+            let mut want = reference(a_view, MatRef::row_major(&w64, n, k).t());
+            for (i, v) in want.iter_mut().enumerate() {
+                *v += bias64[i % n];
+            }
+            let (a32, w32, bias32): (Vec<f32>, Vec<f32>, Vec<f32>) = (
+                a64.iter().map(|&x| x as f32).collect(),
+                w64.iter().map(|&x| x as f32).collect(),
+                bias64.iter().map(|&x| x as f32).collect(),
+            );
+            for act in [Activation::Identity, Activation::LEAKY] {
+                let mut c = vec![f32::NAN; m * n];
+                short_k_bias(
+                    MatMut::row_major(&mut c, m, n),
+                    MatRef::row_major(&a32, m, k + 3).cols_range(2, k),
+                    MatRef::row_major(&w32, n, k).t(),
+                    &bias32,
+                    act,
+                );
+                for (got, want) in c.iter().zip(&want) {
+                    let want = act.of(*want);
+                    assert!((*got as f64 - want).abs() < 1e-5, "{m}x{n}x{k} {act:?}: {got} vs {want}");
                 }
             }
         }

@@ -76,6 +76,22 @@ impl<T: Scalar> Linear<T> {
         );
     }
 
+    /// `y = act(x W^T + b)`: [`Linear::forward_into`] and the activation, fused where the kernel
+    /// can ([`crate::kernel::matmul_bias_act`]).
+    #[track_caller]
+    pub fn forward_act_into(&self, x: &[T], rows: usize, y: &mut [T], act: crate::Activation) {
+        let (i, o) = (self.in_features, self.out_features);
+        assert!(x.len() >= rows * i, "Linear {}: input holds {} values, need {rows}x{i}", self.weight.name, x.len());
+        assert!(y.len() >= rows * o, "Linear {}: output buffer too small", self.weight.name);
+        crate::kernel::matmul_bias_act(
+            MatMut::row_major(&mut y[..rows * o], rows, o),
+            MatRef::row_major(&x[..rows * i], rows, i),
+            MatRef::row_major(&self.weight.value, o, i).t(),
+            &self.bias.value,
+            act,
+        );
+    }
+
     /// `y = x W^T + b` handed to `f` band by band ([`matmul_bands`], `scratch` its fallback
     /// buffer) instead of stored: for a caller that turns each band into something else at once
     /// (an activation, a product with another row) while it is in cache.

@@ -125,8 +125,7 @@ impl<T: Scalar> Mlp<T> {
             let out = &mut rest[0];
             ensure_len(out, out_len);
             let input = if l == 0 { x } else { &before[l - 1][..] };
-            self.layers[l].forward_into(input, rows, &mut out[..out_len]);
-            act.apply(&mut out[..out_len]);
+            self.layers[l].forward_act_into(input, rows, &mut out[..out_len], act);
         }
         if fused < self.layers.len() {
             // The last hidden layer's activation is kept: the backward reads it.
@@ -253,8 +252,7 @@ impl<T: Scalar> Mlp<T> {
                 scalar_head(layers, (self.hidden, self.output), input, rows, dst, None, &mut scratch.out[..rows]);
                 return &scratch.out[..rows];
             }
-            layer.forward_into(input, rows, &mut dst[..out_len]);
-            self.activation(l).apply(&mut dst[..out_len]);
+            layer.forward_act_into(input, rows, &mut dst[..out_len], self.activation(l));
         }
         let out = rows * self.out_features();
         if self.layers.len() % 2 == 1 {

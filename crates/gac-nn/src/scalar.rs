@@ -55,6 +55,16 @@ pub trait Scalar:
     ) {
         crate::kernel::matmul_bands_by_parts(scratch, a, b, bias, row_work, f)
     }
+    /// `c = act(a b + bias)`, likewise; see [`crate::kernel::matmul_bias_act`].
+    fn matmul_bias_act_dispatch(
+        c: MatMut<'_, Self>,
+        a: MatRef<'_, Self>,
+        b: MatRef<'_, Self>,
+        bias: &[Self],
+        act: crate::Activation,
+    ) {
+        crate::kernel::matmul_bias_then_act(c, a, b, bias, act)
+    }
     /// The rows of a fused scalar head, likewise (see `mlp::head_rows`).
     fn head_rows_dispatch<const KEEP: bool>(
         acts: (crate::Activation, crate::Activation),
@@ -125,6 +135,15 @@ impl Scalar for f32 {
         ys: &mut [Self],
     ) {
         crate::mlp::head_rows_f32::<KEEP>(acts, pres, w, b, kept, ys)
+    }
+    fn matmul_bias_act_dispatch(
+        c: MatMut<'_, Self>,
+        a: MatRef<'_, Self>,
+        b: MatRef<'_, Self>,
+        bias: &[Self],
+        act: crate::Activation,
+    ) {
+        crate::kernel::matmul_bias_act_f32(c, a, b, bias, act)
     }
 }
 
