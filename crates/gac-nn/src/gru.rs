@@ -409,24 +409,35 @@ impl<T: Scalar> Gru<T> {
                 }),
             }
         } else {
-            let gi = match gi_own {
-                Projection::Rows(gi) => &gi[..rows * g],
-                Projection::Product(x, w) => {
-                    ensure_len(gi_buf, rows * g);
-                    matmul(MatMut::row_major(&mut gi_buf[..rows * g], rows, g), x, w, false);
-                    &gi_buf[..rows * g]
-                }
-            };
-            // gh = h W_hh^T + b_hh, band by band into the gates: gh is not stored whole.
+            // gh = h W_hh^T + b_hh, band by band into the gates: gh is not stored whole. A
+            // product gi_own goes first, a chunk of rows at a time, so that its chunk is still in
+            // L2 when the gates read it (the whole of it, 2.4 MB for 512 rows, was not).
             let h = &h_prev[..bh];
-            matmul_bands(
-                gh_buf,
-                MatRef::row_major(h, rows, hd),
-                w_hh,
-                Some(&self.bias_hh.value),
-                12 * hd,
-                &|range, gh| gates(range, (gi, 0), Prev::Rows { gh, h }),
-            );
+            let chunk = match gi_own {
+                Projection::Rows(_) => rows,
+                Projection::Product(..) => STEP_CHUNK_ROWS.min(rows),
+            };
+            let mut c0 = 0;
+            while c0 < rows {
+                let n = chunk.min(rows - c0);
+                let gi = match gi_own {
+                    Projection::Rows(gi) => (&gi[..rows * g], 0),
+                    Projection::Product(x, w) => {
+                        ensure_len(gi_buf, n * g);
+                        matmul(MatMut::row_major(&mut gi_buf[..n * g], n, g), x.rows_range(c0, n), w, false);
+                        (&gi_buf[..n * g], c0)
+                    }
+                };
+                matmul_bands(
+                    gh_buf,
+                    MatRef::row_major(&h[c0 * hd..(c0 + n) * hd], n, hd),
+                    w_hh,
+                    Some(&self.bias_hh.value),
+                    12 * hd,
+                    &|range, gh| gates(range.start + c0..range.end + c0, gi, Prev::Rows { gh, h }),
+                );
+                c0 += n;
+            }
         }
     }
 
@@ -736,6 +747,11 @@ pub enum Projection<'a, T> {
     Rows(&'a [T]),
     Product(MatRef<'a, T>, MatRef<'a, T>),
 }
+
+/// Rows per chunk of [`Gru::step_shared_infer`]'s own projection: 600 KB of gi in f32 at the
+/// paper preset. Sampler phase probe (BENCHMARKS.md, session 8), the GRU steps a thread: 21.8-23.9
+/// ms unchunked (512 rows), 20.5-21.2 at 128, 21.1-21.5 at 256, 21.4-22.5 at 64.
+const STEP_CHUNK_ROWS: usize = 128;
 
 /// The scratch of [`Gru::step_shared_infer`]: gh, and gi where it is computed. Buffers only grow.
 #[derive(Clone, Debug, Default)]

@@ -79,6 +79,11 @@ impl<'a, T> MatRef<'a, T> {
         let offset = if len == 0 || self.rows == 0 { 0 } else { start * self.cs };
         Self { data: &self.data[offset..], rows: self.rows, cols: len, rs: self.rs, cs: self.cs }
     }
+    /// Rows `start..start + len` of this view.
+    #[track_caller]
+    pub fn rows_range(self, start: usize, len: usize) -> Self {
+        self.t().cols_range(start, len).t()
+    }
     pub fn rows(&self) -> usize {
         self.rows
     }
