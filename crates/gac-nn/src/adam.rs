@@ -103,10 +103,30 @@ pub fn adam_update<T: Scalar>(config: &AdamConfig, step: u64, value: &mut [T], g
 /// root and a division besides the moments.
 const ADAM_ELEMENT_WORK: usize = 8;
 
-/// The sum of squares of `g` in f64, in 8 running sums and then a fixed tree: the same order
-/// whatever the thread count, and a loop the compiler vectorises (one running sum waited on
-/// every addition's latency: about 2 ms a paper-preset iteration for the actor's gradients).
+/// The sum of squares of `g` in f64: up to [`NORM_CHUNKS`] chunks of a size that depends on
+/// `g.len()` alone, each summed in 8 running sums and a fixed tree (a loop the compiler
+/// vectorises), the chunks on the product threads and their sums added in order. So the order
+/// of every addition is the same whatever the thread count. One running sum over the whole
+/// tensor, on one thread, waited on every addition's latency: about 2 ms a paper-preset
+/// iteration for the actor's gradients (BENCHMARKS.md, session 8).
 fn sum_of_squares<T: Scalar>(g: &[T]) -> f64 {
+    let chunk = g.len().div_ceil(NORM_CHUNKS).next_multiple_of(8).max(8);
+    let n = g.len().div_ceil(chunk);
+    let mut sums = [0.0f64; NORM_CHUNKS];
+    let parts = par::parts(n, chunk);
+    let states = par::split_rows(&mut sums[..n], 1, n, parts).enumerate();
+    par::run(states, |(i, out)| {
+        for (c, s) in par::part_rows(n, parts, i).zip(out) {
+            *s = chunk_sum_of_squares(&g[c * chunk..((c + 1) * chunk).min(g.len())]);
+        }
+    });
+    sums[..n].iter().sum()
+}
+
+/// At most this many chunks in [`sum_of_squares`].
+const NORM_CHUNKS: usize = 64;
+
+fn chunk_sum_of_squares<T: Scalar>(g: &[T]) -> f64 {
     const LANES: usize = 8;
     let mut acc = [0.0f64; LANES];
     let chunks = g.chunks_exact(LANES);
@@ -178,4 +198,21 @@ fn zip_values<T: Scalar>(
         index += 1;
     });
     assert_eq!(index, sources.len(), "{what}: networks differ in tensor count");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_gradient_norm_is_right_and_the_same_for_any_thread_count() {
+        for len in [0, 1, 7, 8, 9, 100, 4097, 1_000_003] {
+            let g: Vec<f32> = crate::gradcheck::test_values(len, 3, -2.0, 2.0).into_iter().map(|x| x as f32).collect();
+            let want: f64 = g.iter().map(|&x| x as f64 * x as f64).sum();
+            let one = crate::kernel::with_threads(1, || sum_of_squares(&g));
+            let two = crate::kernel::with_threads(2, || sum_of_squares(&g));
+            assert_eq!(one.to_bits(), two.to_bits(), "len {len}: 1 and 2 threads differ");
+            assert!((one - want).abs() <= 1e-12 * want.max(1.0), "len {len}: {one} vs {want}");
+        }
+    }
 }

@@ -38,8 +38,10 @@ impl<T: Scalar> Param<T> {
         self.value.is_empty()
     }
 
+    /// Zeroes the gradient (large tensors split over the product threads, [`crate::par`]).
     pub fn zero_grad(&mut self) {
-        self.grad.fill(T::zero());
+        let len = self.grad.len();
+        crate::par::for_rows(&mut self.grad, 1, len, 1, |_, g| g.fill(T::zero()));
     }
 }
 
