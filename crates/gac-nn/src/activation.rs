@@ -56,7 +56,7 @@ impl Activation {
     }
 
     /// The activation of one value: the one definition of each kind, which every loop here
-    /// applies through [`with_elementwise`].
+    /// applies through `with_elementwise!`.
     #[inline(always)]
     pub fn of<T: Scalar>(self, v: T) -> T {
         match self {

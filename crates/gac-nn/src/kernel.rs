@@ -16,6 +16,12 @@
 //! rounded to bf16 and f32 accumulation on AMX tiles ([`crate::amx`]) where the CPU and the OS
 //! allow it ([`bf16_available`]); elsewhere, and for products too small to gain
 //! ([`set_bf16_min_work`]), the f32 kernels run. f64 products are never rounded.
+//!
+//! Fused forms: [`matmul_bias`] (a layer's bias seeds the product), [`matmul_bias_act`] (and its
+//! activation; on AVX-512 an f32 layer with at most 16 inputs runs row by row in registers, the
+//! activation on each row while it is in L1), [`matmul_bands`] (the product handed over band by
+//! band, never stored whole) and [`matmul_tn_column_sums`] (a weight gradient with its bias
+//! gradient).
 
 use std::sync::atomic::{AtomicBool, AtomicU8, AtomicUsize, Ordering};
 
