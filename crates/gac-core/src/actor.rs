@@ -300,12 +300,33 @@ impl<T: Scalar> AiqnActor<T> {
         taus: &[T],
         out: &mut [T],
     ) {
-        let (h, g, dims, nc) = (self.hidden, 3 * self.hidden, self.act_dim, self.n_cos);
-        let rows = n_states * per_state;
-        assert!(taus.len() >= rows * dims && out.len() >= rows * dims, "AIQN sample: buffers too small");
-        let sc = scratch;
+        self.prepare_states(scratch, states, n_states);
+        self.sample_prepared(scratch, n_states, per_state, taus, out);
+    }
+
+    /// Two independent sets of samples at the same states (`taus` and `out` one pair per set,
+    /// shaped as in [`AiqnActor::sample`]): the per-state work (the state's projection and the
+    /// first recurrent step) is done once. The same bits as two calls of `sample`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn sample_twice(
+        &self,
+        scratch: &mut SampleScratch<T>,
+        states: &[T],
+        n_states: usize,
+        per_state: usize,
+        (taus_a, out_a): (&[T], &mut [T]),
+        (taus_b, out_b): (&[T], &mut [T]),
+    ) {
+        self.prepare_states(scratch, states, n_states);
+        self.sample_prepared(scratch, n_states, per_state, taus_a, out_a);
+        self.sample_prepared(scratch, n_states, per_state, taus_b, out_b);
+    }
+
+    /// The per-state part of sampling, into the scratch: the state's projection and h1, the
+    /// output of the first recurrent step (its previous action is the constant 0).
+    fn prepare_states(&self, sc: &mut SampleScratch<T>, states: &[T], n_states: usize) {
+        let (h, g) = (self.hidden, 3 * self.hidden);
         self.per_state(states, n_states, &mut sc.s, &mut sc.state_proj, &mut sc.cos0, &mut sc.p0, &mut sc.c0);
-        // Step 0 once per state.
         let first = sc.gru_first.projection_mut(1, n_states, h);
         for (row, proj) in first.chunks_exact_mut(g).zip(sc.state_proj.chunks_exact(g)) {
             for ((x, &p), &c) in row.iter_mut().zip(proj).zip(&sc.c0[..g]) {
@@ -313,6 +334,13 @@ impl<T: Scalar> AiqnActor<T> {
             }
         }
         self.gru.forward_projected_with(&mut sc.gru_first, 1, n_states, None, Mode::Infer);
+    }
+
+    /// The samples from the states of the last [`AiqnActor::prepare_states`].
+    fn sample_prepared(&self, sc: &mut SampleScratch<T>, n_states: usize, per_state: usize, taus: &[T], out: &mut [T]) {
+        let (h, dims, nc) = (self.hidden, self.act_dim, self.n_cos);
+        let rows = n_states * per_state;
+        assert!(taus.len() >= rows * dims && out.len() >= rows * dims, "AIQN sample: buffers too small");
         // Every sample of a state starts from the state's h1: the first step's rows read it there
         // (and its recurrent product is one row per state) instead of a copy per sample.
         for d in 0..dims {
@@ -876,6 +904,26 @@ impl<T: Scalar> Actor<T> {
         match self {
             Actor::Aiqn(a) => a.sample(scratch, states, n_states, per_state, taus, out),
             Actor::Iqn(a) => a.sample(scratch, states, n_states, per_state, taus, out),
+        }
+    }
+
+    /// Two independent sets of samples at the same states; see [`AiqnActor::sample_twice`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn sample_twice(
+        &self,
+        scratch: &mut SampleScratch<T>,
+        states: &[T],
+        n_states: usize,
+        per_state: usize,
+        a: (&[T], &mut [T]),
+        b: (&[T], &mut [T]),
+    ) {
+        match self {
+            Actor::Aiqn(actor) => actor.sample_twice(scratch, states, n_states, per_state, a, b),
+            Actor::Iqn(actor) => {
+                actor.sample(scratch, states, n_states, per_state, a.0, a.1);
+                actor.sample(scratch, states, n_states, per_state, b.0, b.1);
+            }
         }
     }
 

@@ -180,12 +180,17 @@ fn evaluate_block(
             *t = rng.random::<f32>();
         }
     }
-    // K delayed-actor samples per state for the value target.
+    // K delayed-actor samples per state for the value target, and K delayed-actor candidates
+    // per state (into the first K slots below, then U uniform ones). Drawn at the same states
+    // (the paper), the two sets share the actor's per-state work.
     let value_actions = grow(&mut sc.value_actions, m * k * dims);
-    nets.actor.sample(&mut sc.actor, value_states, m, k, value_taus, value_actions);
-    // K delayed-actor candidates per state (into the first K slots), then U uniform ones.
     let delayed = grow(&mut sc.delayed, m * k * dims);
-    nets.actor.sample(&mut sc.actor, states, m, k, cand_taus, delayed);
+    if value_states == states {
+        nets.actor.sample_twice(&mut sc.actor, states, m, k, (value_taus, value_actions), (cand_taus, delayed));
+    } else {
+        nets.actor.sample(&mut sc.actor, value_states, m, k, value_taus, value_actions);
+        nets.actor.sample(&mut sc.actor, states, m, k, cand_taus, delayed);
+    }
     for i in 0..m {
         let gs = (first_state + i) as u64;
         let mut noise = stream(seed, Purpose::CandidateSamples, iteration, gs ^ (1 << 63));

@@ -103,6 +103,33 @@ fn sampling_equals_teacher_forcing_on_its_own_samples() {
 }
 
 #[test]
+fn two_sample_sets_at_the_same_states_give_the_bits_of_two_calls() {
+    // The sampler draws the value samples and the candidates at the same states with one
+    // per-state pass: each set must be exactly what a call of its own gives, also when a call
+    // at other states came in between.
+    let (obs, dims, n, per) = (4, 3, 3, 6);
+    let states: Vec<f32> = test_values(n * obs, 20, -1.0, 1.0).into_iter().map(|x| x as f32).collect();
+    let others: Vec<f32> = test_values(n * obs, 21, -1.0, 1.0).into_iter().map(|x| x as f32).collect();
+    let tau =
+        |seed| -> Vec<f32> { test_values(n * per * dims, seed, 0.0, 1.0).into_iter().map(|x| x as f32).collect() };
+    let (ta, tb) = (tau(22), tau(23));
+    let actor = AiqnActor::<f32>::new(obs, dims, 16, 8, &mut rng(4));
+    let mut scratch = SampleScratch::default();
+    let (mut a1, mut b1) = (vec![0.0f32; n * per * dims], vec![0.0f32; n * per * dims]);
+    actor.sample(&mut scratch, &states, n, per, &ta, &mut a1);
+    actor.sample(&mut scratch, &states, n, per, &tb, &mut b1);
+    let mut elsewhere = vec![0.0f32; n * per * dims];
+    actor.sample(&mut scratch, &others, n, per, &ta, &mut elsewhere);
+    assert_ne!(elsewhere, a1, "the states must matter");
+    let (mut a2, mut b2) = (vec![0.0f32; n * per * dims], vec![0.0f32; n * per * dims]);
+    actor.sample_twice(&mut scratch, &states, n, per, (&ta, &mut a2), (&tb, &mut b2));
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&a1), bits(&a2));
+    assert_eq!(bits(&b1), bits(&b2));
+    assert_ne!(a1, b1, "the two sets differ");
+}
+
+#[test]
 fn actor_parameter_gradients_in_f64() {
     let (obs, dims) = (3, 3);
     let states = test_values(2 * obs, 20, -1.0, 1.0);
