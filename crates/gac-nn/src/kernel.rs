@@ -602,7 +602,7 @@ pub(crate) fn matmul_bias_f32(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<
         return run_amx_with(c, a, b, false, Some(bias), None);
     }
     #[cfg(target_arch = "x86_64")]
-    if a.cols <= SHORT_K_MAX && a.cs == 1 && c.cs == 1 && c.rs == c.cols && crate::avx512() {
+    if short_k_applies(&c, &a) {
         return short_k_bias(c, a, b, bias, Activation::Identity);
     }
     matmul_bias_by_rows(c, a, b, bias)
@@ -645,7 +645,7 @@ pub(crate) fn matmul_bias_act_f32(
     act: Activation,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if a.cols > 0 && a.cols <= SHORT_K_MAX && a.cs == 1 && !uses_bf16(c.rows, c.cols, a.cols) && crate::avx512() {
+    if !uses_bf16(c.rows, c.cols, a.cols) && short_k_applies(&c, &a) {
         return short_k_bias(c, a, b, bias, act);
     }
     matmul_bias_then_act(c, a, b, bias, act)
@@ -654,6 +654,13 @@ pub(crate) fn matmul_bias_act_f32(
 /// Inner sizes up to which a layer's forward in f32 runs [`short_k_bias`]: the critics' first
 /// layer ([state, action], 14 inputs at Hopper sizes) on the sampler's 1536 rows a block.
 const SHORT_K_MAX: usize = 16;
+
+/// Whether [`short_k_bias`] takes an f32 product: a short inner size, rows of a contiguous, c
+/// contiguous, and AVX-512.
+#[cfg(target_arch = "x86_64")]
+fn short_k_applies(c: &MatMut<'_, f32>, a: &MatRef<'_, f32>) -> bool {
+    (1..=SHORT_K_MAX).contains(&a.cols) && a.cs == 1 && c.cs == 1 && c.rs == c.cols && crate::avx512()
+}
 
 thread_local! {
     static SHORT_K_B: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };

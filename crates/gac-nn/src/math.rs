@@ -10,19 +10,6 @@
 /// the polynomials below (without it, `mul_add` would call libm's software `fmaf`). Every
 /// vector path of one build compiles the same choice, so they agree bit for bit.
 #[inline(always)]
-fn fma(a: f32, b: f32, c: f32) -> f32 {
-    #[cfg(target_feature = "fma")]
-    {
-        a.mul_add(b, c)
-    }
-    #[cfg(not(target_feature = "fma"))]
-    {
-        a * b + c
-    }
-}
-
-/// `a * b + c` for the layers' scalars, fused where the target has FMA, as [`fma`].
-#[inline(always)]
 pub(crate) fn mul_add<T: num_traits::Float>(a: T, b: T, c: T) -> T {
     if cfg!(target_feature = "fma") {
         a.mul_add(b, c)
@@ -44,15 +31,15 @@ pub fn exp_f32(x: f32) -> f32 {
     let x = x.max(-87.0).min(88.0);
     let t = x * LOG2E + MAGIC;
     let n = t - MAGIC;
-    let r = fma(n, 2.121_944_4e-4, fma(n, -0.693_359_4, x));
+    let r = mul_add(n, 2.121_944_4e-4, mul_add(n, -0.693_359_4, x));
     let r2 = r * r;
     let mut p = 1.987_569_1e-4f32;
-    p = fma(p, r, 1.398_199_9e-3);
-    p = fma(p, r, 8.333_452e-3);
-    p = fma(p, r, 4.166_579_6e-2);
-    p = fma(p, r, 1.666_666_5e-1);
-    p = fma(p, r, 5.000_000_1e-1);
-    let p = fma(p, r2, r) + 1.0;
+    p = mul_add(p, r, 1.398_199_9e-3);
+    p = mul_add(p, r, 8.333_452e-3);
+    p = mul_add(p, r, 4.166_579_6e-2);
+    p = mul_add(p, r, 1.666_666_5e-1);
+    p = mul_add(p, r, 5.000_000_1e-1);
+    let p = mul_add(p, r2, r) + 1.0;
     let n_int = t.to_bits().wrapping_sub(MAGIC.to_bits());
     let scale = f32::from_bits(n_int.wrapping_add(127) << 23);
     p * scale
@@ -72,17 +59,17 @@ pub fn tanh_f32(x: f32) -> f32 {
     let x = x.max(-7.905_311).min(7.905_311);
     let x2 = x * x;
     let mut p = -2.760_768_5e-16f32;
-    p = fma(p, x2, 2.000_187_9e-13);
-    p = fma(p, x2, -8.604_671_5e-11);
-    p = fma(p, x2, 5.122_297e-8);
-    p = fma(p, x2, 1.485_722_4e-5);
-    p = fma(p, x2, 6.372_619_3e-4);
-    p = fma(p, x2, 4.893_524_6e-3);
+    p = mul_add(p, x2, 2.000_187_9e-13);
+    p = mul_add(p, x2, -8.604_671_5e-11);
+    p = mul_add(p, x2, 5.122_297e-8);
+    p = mul_add(p, x2, 1.485_722_4e-5);
+    p = mul_add(p, x2, 6.372_619_3e-4);
+    p = mul_add(p, x2, 4.893_524_6e-3);
     p *= x;
     let mut q = 1.198_258_4e-6f32;
-    q = fma(q, x2, 1.185_347_1e-4);
-    q = fma(q, x2, 2.268_434_6e-3);
-    q = fma(q, x2, 4.893_525_2e-3);
+    q = mul_add(q, x2, 1.185_347_1e-4);
+    q = mul_add(q, x2, 2.268_434_6e-3);
+    q = mul_add(q, x2, 4.893_525_2e-3);
     p / q
 }
 
@@ -100,13 +87,13 @@ pub fn cos_pi_f32(y: f32) -> f32 {
     let r = y - n;
     let u = r * r;
     let mut p = -1.046_381_049_248_456_5e-4f32;
-    p = fma(p, u, 1.929_574_309_403_922e-3);
-    p = fma(p, u, -2.580_689_139_001_405e-2);
-    p = fma(p, u, 2.353_306_303_588_931_2e-1);
-    p = fma(p, u, -1.335_262_768_854_589_3);
-    p = fma(p, u, 4.058_712_126_416_768);
-    p = fma(p, u, -4.934_802_200_544_679);
-    p = fma(p, u, 1.0);
+    p = mul_add(p, u, 1.929_574_309_403_922e-3);
+    p = mul_add(p, u, -2.580_689_139_001_405e-2);
+    p = mul_add(p, u, 2.353_306_303_588_931_2e-1);
+    p = mul_add(p, u, -1.335_262_768_854_589_3);
+    p = mul_add(p, u, 4.058_712_126_416_768);
+    p = mul_add(p, u, -4.934_802_200_544_679);
+    p = mul_add(p, u, 1.0);
     // The parity of n is the lowest bit of t's mantissa; it flips the sign.
     f32::from_bits(p.to_bits() ^ (t.to_bits() << 31))
 }

@@ -289,27 +289,16 @@ fn scalar_head<T: Scalar>(
         let ys = unsafe { ys.rows(range.clone()) };
         match &kept {
             // SAFETY: as above.
-            Some(kept) => head_rows::<T, true>((act, out_act), band, w, b, unsafe { kept.rows(range) }, ys),
-            None => head_rows::<T, false>((act, out_act), band, w, b, &mut [], ys),
+            Some(kept) => T::head_rows_dispatch::<true>((act, out_act), band, w, b, unsafe { kept.rows(range) }, ys),
+            None => T::head_rows_dispatch::<false>((act, out_act), band, w, b, &mut [], ys),
         }
     });
 }
 
 /// Per row of `pres` (rows of `w.len()` pre-activations): `ys[r] = out_act(act(pre) . w + b)`,
-/// `act(pre)` written into `kept`'s rows when `KEEP`: [`head_rows_body`], or for f32 on a CPU
-/// with AVX-512 its 16-lane form [`head_rows_f32_avx512`] (the same bits).
-fn head_rows<T: Scalar, const KEEP: bool>(
-    acts: (Activation, Activation),
-    pres: &[T],
-    w: &[T],
-    b: T,
-    kept: &mut [T],
-    ys: &mut [T],
-) {
-    T::head_rows_dispatch::<KEEP>(acts, pres, w, b, kept, ys)
-}
-
-/// [`head_rows`] for f32.
+/// `act(pre)` written into `kept`'s rows when `KEEP`, for f32 (`Scalar::head_rows_dispatch`):
+/// [`head_rows_body`], or on a CPU with AVX-512 its 16-lane form [`head_rows_f32_avx512`] (the
+/// same bits).
 pub(crate) fn head_rows_f32<const KEEP: bool>(
     acts: (Activation, Activation),
     pres: &[f32],

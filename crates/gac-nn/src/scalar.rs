@@ -65,7 +65,7 @@ pub trait Scalar:
     ) {
         crate::kernel::matmul_bias_then_act(c, a, b, bias, act)
     }
-    /// The rows of a fused scalar head, likewise (see `mlp::head_rows`).
+    /// The rows of a fused scalar head, likewise (see `mlp::head_rows_f32`).
     fn head_rows_dispatch<const KEEP: bool>(
         acts: (crate::Activation, crate::Activation),
         pres: &[Self],
