@@ -13,7 +13,7 @@
 //! depends on the state alone) are computed once per state and broadcast to that state's rows,
 //! instead of once per sample. `tests/actor_savings.rs` shows equality with the plain computation.
 
-use gac_nn::kernel::{matmul, matmul_bias, matmul_tn_column_sums, MatMut, MatRef};
+use gac_nn::kernel::{matmul, matmul_a16, matmul_bias, matmul_tn_column_sums, MatMut, MatRef};
 use gac_nn::par::{self, add_column_sums};
 use gac_nn::param::{Module, Param};
 use gac_nn::{
@@ -555,20 +555,23 @@ impl<T: Scalar> AiqnActor<T> {
             let groups = tr.gru_rest.groups();
             add_into(&mut dh1[..groups * h], &dh0[..groups * h]);
             add_into(&mut dstate_proj[..groups * g], tr.gru_rest.shared_grad());
-            let dgi = tr.gru_rest.projection_grad();
             // Previous-action block of W_ih, b_ih, and the previous-action embedding.
             let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);
-            matmul_tn_column_sums(
-                w_prev_grad,
-                dgi,
-                rest * rows,
-                MatRef::row_major(&tr.p[..rest * rows * h], rest * rows, h),
-                true,
-                &mut self.gru.bias_ih.grad,
-            );
+            let p = MatRef::row_major(&tr.p[..rest * rows * h], rest * rows, h);
             let dp = buf(&mut tr.dp, rest * rows * h);
             let w_prev = MatRef::row_major(&self.gru.weight_ih.value, g, 2 * h).cols_range(h, h);
-            matmul(MatMut::row_major(dp, rest * rows, h), MatRef::row_major(dgi, rest * rows, g), w_prev, false);
+            if let Some(dgi) = tr.gru_rest.projection_grad_bf16() {
+                // dgi in bf16 (only bf16 products read it); its column sums, b_ih's share, are
+                // those of the shared projection's gradient, summed per state from f32 rows.
+                let dgi = MatRef::row_major(dgi, rest * rows, g);
+                matmul_a16(w_prev_grad, dgi.t(), p, true);
+                add_column_sums(&mut self.gru.bias_ih.grad, tr.gru_rest.shared_grad());
+                matmul_a16(MatMut::row_major(dp, rest * rows, h), dgi, w_prev, false);
+            } else {
+                let dgi = tr.gru_rest.projection_grad();
+                matmul_tn_column_sums(w_prev_grad, dgi, rest * rows, p, true, &mut self.gru.bias_ih.grad);
+                matmul(MatMut::row_major(dp, rest * rows, h), MatRef::row_major(dgi, rest * rows, g), w_prev, false);
+            }
             LEAKY.backward_in_place(&tr.p[..rest * rows * h], dp);
             self.prev_emb.backward_from(&tr.cos_prev[..rest * rows * nc], dp, rest * rows, None, false);
         }

@@ -143,7 +143,20 @@ pub fn status() -> Result<(), &'static str> {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use imp::{matmul, matmul_bands};
+pub(crate) use imp::{matmul, matmul_a16, matmul_bands};
+
+/// `dst[i] = f32_to_bf16(src[i])`, 32 at a time on AVX-512 (the packing's conversion; subnormal
+/// inputs may become zero with the CPU's conversion, as `tdpbf16ps` treats them anyway).
+pub(crate) fn store_bf16(src: &[f32], dst: &mut [u16]) {
+    #[cfg(target_arch = "x86_64")]
+    if available() {
+        // SAFETY: AVX-512F/BW were detected in `available()`.
+        return unsafe { imp::store_bf16_avx512(src, dst) };
+    }
+    for (d, &x) in dst.iter_mut().zip(src) {
+        *d = f32_to_bf16(x);
+    }
+}
 
 /// The callback of a band-mode product: `f(rows, band)`, see [`crate::kernel::matmul_bands`].
 pub(crate) type BandFn<'a> = &'a (dyn Fn(std::ops::Range<usize>, &[f32]) + Sync);
@@ -367,7 +380,7 @@ mod imp {
 
     /// The geometry of one product, shared by the workers.
     struct Plan<'a> {
-        a: MatRef<'a, f32>,
+        a: ASrc<'a>,
         c_ptr: OutPtr,
         c_rs: usize,
         c_cs: usize,
@@ -396,6 +409,49 @@ mod imp {
         bands: Option<super::BandFn<'a>>,
     }
 
+    /// The A operand: f32 values (converted by the packing) or bf16 bits already rounded.
+    #[derive(Clone, Copy)]
+    enum ASrc<'a> {
+        F32(MatRef<'a, f32>),
+        Bf16(MatRef<'a, u16>),
+    }
+
+    impl ASrc<'_> {
+        fn cols(&self) -> usize {
+            match self {
+                ASrc::F32(a) => a.cols(),
+                ASrc::Bf16(a) => a.cols(),
+            }
+        }
+        fn row_stride(&self) -> usize {
+            match self {
+                ASrc::F32(a) => a.row_stride(),
+                ASrc::Bf16(a) => a.row_stride(),
+            }
+        }
+        fn col_stride(&self) -> usize {
+            match self {
+                ASrc::F32(a) => a.col_stride(),
+                ASrc::Bf16(a) => a.col_stride(),
+            }
+        }
+    }
+
+    /// `c (+)= a * b` with `a` given as bf16 bits (row-major, or transposed with unit row
+    /// stride), on AMX; as [`matmul`] otherwise. The products' bits are those of [`matmul`] on
+    /// the f32 values these bits were rounded from.
+    pub(crate) fn matmul_a16(
+        mut c: MatMut<'_, f32>,
+        a: MatRef<'_, u16>,
+        b: MatRef<'_, f32>,
+        accumulate: bool,
+        threads: usize,
+    ) {
+        let out =
+            Output { ptr: OutPtr(c.as_mut_ptr()), rs: c.row_stride(), cs: c.col_stride(), m: c.rows(), n: c.cols() };
+        product(out, None, ASrc::Bf16(a), b, accumulate, None, None, threads)
+    }
+
     /// `c (+)= a * b`, or `c = a * b + bias` with `bias` (then `accumulate` is false), on AMX;
     /// the caller checked shapes (`bias` holds c's column count), [`super::available`] and that
     /// nothing is empty. `threads` is the thread count the kernel layer chose for this shape.
@@ -410,7 +466,7 @@ mod imp {
     ) {
         let out =
             Output { ptr: OutPtr(c.as_mut_ptr()), rs: c.row_stride(), cs: c.col_stride(), m: c.rows(), n: c.cols() };
-        product(out, None, a, b, accumulate, bias, a_sums, threads)
+        product(out, None, ASrc::F32(a), b, accumulate, bias, a_sums, threads)
     }
 
     /// `f(rows, band)` on every band of rows of `a * b + bias` (`[m, n]`), each row once, the
@@ -425,7 +481,7 @@ mod imp {
         threads: usize,
     ) {
         let out = Output { ptr: OutPtr(std::ptr::null_mut()), rs: b.cols(), cs: 1, m: a.rows(), n: b.cols() };
-        product(out, Some(f), a, b, false, bias, None, threads)
+        product(out, Some(f), ASrc::F32(a), b, false, bias, None, threads)
     }
 
     /// Where a product's output goes: c's pointer, strides and shape.
@@ -441,7 +497,7 @@ mod imp {
     fn product(
         out: Output,
         bands: Option<super::BandFn<'_>>,
-        a: MatRef<'_, f32>,
+        a: ASrc<'_>,
         b: MatRef<'_, f32>,
         accumulate: bool,
         bias: Option<&[f32]>,
@@ -449,8 +505,8 @@ mod imp {
         threads: usize,
     ) {
         assert!(
-            a_sums.as_ref().is_none_or(|v| v.len() == out.m && a.row_stride() == 1),
-            "a_sums: one value per row of a transposed a"
+            a_sums.as_ref().is_none_or(|v| v.len() == out.m && a.row_stride() == 1 && matches!(a, ASrc::F32(_))),
+            "a_sums: one value per row of a transposed f32 a"
         );
         let a_sums = a_sums.map(|v| OutPtr(v.as_mut_ptr()));
         // The stride-0 tile loads of the bias read 32 values from every full block's column.
@@ -547,7 +603,7 @@ mod imp {
     fn plan_for<'a>(
         out: &Output,
         bands: Option<super::BandFn<'a>>,
-        a: MatRef<'a, f32>,
+        a: ASrc<'a>,
         steps: usize,
         chunk_steps: usize,
         accumulate: bool,
@@ -824,7 +880,7 @@ mod imp {
                 while s0 < steps {
                     let ns = chunk_steps.min(steps - s0);
                     pack_a(
-                        a,
+                        ASrc::F32(a),
                         mb * 32,
                         s0 * 32,
                         ns,
@@ -923,7 +979,7 @@ mod imp {
 
         fn plan(&mut self) -> Plan<'_> {
             Plan {
-                a: MatRef::row_major(&self.a_dummy, 1, 1),
+                a: ASrc::F32(MatRef::row_major(&self.a_dummy, 1, 1)),
                 c_ptr: OutPtr(self.c.as_mut_ptr()),
                 c_rs: self.n,
                 c_cs: 1,
@@ -1310,13 +1366,20 @@ mod imp {
     /// a. A whole panel is `ld = ns`; one step of a panel of `ld` steps is `ns = 1`.
     /// With `sums` (a pointer to a's m row sums; a with unit row stride), also adds the f32
     /// values of rows `r0..r0 + 32`, steps `k0 / 32..k0 / 32 + ns`, to their sums in k order.
-    fn pack_a(a: MatRef<'_, f32>, r0: usize, k0: usize, ns: usize, ld: usize, out: &mut [u16], sums: Option<*mut f32>) {
+    fn pack_a(a: ASrc<'_>, r0: usize, k0: usize, ns: usize, ld: usize, out: &mut [u16], sums: Option<*mut f32>) {
         assert!(ns <= ld && out.len() >= (ld + ns) * TILE);
         assert!(sums.is_none() || (a.row_stride() == 1 && a.col_stride() != 1), "row sums of a transposed a only");
         // SAFETY: AVX-512F/BW were detected in `available()`, which the caller checked; `out`
         // holds the tiles written (the last at (ld + ns - 1) * 512); `sums` holds a.rows()
         // values, and only the worker that packs these rows adds to them.
-        unsafe { pack_a_avx512(a, r0, k0, ns, ld, out, sums) }
+        match a {
+            ASrc::F32(a) => unsafe { pack_a_avx512(a, r0, k0, ns, ld, out, sums) },
+            ASrc::Bf16(a) => {
+                assert!(sums.is_none(), "row sums of an f32 a only");
+                // SAFETY: as above.
+                unsafe { pack_a16_avx512(a, r0, k0, ns, ld, out) }
+            }
+        }
     }
 
     /// Packs the 16-column strips `js` of `b` (strip j: columns `16 j..16 j + 16`) over all
@@ -1548,19 +1611,120 @@ mod imp {
                     }
                 }
             } else {
+                pack_a_strided(a, r0, k0, ns, ld, out, f32_to_bf16);
+            }
+        }
+    }
+
+    /// The packing of an A with neither stride 1 (no test or layer makes one; kept correct, not
+    /// fast): element by element, `conv` giving each value's bf16 bits.
+    fn pack_a_strided<E: Copy>(
+        a: MatRef<'_, E>,
+        r0: usize,
+        k0: usize,
+        ns: usize,
+        ld: usize,
+        out: &mut [u16],
+        conv: impl Fn(E) -> u16,
+    ) {
+        let (m, k, rs, cs, data) = (a.rows(), a.cols(), a.row_stride(), a.col_stride(), a.data());
+        for rt in 0..2 {
+            for s in 0..ns {
+                let tile = &mut out[(rt * ld + s) * TILE..][..TILE];
+                for i in 0..16 {
+                    let r = r0 + 16 * rt + i;
+                    for kk in 0..32 {
+                        let kx = k0 + 32 * s + kk;
+                        tile[i * 32 + kk] = if r < m && kx < k { conv(data[r * rs + kx * cs]) } else { 0 };
+                    }
+                }
+            }
+        }
+    }
+
+    /// See [`super::store_bf16`]; `src` and `dst` have the same length.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(super) unsafe fn store_bf16_avx512(src: &[f32], dst: &mut [u16]) {
+        let hw = hw_conversion();
+        let n = src.len().min(dst.len());
+        let mut i = 0;
+        // SAFETY: row32 reads `valid` values from i (inside src); the masked store writes as many.
+        unsafe {
+            while i < n {
+                let valid = (n - i).min(32);
+                let v = row32(src.as_ptr().add(i), valid, hw);
+                let mask = if valid >= 32 { u32::MAX } else { (1u32 << valid) - 1 };
+                _mm512_mask_storeu_epi16(dst.as_mut_ptr().add(i).cast(), mask, v);
+                i += 32;
+            }
+        }
+    }
+
+    /// [`pack_a_avx512`] for bf16 bits: the same tiles, without the conversion (row-major `a`:
+    /// 64-byte rows copied; `a = d^T` with `d` row-major: rows 2r, 2r + 1 of `d` paired into
+    /// 32-bit lanes, then the 16 x 16 transpose).
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    unsafe fn pack_a16_avx512(a: MatRef<'_, u16>, r0: usize, k0: usize, ns: usize, ld: usize, out: &mut [u16]) {
+        let (m, k, rs, cs, data) = (a.rows(), a.cols(), a.row_stride(), a.col_stride(), a.data());
+        let dst = out.as_mut_ptr().cast::<__m512i>();
+        let mask = |valid: usize| if valid >= 32 { u32::MAX } else { (1u32 << valid) - 1 };
+        // SAFETY (whole function): as in `pack_a_avx512`: loads start inside `a` and are masked to
+        // the elements the row or column holds; stores are 64-byte rows of `out`'s 2 * ns tiles.
+        unsafe {
+            if cs == 1 {
                 for rt in 0..2 {
-                    for s in 0..ns {
-                        let tile = &mut out[(rt * ld + s) * TILE..][..TILE];
-                        for i in 0..16 {
-                            let r = r0 + 16 * rt + i;
-                            for kk in 0..32 {
-                                let kx = k0 + 32 * s + kk;
-                                tile[i * 32 + kk] =
-                                    if r < m && kx < k { f32_to_bf16(data[r * rs + kx * cs]) } else { 0 };
+                    for i in 0..16 {
+                        let r = r0 + 16 * rt + i;
+                        for s in 0..ns {
+                            let kx = k0 + 32 * s;
+                            if r + 32 < m && kx < k {
+                                _mm_prefetch::<_MM_HINT_T0>(data.as_ptr().add((r + 32) * rs + kx).cast());
                             }
+                            let valid = if r < m { k.saturating_sub(kx).min(32) } else { 0 };
+                            let v = if valid > 0 {
+                                _mm512_maskz_loadu_epi16(mask(valid), data.as_ptr().add(r * rs + kx).cast())
+                            } else {
+                                _mm512_setzero_si512()
+                            };
+                            _mm512_storeu_si512(dst.add((rt * ld + s) * 16 + i), v);
                         }
                     }
                 }
+            } else if rs == 1 {
+                for rt in 0..2 {
+                    let c0 = r0 + 16 * rt;
+                    let cols = m.saturating_sub(c0).min(16);
+                    let lanes = if cols >= 16 { u16::MAX } else { ((1u32 << cols) - 1) as u16 };
+                    for s in 0..ns {
+                        let mut rows = [_mm512_setzero_si512(); 16];
+                        if cols > 0 {
+                            for (r, row) in rows.iter_mut().enumerate() {
+                                let ke = k0 + 32 * s + 2 * r;
+                                if ke + 33 < k {
+                                    _mm_prefetch::<_MM_HINT_T0>(data.as_ptr().add((ke + 32) * cs + c0).cast());
+                                    _mm_prefetch::<_MM_HINT_T0>(data.as_ptr().add((ke + 33) * cs + c0).cast());
+                                }
+                                let load = |kr: usize| {
+                                    if kr < k {
+                                        _mm512_cvtepu16_epi32(_mm256_maskz_loadu_epi16(
+                                            lanes,
+                                            data.as_ptr().add(kr * cs + c0).cast(),
+                                        ))
+                                    } else {
+                                        _mm512_setzero_si512()
+                                    }
+                                };
+                                *row = _mm512_or_si512(load(ke), _mm512_slli_epi32::<16>(load(ke + 1)));
+                            }
+                            transpose16(&mut rows);
+                        }
+                        for (i, row) in rows.iter().enumerate() {
+                            _mm512_storeu_si512(dst.add((rt * ld + s) * 16 + i), *row);
+                        }
+                    }
+                }
+            } else {
+                pack_a_strided(a, r0, k0, ns, ld, out, |h| h);
             }
         }
     }
@@ -1684,6 +1848,18 @@ pub(crate) fn matmul(
     _accumulate: bool,
     _bias: Option<&[f32]>,
     _a_sums: Option<&mut [f32]>,
+    _threads: usize,
+) {
+    unreachable!("the AMX kernel exists only on x86_64")
+}
+
+/// Never reached off x86_64, as [`matmul`].
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) fn matmul_a16(
+    _c: crate::kernel::MatMut<'_, f32>,
+    _a: crate::kernel::MatRef<'_, u16>,
+    _b: crate::kernel::MatRef<'_, f32>,
+    _accumulate: bool,
     _threads: usize,
 ) {
     unreachable!("the AMX kernel exists only on x86_64")

@@ -15,7 +15,7 @@
 
 use rand::Rng;
 
-use crate::kernel::{matmul, matmul_bands, matmul_bias, matmul_tn_column_sums, MatMut, MatRef};
+use crate::kernel::{matmul, matmul_a16, matmul_bands, matmul_bias, matmul_tn_column_sums, store_bf16, MatMut, MatRef};
 use crate::par;
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
@@ -53,6 +53,14 @@ pub struct GruCache<T> {
     dgi: Vec<T>,
     dgh: Vec<T>,
     dh: Vec<T>,
+    /// A grouped backward whose products all run on AMX ([`crate::kernel::bf16_operands`])
+    /// stores dgi and dgh as bf16 bits instead (the products read nothing else of them: half the
+    /// memory traffic), and takes b_hh's gradient from per-group sums of the f32 dgh rows
+    /// (`dgh_sums`, every step but a grouped h0's, whose rows go to `dgh0_groups`).
+    a16: bool,
+    dgi16: Vec<u16>,
+    dgh16: Vec<u16>,
+    dgh_sums: Vec<T>,
     /// A grouped run ([`Gru::forward_projected_shared_with`]): each row's group, how many groups
     /// (one more than the largest), the initial states per group (when given), and the
     /// backward's sums per group: of the first step's dgh, of its direct dh, and of dgi over all
@@ -91,9 +99,18 @@ impl<T: Scalar> GruCache<T> {
         &self.h[bh..bh * (self.steps + 1)]
     }
 
-    /// `d loss / d gi` of the last backward pass, `[steps, rows, 3H]`.
+    /// `d loss / d gi` of the last backward pass, `[steps, rows, 3H]`; after a backward that
+    /// stored it in bf16 ([`GruCache::projection_grad_bf16`]) there is none in f32 (panics).
     pub fn projection_grad(&self) -> &[T] {
+        assert!(!self.a16, "GRU: this backward stored d loss / d gi in bf16 (projection_grad_bf16)");
         &self.dgi[..self.steps * self.rows * 3 * self.hidden]
+    }
+
+    /// `d loss / d gi` of the last backward pass as bf16 bits, `[steps, rows, 3H]`, where that
+    /// backward stored it so (a grouped run whose products run on AMX; the sum of its rows is
+    /// that of [`GruCache::shared_grad`]'s); else `None` and [`GruCache::projection_grad`] has it.
+    pub fn projection_grad_bf16(&self) -> Option<&[u16]> {
+        self.a16.then(|| &self.dgi16[..self.steps * self.rows * 3 * self.hidden])
     }
 
     /// The number of groups of the last grouped run: one more than its largest row group.
@@ -504,10 +521,18 @@ impl<T: Scalar> Gru<T> {
         // The first step of a grouped run with h0 sums its dgh and direct dh per group: the
         // products with W_hh then take one row per group.
         let h0_groups = grouped && !c.h0_zero;
-        ensure_len(&mut c.dgi, steps * rows * g);
-        ensure_len(&mut c.dgh, steps * rows * g);
+        let a16 = grouped && crate::kernel::bf16_operands::<T>(&[(rows, hd, g), (g, hd, steps * rows)]);
+        c.a16 = a16;
+        if a16 {
+            ensure_len(&mut c.dgi16, steps * rows * g);
+            ensure_len(&mut c.dgh16, steps * rows * g);
+        } else {
+            ensure_len(&mut c.dgi, steps * rows * g);
+            ensure_len(&mut c.dgh, steps * rows * g);
+        }
         ensure_len(&mut c.dh, bh);
-        for (buf, len) in [(&mut c.dshared, gq * g), (&mut c.dgh0_groups, gq * g), (&mut c.dh0_groups, gq * hd)] {
+        let group_sums = [(&mut c.dshared, gq * g), (&mut c.dgh0_groups, gq * g), (&mut c.dh0_groups, gq * hd)];
+        for (buf, len) in group_sums.into_iter().chain(a16.then_some((&mut c.dgh_sums, gq * g))) {
             if grouped {
                 ensure_len(buf, len);
                 buf[..len].fill(T::zero());
@@ -523,12 +548,20 @@ impl<T: Scalar> Gru<T> {
             let dout_t = &dout[t * bh..(t + 1) * bh];
             let (o, go) = (t * bh, t * rows * g);
             let gates = [&c.r[o..o + bh], &c.z[o..o + bh], &c.n[o..o + bh], &c.ghn[o..o + bh]];
-            let dgi = par::DisjointRows::new(&mut c.dgi[go..go + rows * g], g);
+            let dgi = par::DisjointRows::new(if a16 { &mut [][..] } else { &mut c.dgi[go..go + rows * g] }, g);
             // The first grouped step's dgh rows go to their group's sum, not to c.dgh.
-            let dgh =
-                par::DisjointRows::new(if first_grouped { &mut [][..] } else { &mut c.dgh[go..go + rows * g] }, g);
+            let dgh = par::DisjointRows::new(
+                if first_grouped || a16 { &mut [][..] } else { &mut c.dgh[go..go + rows * g] },
+                g,
+            );
+            let dgi16 = par::DisjointRows::new(if a16 { &mut c.dgi16[go..go + rows * g] } else { &mut [][..] }, g);
+            let dgh16 = par::DisjointRows::new(
+                if a16 && !first_grouped { &mut c.dgh16[go..go + rows * g] } else { &mut [][..] },
+                g,
+            );
             let dh = par::DisjointRows::new(&mut c.dh[..bh], hd);
             let sums = [&mut c.dshared, &mut c.dgh0_groups].map(|v| par::DisjointRows::new(&mut v[..], g));
+            let dgh_sums = par::DisjointRows::new(&mut c.dgh_sums[..if a16 { gq * g } else { 0 }], g);
             let dh_sums = par::DisjointRows::new(&mut c.dh0_groups[..], hd);
             let row_state = &c.row_state[..if grouped { rows } else { 0 }];
             let carry = t + 1 < steps;
@@ -541,7 +574,7 @@ impl<T: Scalar> Gru<T> {
                 let dout = &dout_t[k];
                 // SAFETY: the parts' row ranges are disjoint, and so are their groups (the
                 // ranges are cut at group boundaries, or there is one part).
-                let (dgi, dh) = unsafe { (dgi.rows(range.clone()), dh.rows(range.clone())) };
+                let dh = unsafe { dh.rows(range.clone()) };
                 // A part of several is cut at group boundaries (row_state sorted): its groups
                 // are those of its first to its last row; a single part owns them all.
                 let groups = match (grouped, range.len() == rows) {
@@ -551,31 +584,48 @@ impl<T: Scalar> Gru<T> {
                 };
                 if !grouped {
                     // SAFETY: as above.
-                    let (dgh, h_prev) = (unsafe { dgh.rows(range.clone()) }, &h_prev[range.start * hd..range.end * hd]);
+                    let (dgi, dgh) = unsafe { (dgi.rows(range.clone()), dgh.rows(range.clone())) };
+                    let h_prev = &h_prev[range.start * hd..range.end * hd];
                     return gate_grad_rows(hd, carry, [r, z, n, ghn], h_prev, dout, dgi, dgh, dh);
                 }
                 // SAFETY: as above.
                 let [dshared, dgh0] = sums.each_ref().map(|v| unsafe { v.rows(groups.clone()) });
                 // SAFETY: as above.
+                let dgh_sums = if a16 { unsafe { dgh_sums.rows(groups.clone()) } } else { &mut [][..] };
+                // SAFETY: as above.
                 let dh0 = unsafe { dh_sums.rows(groups.clone()) };
-                let mut dgh_row = if first_grouped { vec![T::zero(); g] } else { Vec::new() };
+                // The f32 rows where they are not stored: the first grouped step's dgh, and with
+                // bf16 storage dgi and dgh (each row rounded into its bf16 row once computed).
+                let mut dgh_row = if first_grouped || a16 { vec![T::zero(); g] } else { Vec::new() };
+                let mut dgi_row = if a16 { vec![T::zero(); g] } else { Vec::new() };
                 for (i, b) in range.clone().enumerate() {
                     let s = row_state[b] - groups.start;
-                    let (ri, rg) = (i * hd..(i + 1) * hd, i * g..(i + 1) * g);
+                    let ri = i * hd..(i + 1) * hd;
                     let hp = if first_grouped {
                         &h_prev[row_state[b] * hd..(row_state[b] + 1) * hd]
                     } else {
                         &h_prev[b * hd..(b + 1) * hd]
                     };
                     // SAFETY: as above.
-                    let dgh_b = if first_grouped { &mut dgh_row[..] } else { unsafe { dgh.rows(b..b + 1) } };
+                    let dgh_b = if first_grouped || a16 { &mut dgh_row[..] } else { unsafe { dgh.rows(b..b + 1) } };
+                    // SAFETY: as above.
+                    let dgi_b = if a16 { &mut dgi_row[..] } else { unsafe { dgi.rows(b..b + 1) } };
                     let gates = [&r[ri.clone()], &z[ri.clone()], &n[ri.clone()], &ghn[ri.clone()]];
-                    let (dgi_b, dh_b) = (&mut dgi[rg], &mut dh[ri.clone()]);
+                    let dh_b = &mut dh[ri.clone()];
                     gate_grad_rows(hd, carry, gates, hp, &dout[ri], dgi_b, dgh_b, dh_b);
                     add_into(&mut dshared[s * g..(s + 1) * g], dgi_b);
                     if first_grouped {
                         add_into(&mut dgh0[s * g..(s + 1) * g], dgh_b);
                         add_into(&mut dh0[s * hd..(s + 1) * hd], dh_b);
+                    }
+                    if a16 {
+                        // SAFETY: as above.
+                        store_bf16(dgi_b, unsafe { dgi16.rows(b..b + 1) });
+                        if !first_grouped {
+                            // SAFETY: as above.
+                            store_bf16(dgh_b, unsafe { dgh16.rows(b..b + 1) });
+                            add_into(&mut dgh_sums[s * g..(s + 1) * g], dgh_b);
+                        }
                     }
                 }
             };
@@ -586,12 +636,13 @@ impl<T: Scalar> Gru<T> {
             }
             let needs_carry = t > 0 || (dh0.is_some() && !c.h0_zero && !h0_groups);
             if needs_carry {
-                matmul(
-                    MatMut::row_major(&mut c.dh[..bh], rows, hd),
-                    MatRef::row_major(&c.dgh[go..go + rows * g], rows, g),
-                    MatRef::row_major(&self.weight_hh.value, g, hd),
-                    true,
-                );
+                let dh = MatMut::row_major(&mut c.dh[..bh], rows, hd);
+                let w_hh = MatRef::row_major(&self.weight_hh.value, g, hd);
+                if a16 {
+                    matmul_a16(dh, MatRef::row_major(&c.dgh16[go..go + rows * g], rows, g), w_hh, true);
+                } else {
+                    matmul(dh, MatRef::row_major(&c.dgh[go..go + rows * g], rows, g), w_hh, true);
+                }
             }
         }
         let w_hh = MatRef::row_major(&self.weight_hh.value, g, hd);
@@ -607,12 +658,12 @@ impl<T: Scalar> Gru<T> {
             } else {
                 if c.h0_zero {
                     // h0 = 0 is not an input then, but its gradient is still well defined.
-                    matmul(
-                        MatMut::row_major(&mut c.dh[..bh], rows, hd),
-                        MatRef::row_major(&c.dgh[..rows * g], rows, g),
-                        w_hh,
-                        true,
-                    );
+                    let dh = MatMut::row_major(&mut c.dh[..bh], rows, hd);
+                    if a16 {
+                        matmul_a16(dh, MatRef::row_major(&c.dgh16[..rows * g], rows, g), w_hh, true);
+                    } else {
+                        matmul(dh, MatRef::row_major(&c.dgh[..rows * g], rows, g), w_hh, true);
+                    }
                 }
                 dh0[..bh].copy_from_slice(&c.dh[..bh]);
             }
@@ -621,7 +672,7 @@ impl<T: Scalar> Gru<T> {
         // by row) summed with it; the h0 = 0 block adds nothing to dW_hh, only to b_hh, first;
         // a grouped h0 block adds its per-group sums, first.
         let first = if c.h0_zero || h0_groups { 1 } else { 0 };
-        if steps > 0 && c.h0_zero {
+        if steps > 0 && c.h0_zero && !a16 {
             par::add_column_sums(&mut self.bias_hh.grad, &c.dgh[..rows * g]);
         }
         if steps > 0 && h0_groups {
@@ -634,7 +685,20 @@ impl<T: Scalar> Gru<T> {
                 &mut self.bias_hh.grad,
             );
         }
-        if steps > first {
+        if steps > first && a16 {
+            // b_hh's share of every step but a grouped h0's, from the per-group sums.
+            let n_rows = (steps - first) * rows;
+            matmul_a16(
+                MatMut::row_major(&mut self.weight_hh.grad, g, hd),
+                MatRef::row_major(&c.dgh16[first * rows * g..steps * rows * g], n_rows, g).t(),
+                MatRef::row_major(&c.h[first * bh..steps * bh], n_rows, hd),
+                true,
+            );
+        }
+        if a16 && steps > 0 {
+            par::add_column_sums(&mut self.bias_hh.grad, &c.dgh_sums[..gq * g]);
+        }
+        if steps > first && !a16 {
             let n_rows = (steps - first) * rows;
             matmul_tn_column_sums(
                 MatMut::row_major(&mut self.weight_hh.grad, g, hd),

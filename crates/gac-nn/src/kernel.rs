@@ -249,13 +249,71 @@ pub fn matmul<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<'_, T>, a
     matmul_checked(c, a, b, accumulate, T::matmul_dispatch)
 }
 
+/// `c (+)= a b` where `a` holds bf16 bits (row-major, or transposed with unit row stride): for
+/// operands that their producer stored in bf16 because only bf16 products read them (see
+/// [`bf16_operands`]). On AMX the same bits as [`matmul`] on the f32 values they were rounded
+/// from; elsewhere the values are widened and multiplied in `T`.
 #[track_caller]
-fn matmul_checked<T: Scalar>(
+pub fn matmul_a16<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRef<'_, T>, accumulate: bool) {
+    matmul_checked(c, a, b, accumulate, T::matmul_a16_dispatch)
+}
+
+/// The portable [`matmul_a16`]: `a` widened to `T`, then [`matmul`].
+pub(crate) fn matmul_a16_widened<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRef<'_, T>, accumulate: bool) {
+    let wide: Vec<T> = (0..a.rows * a.cols)
+        .map(|i| T::of(crate::amx::bf16_to_f32(a.data[(i / a.cols) * a.rs + (i % a.cols) * a.cs]) as f64))
+        .collect();
+    matmul(c, MatRef::row_major(&wide, a.rows, a.cols), b, accumulate)
+}
+
+pub(crate) fn matmul_a16_f32(c: MatMut<'_, f32>, a: MatRef<'_, u16>, b: MatRef<'_, f32>, accumulate: bool) {
+    if bf16_ready() && (a.cs == 1 || a.rs == 1) {
+        let threads = amx_call_threads(c.rows, c.cols, a.cols);
+        return crate::amx::matmul_a16(c, a, b, accumulate, threads);
+    }
+    matmul_a16_widened(c, a, b, accumulate)
+}
+
+/// Whether an operand of products of these shapes (`m x n x k` each) is better stored in bf16
+/// by its producer: only when every one of them runs on AMX ([`uses_bf16`]) and `T` is f32.
+pub fn bf16_operands<T: Scalar>(shapes: &[(usize, usize, usize)]) -> bool {
+    static FROM_ENV: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let allowed = *FROM_ENV.get_or_init(|| std::env::var("GAC_BF16_OPERANDS").map_or(true, |v| v != "0"));
+    T::BF16_OPERANDS
+        && allowed
+        && BF16_OPERANDS_ON.with(|c| c.get())
+        && !shapes.is_empty()
+        && shapes.iter().all(|&(m, n, k)| uses_bf16(m, n, k))
+}
+
+thread_local! {
+    static BF16_OPERANDS_ON: std::cell::Cell<bool> = const { std::cell::Cell::new(true) };
+}
+
+/// Runs `f` with bf16-stored operands allowed or not on this thread (tests compare both; the
+/// iteration bench's `GAC_BF16_OPERANDS=0` switches them off process-wide).
+#[doc(hidden)]
+pub fn with_bf16_operands<R>(on: bool, f: impl FnOnce() -> R) -> R {
+    let previous = BF16_OPERANDS_ON.with(|c| c.replace(on));
+    let result = f();
+    BF16_OPERANDS_ON.with(|c| c.set(previous));
+    result
+}
+
+/// `dst[i] = bf16(src[i])`, round to nearest even (vectorised on AVX-512): what the packing
+/// would make of them.
+pub fn store_bf16<T: Scalar>(src: &[T], dst: &mut [u16]) {
+    assert_eq!(src.len(), dst.len(), "store_bf16: lengths differ");
+    T::store_bf16_dispatch(src, dst)
+}
+
+#[track_caller]
+fn matmul_checked<T: Scalar, A>(
     c: MatMut<'_, T>,
-    a: MatRef<'_, T>,
+    a: MatRef<'_, A>,
     b: MatRef<'_, T>,
     accumulate: bool,
-    run: impl FnOnce(MatMut<'_, T>, MatRef<'_, T>, MatRef<'_, T>, bool),
+    run: impl FnOnce(MatMut<'_, T>, MatRef<'_, A>, MatRef<'_, T>, bool),
 ) {
     check_shapes(&c, &a, &b);
     if c.rows == 0 || c.cols == 0 {
@@ -271,7 +329,7 @@ fn matmul_checked<T: Scalar>(
 }
 
 #[track_caller]
-fn check_shapes<T>(c: &MatMut<'_, T>, a: &MatRef<'_, T>, b: &MatRef<'_, T>) {
+fn check_shapes<T, A>(c: &MatMut<'_, T>, a: &MatRef<'_, A>, b: &MatRef<'_, T>) {
     assert!(
         c.rows == a.rows && c.cols == b.cols && a.cols == b.rows,
         "matmul shapes: c {}x{} = a {}x{} * b {}x{}",

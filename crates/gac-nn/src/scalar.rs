@@ -17,6 +17,9 @@ pub trait Scalar:
     const DTYPE: safetensors::Dtype;
     /// A short name for messages ("f32", "f64").
     const NAME: &'static str;
+    /// Whether producers may store bf16 operands for this type's products (f32 only; see
+    /// [`crate::kernel::bf16_operands`]).
+    const BF16_OPERANDS: bool = false;
 
     fn of(x: f64) -> Self;
     fn as_f64(self) -> f64;
@@ -65,6 +68,16 @@ pub trait Scalar:
     ) {
         crate::kernel::matmul_bias_then_act(c, a, b, bias, act)
     }
+    /// `c (+)= a b` with `a` as bf16 bits; see [`crate::kernel::matmul_a16`].
+    fn matmul_a16_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, u16>, b: MatRef<'_, Self>, accumulate: bool) {
+        crate::kernel::matmul_a16_widened(c, a, b, accumulate)
+    }
+    /// Rounds to bf16 bits; see [`crate::kernel::store_bf16`].
+    fn store_bf16_dispatch(src: &[Self], dst: &mut [u16]) {
+        for (d, &x) in dst.iter_mut().zip(src) {
+            *d = crate::amx::f32_to_bf16(x.as_f64() as f32);
+        }
+    }
     /// The rows of a fused scalar head, likewise (see `mlp::head_rows_f32`).
     fn head_rows_dispatch<const KEEP: bool>(
         acts: (crate::Activation, crate::Activation),
@@ -81,6 +94,7 @@ pub trait Scalar:
 impl Scalar for f32 {
     const DTYPE: safetensors::Dtype = safetensors::Dtype::F32;
     const NAME: &'static str = "f32";
+    const BF16_OPERANDS: bool = true;
     #[inline]
     fn of(x: f64) -> Self {
         x as f32
@@ -115,6 +129,12 @@ impl Scalar for f32 {
         sums: &mut [Self],
     ) {
         crate::kernel::matmul_tn_column_sums_f32(c, d, x, accumulate, sums)
+    }
+    fn matmul_a16_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, u16>, b: MatRef<'_, Self>, accumulate: bool) {
+        crate::kernel::matmul_a16_f32(c, a, b, accumulate)
+    }
+    fn store_bf16_dispatch(src: &[Self], dst: &mut [u16]) {
+        crate::amx::store_bf16(src, dst)
     }
     fn matmul_bands_dispatch(
         scratch: &mut Vec<Self>,

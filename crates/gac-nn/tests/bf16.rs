@@ -937,3 +937,125 @@ fn weight_gradient_with_bias_sums_gives_the_bits_of_product_then_sums() {
         }
     }
 }
+
+#[test]
+fn grouped_gru_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one() {
+    // With its products on AMX, a grouped GRU backward stores dgi and dgh as bf16 bits (only
+    // those products read them) and sums b_hh's gradient per group from the f32 rows. The
+    // rounding is the packing's, so every product gives the bits of the run that stores f32
+    // (dh0, W_hh's gradient, the shared gradient); b_hh's gradient, summed in another order,
+    // agrees to f32 rounding. Both a per-group h0 and h0 = 0, 1 and 2 threads.
+    use gac_nn::GruCache;
+    let (steps, rows, hidden, groups) = (3, 160, 64, 20);
+    let g = 3 * hidden;
+    let row_state: Vec<usize> = (0..rows).map(|i| i * groups / rows).collect();
+    let own = values(steps * rows * g, 41);
+    let shared = values(groups * g, 42);
+    let h0 = values(groups * hidden, 43);
+    let dout = values(steps * rows * hidden, 44);
+    for (with_h0, threads) in [(true, 1), (true, 2), (false, 2)] {
+        let run = |a16: bool| {
+            kernel::with_precision(Precision::Bf16, || {
+                kernel::with_bf16_operands(a16, || {
+                    kernel::with_threads(threads, || {
+                        let mut gru =
+                            Gru::<f32>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(35));
+                        let mut cache = GruCache::new();
+                        cache.projection_mut(steps, rows, hidden).copy_from_slice(&own);
+                        let h0 = with_h0.then_some(&h0[..]);
+                        gru.forward_projected_shared_with(
+                            &mut cache,
+                            steps,
+                            rows,
+                            h0,
+                            Mode::Train,
+                            &shared,
+                            &row_state,
+                            None,
+                        );
+                        // (Per group with a per-group h0, else per row.)
+                        let mut dh0 = vec![0.0f32; if with_h0 { groups } else { rows } * hidden];
+                        gru.backward_projected_with(&mut cache, &dout, Some(&mut dh0));
+                        let dgi = match cache.projection_grad_bf16() {
+                            Some(d) => d.to_vec(),
+                            None => {
+                                let f = cache.projection_grad();
+                                let mut d = vec![0u16; f.len()];
+                                kernel::store_bf16(f, &mut d);
+                                d
+                            }
+                        };
+                        let stored = cache.projection_grad_bf16().is_some();
+                        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                        let exact = vec![bits(&dh0), bits(cache.shared_grad()), bits(&gru.weight_hh.grad)];
+                        (stored, dgi, exact, gru.bias_hh.grad.clone())
+                    })
+                })
+            })
+        };
+        let (stored16, dgi16, exact16, bias16) = run(true);
+        let (stored32, dgi32, exact32, bias32) = run(false);
+        assert!(!stored32, "bf16 operands switched off");
+        if expect_amx() {
+            assert!(stored16, "this machine has AMX: the grouped backward must store bf16 operands");
+        }
+        let differ = |a: &[u32], b: &[u32]| a.len() != b.len() || a.iter().zip(b).any(|(x, y)| x != y);
+        assert!(
+            dgi16 == dgi32,
+            "dgi rounded as the packing rounds it: {} of {} differ (h0: {with_h0}, {threads} threads)",
+            dgi16.iter().zip(&dgi32).filter(|(x, y)| x != y).count(),
+            dgi32.len()
+        );
+        for (i, (a, b)) in exact16.iter().zip(&exact32).enumerate() {
+            assert!(
+                !differ(a, b),
+                "tensor {i} (dh0, shared gradient, W_hh gradient), h0: {with_h0}, {threads} threads"
+            );
+        }
+        let scale = bias32.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+        assert!(scale > 1e-3, "b_hh's gradient flowed");
+        for (a, b) in bias16.iter().zip(&bias32) {
+            assert!((a - b).abs() <= 1e-5 * scale, "b_hh gradient {a} vs {b}");
+        }
+    }
+}
+
+#[test]
+fn bf16_operands_give_the_bits_of_the_product_of_the_values_they_were_rounded_from() {
+    // kernel::matmul_a16 takes a as bf16 bits (a producer's store_bf16): on AMX the bits of the
+    // bf16 product of the f32 values, for row-major and transposed a (padded rows: column
+    // blocks of wider matrices), edges in every dimension, chunked k, accumulating, 1 and 2
+    // threads; elsewhere those of the f32 product of the widened values.
+    kernel::set_bf16_parallel_threshold(0);
+    for (m, n, k, ta) in
+        [(1, 7, 31, false), (33, 45, 700, true), (70, 301, 2100, false), (300, 41, 2100, true), (47, 31, 129, true)]
+    {
+        let case = Case::new(m, n, k, ta, false, 3, 51, false);
+        let mut a16 = vec![0u16; case.a_store.len()];
+        kernel::store_bf16(&case.a_store, &mut a16);
+        let wide: Vec<f32> = a16.iter().map(|&h| bf16_to_f32(h)).collect();
+        assert!(wide.iter().zip(&case.a_store).all(|(w, x)| w.to_bits() == round_to_bf16(*x).to_bits()));
+        let (ac, view16) = if ta {
+            (m + 3, MatRef::strided(&a16, k, m, m + 3, 1).t())
+        } else {
+            (k + 3, MatRef::strided(&a16, m, k, k + 3, 1))
+        };
+        let view_wide = if ta { MatRef::strided(&wide, k, m, ac, 1).t() } else { MatRef::strided(&wide, m, k, ac, 1) };
+        for threads in [1, 2] {
+            let start = values(m * n, 52);
+            let (mut want, mut got) = (start.clone(), start);
+            kernel::with_threads(threads, || {
+                if expect_amx() {
+                    bf16_product(MatMut::row_major(&mut want, m, n), case.a(), case.b(), true);
+                } else {
+                    kernel::with_precision(Precision::F32, || {
+                        kernel::matmul(MatMut::row_major(&mut want, m, n), view_wide, case.b(), true)
+                    });
+                }
+                kernel::matmul_a16(MatMut::row_major(&mut got, m, n), view16, case.b(), true);
+            });
+            let differ = want.iter().zip(&got).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+            assert_eq!(differ, 0, "{m}x{n}x{k}, a transposed: {ta}, {threads} threads");
+        }
+    }
+}
