@@ -143,7 +143,7 @@ pub fn status() -> Result<(), &'static str> {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use imp::{matmul, matmul_a16, matmul_bands};
+pub(crate) use imp::{matmul, matmul_a16, matmul_bands, matmul_bands_a16};
 
 /// `dst[i] = f32_to_bf16(src[i])`, 32 at a time on AVX-512 (the packing's conversion; subnormal
 /// inputs may become zero with the CPU's conversion, as `tdpbf16ps` treats them anyway).
@@ -482,6 +482,18 @@ mod imp {
     ) {
         let out = Output { ptr: OutPtr(std::ptr::null_mut()), rs: b.cols(), cs: 1, m: a.rows(), n: b.cols() };
         product(out, Some(f), ASrc::F32(a), b, false, bias, None, threads)
+    }
+
+    /// [`matmul_bands`] with `a` as bf16 bits (row-major, or transposed with unit row stride).
+    pub(crate) fn matmul_bands_a16(
+        a: MatRef<'_, u16>,
+        b: MatRef<'_, f32>,
+        bias: Option<&[f32]>,
+        f: super::BandFn<'_>,
+        threads: usize,
+    ) {
+        let out = Output { ptr: OutPtr(std::ptr::null_mut()), rs: b.cols(), cs: 1, m: a.rows(), n: b.cols() };
+        product(out, Some(f), ASrc::Bf16(a), b, false, bias, None, threads)
     }
 
     /// Where a product's output goes: c's pointer, strides and shape.
@@ -1848,6 +1860,18 @@ pub(crate) fn matmul(
     _accumulate: bool,
     _bias: Option<&[f32]>,
     _a_sums: Option<&mut [f32]>,
+    _threads: usize,
+) {
+    unreachable!("the AMX kernel exists only on x86_64")
+}
+
+/// Never reached off x86_64, as [`matmul`].
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) fn matmul_bands_a16(
+    _a: crate::kernel::MatRef<'_, u16>,
+    _b: crate::kernel::MatRef<'_, f32>,
+    _bias: Option<&[f32]>,
+    _f: BandFn<'_>,
     _threads: usize,
 ) {
     unreachable!("the AMX kernel exists only on x86_64")

@@ -260,10 +260,15 @@ pub fn matmul_a16<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRef<'_,
 
 /// The portable [`matmul_a16`]: `a` widened to `T`, then [`matmul`].
 pub(crate) fn matmul_a16_widened<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRef<'_, T>, accumulate: bool) {
-    let wide: Vec<T> = (0..a.rows * a.cols)
-        .map(|i| T::of(crate::amx::bf16_to_f32(a.data[(i / a.cols) * a.rs + (i % a.cols) * a.cs]) as f64))
-        .collect();
+    let wide = widen(a);
     matmul(c, MatRef::row_major(&wide, a.rows, a.cols), b, accumulate)
+}
+
+/// The values of a bf16 view, row-major.
+fn widen<T: Scalar>(a: MatRef<'_, u16>) -> Vec<T> {
+    (0..a.rows * a.cols)
+        .map(|i| T::of(crate::amx::bf16_to_f32(a.data[(i / a.cols) * a.rs + (i % a.cols) * a.cs]) as f64))
+        .collect()
 }
 
 pub(crate) fn matmul_a16_f32(c: MatMut<'_, f32>, a: MatRef<'_, u16>, b: MatRef<'_, f32>, accumulate: bool) {
@@ -853,14 +858,62 @@ pub fn matmul_bands<T: Scalar>(
     row_work: usize,
     f: BandFn<'_, T>,
 ) {
+    if check_bands(&a, &b, bias) {
+        T::matmul_bands_dispatch(scratch, a, b, bias, row_work, f)
+    }
+}
+
+/// [`matmul_bands`] with `a` as bf16 bits, as [`matmul_a16`] is [`matmul`] with them.
+#[track_caller]
+pub fn matmul_bands_a16<T: Scalar>(
+    scratch: &mut Vec<T>,
+    a: MatRef<'_, u16>,
+    b: MatRef<'_, T>,
+    bias: Option<&[T]>,
+    row_work: usize,
+    f: BandFn<'_, T>,
+) {
+    if check_bands(&a, &b, bias) {
+        T::matmul_bands_a16_dispatch(scratch, a, b, bias, row_work, f)
+    }
+}
+
+/// The shape checks of the band products; whether there is anything to compute.
+#[track_caller]
+fn check_bands<T, A>(a: &MatRef<'_, A>, b: &MatRef<'_, T>, bias: Option<&[T]>) -> bool {
     assert_eq!(a.cols, b.rows, "matmul_bands: a is {}x{}, b is {}x{}", a.rows, a.cols, b.rows, b.cols);
     if let Some(bias) = bias {
         assert_eq!(bias.len(), b.cols, "matmul_bands: {} bias values for {} columns", bias.len(), b.cols);
     }
-    if a.rows == 0 {
-        return;
+    a.rows > 0
+}
+
+/// The portable [`matmul_bands_a16`]: `a` widened to `T`, then [`matmul_bands`].
+pub(crate) fn matmul_bands_a16_widened<T: Scalar>(
+    scratch: &mut Vec<T>,
+    a: MatRef<'_, u16>,
+    b: MatRef<'_, T>,
+    bias: Option<&[T]>,
+    row_work: usize,
+    f: BandFn<'_, T>,
+) {
+    let wide = widen(a);
+    matmul_bands_by_parts(scratch, MatRef::row_major(&wide, a.rows, a.cols), b, bias, row_work, f)
+}
+
+pub(crate) fn matmul_bands_a16_f32(
+    scratch: &mut Vec<f32>,
+    a: MatRef<'_, u16>,
+    b: MatRef<'_, f32>,
+    bias: Option<&[f32]>,
+    row_work: usize,
+    f: BandFn<'_, f32>,
+) {
+    let (m, n, k) = (a.rows, b.cols, a.cols);
+    if n > 0 && k > 0 && bf16_ready() && (a.cs == 1 || a.rs == 1) {
+        return crate::amx::matmul_bands_a16(a, b, bias, f, amx_call_threads(m, n, k));
     }
-    T::matmul_bands_dispatch(scratch, a, b, bias, row_work, f)
+    matmul_bands_a16_widened(scratch, a, b, bias, row_work, f)
 }
 
 /// The portable [`matmul_bands`]: the whole product into `scratch`, then `f` on parts.

@@ -2,7 +2,9 @@
 
 use rand::Rng;
 
-use crate::kernel::{matmul, matmul_bands, matmul_bias, matmul_tn_column_sums, BandFn, MatMut, MatRef};
+use crate::kernel::{
+    matmul, matmul_a16, matmul_bands, matmul_bands_a16, matmul_bias, matmul_tn_column_sums, BandFn, MatMut, MatRef,
+};
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
 use crate::{ensure_len, Mode};
@@ -151,6 +153,32 @@ impl<T: Scalar> Linear<T> {
             4 * i,
             f,
         );
+    }
+
+    /// [`Linear::backward_from_bands`] with `dy` as bf16 bits (only this layer's products read
+    /// it) and its column sums from the producer (`dy_sums`: blocks of `o` partial sums, added to
+    /// the bias gradient block by block).
+    #[track_caller]
+    pub fn backward_from_bands_a16(
+        &mut self,
+        x: &[T],
+        dy: &[u16],
+        dy_sums: &[T],
+        rows: usize,
+        scratch: &mut Vec<T>,
+        f: BandFn<'_, T>,
+    ) {
+        let (i, o) = (self.in_features, self.out_features);
+        assert!(dy.len() >= rows * o && x.len() >= rows * i, "Linear {}: backward buffers too small", self.weight.name);
+        let dy = MatRef::row_major(&dy[..rows * o], rows, o);
+        matmul_a16(
+            MatMut::row_major(&mut self.weight.grad, o, i),
+            dy.t(),
+            MatRef::row_major(&x[..rows * i], rows, i),
+            true,
+        );
+        crate::par::add_column_sums(&mut self.bias.grad, dy_sums);
+        matmul_bands_a16(scratch, dy, MatRef::row_major(&self.weight.value, o, i), None, 4 * i, f);
     }
 
     /// The output of the last [`Linear::forward`].

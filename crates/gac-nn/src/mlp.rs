@@ -11,6 +11,9 @@ use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
 use crate::{ensure_len, Mode};
 
+/// Rows per partial column sum of [`Mlp::scalar_head_grad_bf16`].
+const SUM_ROWS: usize = 64;
+
 /// `sizes = [in, h1, ..., out]`: Linear layers with `hidden` after each but the last and `output`
 /// after the last. Parameter names follow `nn.Sequential`, where activations take indices too:
 /// `[14, 400, 300, 1]` with LeakyReLU gives `0.weight`, `2.weight`, `4.weight`.
@@ -26,6 +29,10 @@ pub struct Mlp<T> {
     acts: Vec<Vec<T>>,
     grad_a: Vec<T>,
     grad_b: Vec<T>,
+    /// With bf16 operands (`backward_with_input_bands` on AMX): the first layer's d loss / d
+    /// pre-activation as bf16 bits, and its column sums per [`SUM_ROWS`] rows in f32.
+    grad16: Vec<u16>,
+    grad_sums: Vec<T>,
     rows: usize,
     cached: bool,
     /// The last training forward copied its input (else the caller keeps it for the backward).
@@ -56,6 +63,8 @@ impl<T: Scalar> Mlp<T> {
             acts,
             grad_a: Vec::new(),
             grad_b: Vec::new(),
+            grad16: Vec::new(),
+            grad_sums: Vec::new(),
             rows: 0,
             cached: false,
             input_cached: false,
@@ -175,6 +184,42 @@ impl<T: Scalar> Mlp<T> {
         self.backward_impl(x, dy, None, Some(f));
     }
 
+    /// The scalar head's backward pass (`grad_a` holds d loss / d y) through its last layer and
+    /// the hidden activation, written as bf16 bits to `grad16`, with the f32 column sums of
+    /// each [`SUM_ROWS`] rows in `grad_sums` (the parts own whole blocks of rows, so the sums
+    /// do not depend on the thread count). The last layer's own gradients as in the f32 pass.
+    fn scalar_head_grad_bf16(&mut self, rows: usize) {
+        let (last, i) = (1, self.layers[1].in_features);
+        let blocks = rows.div_ceil(SUM_ROWS);
+        ensure_len(&mut self.grad16, rows * i);
+        ensure_len(&mut self.grad_sums, blocks * i);
+        self.activation(last).backward_in_place(&self.acts[last][..rows], &mut self.grad_a[..rows]);
+        self.layers[last].backward_from(&self.acts[0][..rows * i], &self.grad_a[..rows], rows, None, false);
+        let (w, y, g) = (&self.layers[last].weight.value[..i], &self.acts[0][..rows * i], &self.grad_a[..rows]);
+        let act = self.activation(0);
+        let out = DisjointRows::new(&mut self.grad16[..rows * i], i);
+        let sums = DisjointRows::new(&mut self.grad_sums[..blocks * i], i);
+        let parts = par::parts(blocks, SUM_ROWS * i);
+        par::run((0..parts).map(|p| par::part_rows(blocks, parts, p)), |bs| {
+            let rs = bs.start * SUM_ROWS..(bs.end * SUM_ROWS).min(rows);
+            // SAFETY: the parts' blocks, and so their rows, are disjoint.
+            let (out, sums) = unsafe { (out.rows(rs.clone()), sums.rows(bs.clone())) };
+            sums.fill(T::zero());
+            let mut row = vec![T::zero(); i];
+            with_elementwise!(act, a => {
+                for (r, out) in rs.clone().zip(out.chunks_exact_mut(i)) {
+                    let (y, s) = (&y[r * i..(r + 1) * i], g[r]);
+                    let sum = &mut sums[(r / SUM_ROWS - bs.start) * i..][..i];
+                    for (((o, &y), &w), acc) in row.iter_mut().zip(y).zip(w).zip(sum.iter_mut()) {
+                        *o = a.grad_of(y, s * w);
+                        *acc += *o;
+                    }
+                    crate::kernel::store_bf16(&row, out);
+                }
+            })
+        });
+    }
+
     fn backward_impl(&mut self, x: &[T], dy: &[T], dx: Option<&mut [T]>, dx_bands: Option<BandFn<'_, T>>) {
         let rows = self.rows;
         let n_out = self.out_features();
@@ -191,6 +236,18 @@ impl<T: Scalar> Mlp<T> {
         // runs the other layers.
         let fused = self.scalar_head_from() < n;
         let plain = if fused { n - 1 } else { n };
+        // The one hidden layer of a scalar head whose input gradient goes to bands (the actor's
+        // head): its d loss / d pre-activation feeds only its two products, so with both on
+        // AMX it is stored in bf16 (half the memory traffic of the f32 rows, which are not kept).
+        if let (true, 1, Some(f)) = (fused, plain, dx_bands) {
+            let (i, n_in) = (self.layers[0].out_features, self.layers[0].in_features);
+            if crate::kernel::bf16_operands::<T>(&[(i, n_in, rows), (rows, n_in, i)]) {
+                self.scalar_head_grad_bf16(rows);
+                let (grad16, sums) = (&self.grad16[..rows * i], &self.grad_sums[..rows.div_ceil(SUM_ROWS) * i]);
+                self.layers[0].backward_from_bands_a16(&x[..rows * n_in], grad16, sums, rows, &mut self.grad_b, f);
+                return;
+            }
+        }
         if fused {
             let last = plain;
             let i = self.layers[last].in_features;

@@ -72,6 +72,18 @@ pub trait Scalar:
     fn matmul_a16_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, u16>, b: MatRef<'_, Self>, accumulate: bool) {
         crate::kernel::matmul_a16_widened(c, a, b, accumulate)
     }
+    /// `f` on the bands of `a b + bias` with `a` as bf16 bits; see
+    /// [`crate::kernel::matmul_bands_a16`].
+    fn matmul_bands_a16_dispatch(
+        scratch: &mut Vec<Self>,
+        a: MatRef<'_, u16>,
+        b: MatRef<'_, Self>,
+        bias: Option<&[Self]>,
+        row_work: usize,
+        f: crate::kernel::BandFn<'_, Self>,
+    ) {
+        crate::kernel::matmul_bands_a16_widened(scratch, a, b, bias, row_work, f)
+    }
     /// Rounds to bf16 bits; see [`crate::kernel::store_bf16`].
     fn store_bf16_dispatch(src: &[Self], dst: &mut [u16]) {
         for (d, &x) in dst.iter_mut().zip(src) {
@@ -135,6 +147,16 @@ impl Scalar for f32 {
     }
     fn store_bf16_dispatch(src: &[Self], dst: &mut [u16]) {
         crate::amx::store_bf16(src, dst)
+    }
+    fn matmul_bands_a16_dispatch(
+        scratch: &mut Vec<Self>,
+        a: MatRef<'_, u16>,
+        b: MatRef<'_, Self>,
+        bias: Option<&[Self]>,
+        row_work: usize,
+        f: crate::kernel::BandFn<'_, Self>,
+    ) {
+        crate::kernel::matmul_bands_a16_f32(scratch, a, b, bias, row_work, f)
     }
     fn matmul_bands_dispatch(
         scratch: &mut Vec<Self>,

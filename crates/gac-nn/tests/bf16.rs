@@ -1059,3 +1059,68 @@ fn bf16_operands_give_the_bits_of_the_product_of_the_values_they_were_rounded_fr
         }
     }
 }
+
+#[test]
+fn scalar_head_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one() {
+    // The actor's head (one hidden layer, a scalar output, the input gradient in bands): with its
+    // products on AMX the hidden layer's d loss / d pre-activation is stored as bf16 bits and
+    // its column sums come from the f32 rows per block of rows. The products give the bits of
+    // the f32-stored run (the weight gradients, every band of d loss / d input), the hidden
+    // bias's gradient agrees to f32 rounding; 1 and 2 threads, a row count with a partial block.
+    use gac_nn::{Activation, Mlp};
+    let (rows, n_in, hidden) = (333, 72, 96);
+    let x = values(rows * n_in, 61);
+    let dy = values(rows, 62);
+    for threads in [1, 2] {
+        let run = |a16: bool| {
+            kernel::with_precision(Precision::Bf16, || {
+                kernel::with_bf16_operands(a16, || {
+                    kernel::with_threads(threads, || {
+                        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(63);
+                        let mut head = Mlp::<f32>::new(
+                            "head",
+                            &[n_in, hidden, 1],
+                            Activation::LeakyRelu(0.01),
+                            Activation::Tanh,
+                            &mut rng,
+                        );
+                        head.forward_train_borrowed(&x, rows);
+                        let dx: Vec<std::sync::atomic::AtomicU32> =
+                            (0..rows * n_in).map(|_| std::sync::atomic::AtomicU32::new(u32::MAX)).collect();
+                        head.backward_with_input_bands(&x, &dy, &|range, band| {
+                            for (r, row) in range.zip(band.chunks_exact(n_in)) {
+                                for (j, v) in row.iter().enumerate() {
+                                    dx[r * n_in + j].store(v.to_bits(), Ordering::Relaxed);
+                                }
+                            }
+                        });
+                        let mut grads = Vec::new();
+                        head.visit_params(&mut |p| grads.push(p.grad.clone()));
+                        (dx.iter().map(|v| v.load(Ordering::Relaxed)).collect::<Vec<u32>>(), grads)
+                    })
+                })
+            })
+        };
+        let ((dx16, g16), (dx32, g32)) = (run(true), run(false));
+        assert!(dx32.iter().all(|&v| v != u32::MAX), "every row of d loss / d input handed over");
+        assert!(
+            dx16 == dx32,
+            "d loss / d input: {} of {} differ",
+            dx16.iter().zip(&dx32).filter(|(a, b)| a != b).count(),
+            dx32.len()
+        );
+        // Parameters in order: 0.weight, 0.bias, 2.weight, 2.bias.
+        for (p, (a, b)) in g16.iter().zip(&g32).enumerate() {
+            if p == 1 {
+                let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                assert!(scale > 1e-3, "the hidden bias's gradient flowed");
+                assert!(a.iter().zip(b).all(|(u, v)| (u - v).abs() <= 1e-5 * scale), "hidden bias gradient");
+            } else {
+                assert!(
+                    a.iter().zip(b).all(|(u, v)| u.to_bits() == v.to_bits()),
+                    "parameter {p}: bits, {threads} threads"
+                );
+            }
+        }
+    }
+}
