@@ -188,3 +188,54 @@ fn training_pass_does_not_depend_on_the_thread_count() {
     assert_eq!(one.0, two.0, "predictions");
     assert_eq!(one.1, two.1, "gradients");
 }
+
+#[test]
+fn bf16_operands_change_only_the_bias_sums_and_do_not_depend_on_the_thread_count() {
+    // With the products on AMX (bf16 precision) the training backward stores the left operands
+    // that only products read as bf16 bits (the GRU's dgi and dgh, the head's hidden gradient),
+    // rounded as the packing would round them. Against the run that stores them in f32: every
+    // weight gradient has the same bits; the biases, whose sums now come per state or per block
+    // of rows, agree to f32 rounding (and differ somewhere, so the bf16 path ran); 1 and 2
+    // threads give the same bits.
+    use gac_nn::kernel::{self, Precision};
+    let (obs, dims, hidden, n_cos, n_states, rows) = (5, 3, 48, 16, 60, 2400);
+    let f = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
+    let states = f(test_values(n_states * obs, 11, -1.0, 1.0));
+    let row_state: Vec<usize> = (0..rows).map(|r| r * n_states / rows).collect();
+    let targets = f(test_values(rows * dims, 12, -0.9, 0.9));
+    let taus = f(test_values(rows * dims, 13, 0.0, 1.0));
+    let w = f(test_values(rows * dims, 14, -1.0, 1.0));
+    let run = |threads: usize, a16: bool| {
+        let mut actor = AiqnActor::<f32>::new(obs, dims, hidden, n_cos, &mut rng(3));
+        kernel::with_precision(Precision::Bf16, || {
+            kernel::with_bf16_operands(a16, || {
+                kernel::with_threads(threads, || {
+                    actor.train_forward(&states, n_states, &row_state, &targets, &taus);
+                    actor.train_backward(&w);
+                })
+            })
+        });
+        let mut grads = Vec::new();
+        actor.visit_params(&mut |p| grads.push((p.name.clone(), p.grad.clone())));
+        grads
+    };
+    let (f32_stored, two, one) = (run(2, false), run(2, true), run(1, true));
+    let bits = |g: &[(String, Vec<f32>)]| {
+        g.iter().map(|(_, v)| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()).collect::<Vec<_>>()
+    };
+    assert!(bits(&one) == bits(&two), "1 and 2 threads");
+    let mut differing_biases = 0;
+    for ((name, a), (_, b)) in two.iter().zip(&f32_stored) {
+        let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        assert!(scale > 0.0, "{name}: the gradient flowed");
+        if name.contains("bias") {
+            assert!(a.iter().zip(b).all(|(u, v)| (u - v).abs() <= 1e-5 * scale), "{name}: within f32 rounding");
+            differing_biases += a.iter().zip(b).any(|(u, v)| u.to_bits() != v.to_bits()) as usize;
+        } else {
+            assert!(a.iter().zip(b).all(|(u, v)| u.to_bits() == v.to_bits()), "{name}: the same bits");
+        }
+    }
+    if kernel::bf16_available() {
+        assert!(differing_biases > 0, "with AMX the bf16 operands must have been used");
+    }
+}
