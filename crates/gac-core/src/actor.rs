@@ -13,7 +13,9 @@
 //! depends on the state alone) are computed once per state and broadcast to that state's rows,
 //! instead of once per sample. `tests/actor_savings.rs` shows equality with the plain computation.
 
-use gac_nn::kernel::{matmul, matmul_a16, matmul_bias, matmul_tn_column_sums, MatMut, MatRef};
+use gac_nn::kernel::{
+    bf16_operands, matmul, matmul_a16, matmul_bias, matmul_tn_column_sums, store_bf16, MatMut, MatRef,
+};
 use gac_nn::par::{self, add_column_sums};
 use gac_nn::param::{Module, Param};
 use gac_nn::{
@@ -26,6 +28,10 @@ use crate::config::{ActorKind, GacConfig};
 const LEAKY: Activation = Activation::LEAKY;
 
 /// Grows `v` to at least `len` (never shrinks), then returns its first `len` elements.
+/// Rows per partial column sum of d loss / d t with bf16 operands: the AMX band products hand
+/// out whole blocks of 32 rows.
+const DT_SUM_ROWS: usize = 32;
+
 fn buf<T: Copy + Default>(v: &mut Vec<T>, len: usize) -> &mut [T] {
     if v.len() < len {
         v.resize(len, T::default());
@@ -205,6 +211,10 @@ struct AiqnTrain<T> {
     da: Vec<T>,
     dg: Vec<T>,
     dt: Vec<T>,
+    /// With bf16 operands: d loss / d t as bf16 bits (only the tau embedding's weight gradient
+    /// reads it) and its f32 column sums per 32 rows (the head's bands are whole 32-row blocks).
+    dt16: Vec<u16>,
+    dt_sums: Vec<T>,
     dh0: Vec<T>,
     dh1: Vec<T>,
     dstate_proj: Vec<T>,
@@ -522,25 +532,66 @@ impl<T: Scalar> AiqnActor<T> {
         to_step_major(dpred, rows, dims, da);
         // u = g * t: d loss / d u comes from the head band by band, each band turned into dg
         // and dt while it is in cache (du itself is never stored).
+        // dt in bf16 when the tau embedding's weight gradient runs on AMX and so do the head's
+        // bands (whole 32-row blocks, which the partial sums need).
+        let dt16_on = bf16_operands::<T>(&[(h, nc, m), (m, h, h)]);
         let dg = par::DisjointRows::new(buf(&mut tr.dg, m * h), h);
-        let dt = par::DisjointRows::new(buf(&mut tr.dt, m * h), h);
+        let dt = par::DisjointRows::new(if dt16_on { &mut [][..] } else { buf(&mut tr.dt, m * h) }, h);
+        let dt16 = par::DisjointRows::new(if dt16_on { buf(&mut tr.dt16, m * h) } else { &mut [][..] }, h);
+        let sum_len = if dt16_on { m.div_ceil(DT_SUM_ROWS) * h } else { 0 };
+        let dt_sums = par::DisjointRows::new(buf(&mut tr.dt_sums, sum_len), h);
         let t = &tr.t[..m * h];
         let hidden = HiddenRows::new(tr.gru_first.outputs(), &tr.row_state, &tr.gru_rest, h, dims - 1);
         self.head.backward_with_input_bands(&tr.u[..m * h], da, &|range, du| {
             // SAFETY: every band or part comes with rows of its own.
-            let (dg, dt) = unsafe { (dg.rows(range.clone()), dt.rows(range.clone())) };
-            let rows = dg.chunks_exact_mut(h).zip(dt.chunks_exact_mut(h)).zip(du.chunks_exact(h));
-            for (i, ((dg, dt), du)) in range.zip(rows) {
-                for (((dg, dt), &du), (&t, &gv)) in
-                    dg.iter_mut().zip(dt.iter_mut()).zip(du).zip(t[i * h..(i + 1) * h].iter().zip(hidden.row(i)))
+            let dg = unsafe { dg.rows(range.clone()) };
+            if !dt16_on {
+                // SAFETY: as above.
+                let dt = unsafe { dt.rows(range.clone()) };
+                let rows = dg.chunks_exact_mut(h).zip(dt.chunks_exact_mut(h)).zip(du.chunks_exact(h));
+                for (i, ((dg, dt), du)) in range.zip(rows) {
+                    for (((dg, dt), &du), (&t, &gv)) in
+                        dg.iter_mut().zip(dt.iter_mut()).zip(du).zip(t[i * h..(i + 1) * h].iter().zip(hidden.row(i)))
+                    {
+                        *dg = du * t;
+                        *dt = du * gv;
+                    }
+                }
+                return;
+            }
+            assert!(
+                range.start % DT_SUM_ROWS == 0 && (range.end % DT_SUM_ROWS == 0 || range.end == m),
+                "AIQN backward: a band of rows {range:?} splits a block of the dt sums"
+            );
+            let blocks = range.start / DT_SUM_ROWS..range.end.div_ceil(DT_SUM_ROWS);
+            // SAFETY: as above; the band's blocks are its own (checked just above).
+            let (dt16, sums) = unsafe { (dt16.rows(range.clone()), dt_sums.rows(blocks.clone())) };
+            sums.fill(T::zero());
+            let mut row = vec![T::zero(); h];
+            let rows = dg.chunks_exact_mut(h).zip(dt16.chunks_exact_mut(h)).zip(du.chunks_exact(h));
+            for (i, ((dg, dt16), du)) in range.zip(rows) {
+                let sum = &mut sums[(i / DT_SUM_ROWS - blocks.start) * h..][..h];
+                for ((((dg, dt), &du), (&t, &gv)), acc) in dg
+                    .iter_mut()
+                    .zip(row.iter_mut())
+                    .zip(du)
+                    .zip(t[i * h..(i + 1) * h].iter().zip(hidden.row(i)))
+                    .zip(sum.iter_mut())
                 {
                     *dg = du * t;
                     *dt = du * gv;
+                    *acc += *dt;
                 }
+                store_bf16(&row, dt16);
             }
         });
-        let (dg, dt) = (&tr.dg[..m * h], &tr.dt[..m * h]);
-        self.tau_emb.backward_from(&tr.cos_tau[..m * nc], dt, m, None, false);
+        let dg = &tr.dg[..m * h];
+        if dt16_on {
+            let (dt16, sums) = (&tr.dt16[..m * h], &tr.dt_sums[..sum_len]);
+            self.tau_emb.backward_weights_a16(&tr.cos_tau[..m * nc], dt16, sums, m);
+        } else {
+            self.tau_emb.backward_from(&tr.cos_tau[..m * nc], &tr.dt[..m * h], m, None, false);
+        }
         // The recurrent steps 1..D, then the per-state first step.
         let rest = dims - 1;
         let dh1 = buf(&mut tr.dh1, n_states * h);

@@ -169,16 +169,21 @@ impl<T: Scalar> Linear<T> {
         f: BandFn<'_, T>,
     ) {
         let (i, o) = (self.in_features, self.out_features);
+        self.backward_weights_a16(x, dy, dy_sums, rows);
+        let dy = MatRef::row_major(&dy[..rows * o], rows, o);
+        matmul_bands_a16(scratch, dy, MatRef::row_major(&self.weight.value, o, i), None, 4 * i, f);
+    }
+
+    /// The weight and bias gradients of [`Linear::backward_from`] (no dx) with `dy` as bf16
+    /// bits and its column sums from the producer, as in [`Linear::backward_from_bands_a16`].
+    #[track_caller]
+    pub fn backward_weights_a16(&mut self, x: &[T], dy: &[u16], dy_sums: &[T], rows: usize) {
+        let (i, o) = (self.in_features, self.out_features);
         assert!(dy.len() >= rows * o && x.len() >= rows * i, "Linear {}: backward buffers too small", self.weight.name);
         let dy = MatRef::row_major(&dy[..rows * o], rows, o);
-        matmul_a16(
-            MatMut::row_major(&mut self.weight.grad, o, i),
-            dy.t(),
-            MatRef::row_major(&x[..rows * i], rows, i),
-            true,
-        );
+        let x = MatRef::row_major(&x[..rows * i], rows, i);
+        matmul_a16(MatMut::row_major(&mut self.weight.grad, o, i), dy.t(), x, true);
         crate::par::add_column_sums(&mut self.bias.grad, dy_sums);
-        matmul_bands_a16(scratch, dy, MatRef::row_major(&self.weight.value, o, i), None, 4 * i, f);
     }
 
     /// The output of the last [`Linear::forward`].
