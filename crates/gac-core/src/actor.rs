@@ -14,7 +14,7 @@
 //! instead of once per sample. `tests/actor_savings.rs` shows equality with the plain computation.
 
 use gac_nn::kernel::{
-    bf16_operands, matmul, matmul_a16, matmul_bias, matmul_tn_column_sums, store_bf16, MatMut, MatRef,
+    bf16_operands, matmul, matmul_a16, matmul_bands_a16, matmul_bias, matmul_tn_column_sums, store_bf16, MatMut, MatRef,
 };
 use gac_nn::par::{self, add_column_sums};
 use gac_nn::param::{Module, Param};
@@ -28,9 +28,19 @@ use crate::config::{ActorKind, GacConfig};
 const LEAKY: Activation = Activation::LEAKY;
 
 /// Grows `v` to at least `len` (never shrinks), then returns its first `len` elements.
-/// Rows per partial column sum of d loss / d t with bf16 operands: the AMX band products hand
-/// out whole blocks of 32 rows.
-const DT_SUM_ROWS: usize = 32;
+/// Rows per partial column sum of a gradient stored in bf16 from a band product's callback
+/// (d loss / d t, dp): the AMX band products hand out whole blocks of 32 rows.
+const BLOCK_SUM_ROWS: usize = 32;
+
+/// The blocks of [`BLOCK_SUM_ROWS`] rows of a band of `rows` rows; panics if the band splits one
+/// (its partial sums would then be another band's too).
+fn block_range(band: &std::ops::Range<usize>, rows: usize) -> std::ops::Range<usize> {
+    assert!(
+        band.start.is_multiple_of(BLOCK_SUM_ROWS) && (band.end.is_multiple_of(BLOCK_SUM_ROWS) || band.end == rows),
+        "AIQN backward: a band of rows {band:?} splits a block of the partial sums"
+    );
+    band.start / BLOCK_SUM_ROWS..band.end.div_ceil(BLOCK_SUM_ROWS)
+}
 
 fn buf<T: Copy + Default>(v: &mut Vec<T>, len: usize) -> &mut [T] {
     if v.len() < len {
@@ -215,6 +225,9 @@ struct AiqnTrain<T> {
     /// reads it) and its f32 column sums per 32 rows (the head's bands are whole 32-row blocks).
     dt16: Vec<u16>,
     dt_sums: Vec<T>,
+    /// Likewise d loss / d p (the previous-action embedding), through its activation.
+    dp16: Vec<u16>,
+    dp_sums: Vec<T>,
     dh0: Vec<T>,
     dh1: Vec<T>,
     dstate_proj: Vec<T>,
@@ -538,7 +551,7 @@ impl<T: Scalar> AiqnActor<T> {
         let dg = par::DisjointRows::new(buf(&mut tr.dg, m * h), h);
         let dt = par::DisjointRows::new(if dt16_on { &mut [][..] } else { buf(&mut tr.dt, m * h) }, h);
         let dt16 = par::DisjointRows::new(if dt16_on { buf(&mut tr.dt16, m * h) } else { &mut [][..] }, h);
-        let sum_len = if dt16_on { m.div_ceil(DT_SUM_ROWS) * h } else { 0 };
+        let sum_len = if dt16_on { m.div_ceil(BLOCK_SUM_ROWS) * h } else { 0 };
         let dt_sums = par::DisjointRows::new(buf(&mut tr.dt_sums, sum_len), h);
         let t = &tr.t[..m * h];
         let hidden = HiddenRows::new(tr.gru_first.outputs(), &tr.row_state, &tr.gru_rest, h, dims - 1);
@@ -559,18 +572,14 @@ impl<T: Scalar> AiqnActor<T> {
                 }
                 return;
             }
-            assert!(
-                range.start % DT_SUM_ROWS == 0 && (range.end % DT_SUM_ROWS == 0 || range.end == m),
-                "AIQN backward: a band of rows {range:?} splits a block of the dt sums"
-            );
-            let blocks = range.start / DT_SUM_ROWS..range.end.div_ceil(DT_SUM_ROWS);
+            let blocks = block_range(&range, m);
             // SAFETY: as above; the band's blocks are its own (checked just above).
             let (dt16, sums) = unsafe { (dt16.rows(range.clone()), dt_sums.rows(blocks.clone())) };
             sums.fill(T::zero());
             let mut row = vec![T::zero(); h];
             let rows = dg.chunks_exact_mut(h).zip(dt16.chunks_exact_mut(h)).zip(du.chunks_exact(h));
             for (i, ((dg, dt16), du)) in range.zip(rows) {
-                let sum = &mut sums[(i / DT_SUM_ROWS - blocks.start) * h..][..h];
+                let sum = &mut sums[(i / BLOCK_SUM_ROWS - blocks.start) * h..][..h];
                 for ((((dg, dt), &du), (&t, &gv)), acc) in dg
                     .iter_mut()
                     .zip(row.iter_mut())
@@ -608,23 +617,55 @@ impl<T: Scalar> AiqnActor<T> {
             add_into(&mut dstate_proj[..groups * g], tr.gru_rest.shared_grad());
             // Previous-action block of W_ih, b_ih, and the previous-action embedding.
             let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);
-            let p = MatRef::row_major(&tr.p[..rest * rows * h], rest * rows, h);
-            let dp = buf(&mut tr.dp, rest * rows * h);
+            let n = rest * rows;
+            let p = MatRef::row_major(&tr.p[..n * h], n, h);
             let w_prev = MatRef::row_major(&self.gru.weight_ih.value, g, 2 * h).cols_range(h, h);
+            let cos_prev = &tr.cos_prev[..n * nc];
             if let Some(dgi) = tr.gru_rest.projection_grad_bf16() {
                 // dgi in bf16 (only bf16 products read it); its column sums, b_ih's share, are
                 // those of the shared projection's gradient, summed per state from f32 rows.
-                let dgi = MatRef::row_major(dgi, rest * rows, g);
+                let dgi = MatRef::row_major(dgi, n, g);
                 matmul_a16(w_prev_grad, dgi.t(), p, true);
                 add_column_sums(&mut self.gru.bias_ih.grad, tr.gru_rest.shared_grad());
-                matmul_a16(MatMut::row_major(dp, rest * rows, h), dgi, w_prev, false);
+                if bf16_operands::<T>(&[(h, nc, n)]) {
+                    // dp band by band (AMX bands: whole 32-row blocks), through the activation's
+                    // backward into bf16 with its column sums: only the embedding's weight
+                    // gradient reads it.
+                    let dp16 = par::DisjointRows::new(buf(&mut tr.dp16, n * h), h);
+                    let sums = par::DisjointRows::new(buf(&mut tr.dp_sums, n.div_ceil(BLOCK_SUM_ROWS) * h), h);
+                    let pv = &tr.p[..n * h];
+                    matmul_bands_a16(&mut tr.dp, dgi, w_prev, None, 4 * h, &|range, band| {
+                        let blocks = block_range(&range, n);
+                        // SAFETY: every band comes with rows of its own, and so (checked by
+                        // block_range) with blocks of its own.
+                        let (dp16, sums) = unsafe { (dp16.rows(range.clone()), sums.rows(blocks.clone())) };
+                        sums.fill(T::zero());
+                        let mut row = vec![T::zero(); h];
+                        for ((i, dp16), band) in range.zip(dp16.chunks_exact_mut(h)).zip(band.chunks_exact(h)) {
+                            let sum = &mut sums[(i / BLOCK_SUM_ROWS - blocks.start) * h..][..h];
+                            for (((d, &y), &g), acc) in row.iter_mut().zip(&pv[i * h..(i + 1) * h]).zip(band).zip(sum) {
+                                *d = LEAKY.grad_of(y, g);
+                                *acc += *d;
+                            }
+                            store_bf16(&row, dp16);
+                        }
+                    });
+                    let (dp16, sums) = (&tr.dp16[..n * h], &tr.dp_sums[..n.div_ceil(BLOCK_SUM_ROWS) * h]);
+                    self.prev_emb.backward_weights_a16(cos_prev, dp16, sums, n);
+                } else {
+                    let dp = buf(&mut tr.dp, n * h);
+                    matmul_a16(MatMut::row_major(dp, n, h), dgi, w_prev, false);
+                    LEAKY.backward_in_place(&tr.p[..n * h], dp);
+                    self.prev_emb.backward_from(cos_prev, dp, n, None, false);
+                }
             } else {
                 let dgi = tr.gru_rest.projection_grad();
-                matmul_tn_column_sums(w_prev_grad, dgi, rest * rows, p, true, &mut self.gru.bias_ih.grad);
-                matmul(MatMut::row_major(dp, rest * rows, h), MatRef::row_major(dgi, rest * rows, g), w_prev, false);
+                matmul_tn_column_sums(w_prev_grad, dgi, n, p, true, &mut self.gru.bias_ih.grad);
+                let dp = buf(&mut tr.dp, n * h);
+                matmul(MatMut::row_major(dp, n, h), MatRef::row_major(dgi, n, g), w_prev, false);
+                LEAKY.backward_in_place(&tr.p[..n * h], dp);
+                self.prev_emb.backward_from(cos_prev, dp, n, None, false);
             }
-            LEAKY.backward_in_place(&tr.p[..rest * rows * h], dp);
-            self.prev_emb.backward_from(&tr.cos_prev[..rest * rows * nc], dp, rest * rows, None, false);
         }
         self.gru.backward_projected_with(&mut tr.gru_first, dh1, None);
         let dgi0 = tr.gru_first.projection_grad();
