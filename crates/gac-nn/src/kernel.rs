@@ -22,6 +22,10 @@
 //! activation on each row while it is in L1), [`matmul_bands`] (the product handed over band by
 //! band, never stored whole) and [`matmul_tn_column_sums`] (a weight gradient with its bias
 //! gradient).
+//!
+//! bf16 operands: where every product that reads an operand runs on AMX ([`bf16_operands`]), its
+//! producer may store it as bf16 bits ([`store_bf16`], the packing's rounding) and the products
+//! take it as such ([`matmul_a16`], [`matmul_bands_a16`]): the same product bits, half the bytes.
 
 use std::sync::atomic::{AtomicBool, AtomicU8, AtomicUsize, Ordering};
 
