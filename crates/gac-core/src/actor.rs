@@ -29,11 +29,11 @@ const LEAKY: Activation = Activation::LEAKY;
 
 /// Grows `v` to at least `len` (never shrinks), then returns its first `len` elements.
 /// Rows per partial column sum of a gradient stored in bf16 from a band product's callback
-/// (d loss / d t, dp): the AMX band products hand out whole blocks of 32 rows.
-const BLOCK_SUM_ROWS: usize = 32;
+/// (d loss / d t, dp): the band products hand out whole blocks of `BAND_ROWS`.
+const BLOCK_SUM_ROWS: usize = gac_nn::kernel::BAND_ROWS;
 
 /// The blocks of [`BLOCK_SUM_ROWS`] rows of a band of `rows` rows; panics if the band splits one
-/// (its partial sums would then be another band's too).
+/// (which `kernel::matmul_bands` promises not to: the sums would then be another band's too).
 fn block_range(band: &std::ops::Range<usize>, rows: usize) -> std::ops::Range<usize> {
     assert!(
         band.start.is_multiple_of(BLOCK_SUM_ROWS) && (band.end.is_multiple_of(BLOCK_SUM_ROWS) || band.end == rows),
@@ -545,9 +545,8 @@ impl<T: Scalar> AiqnActor<T> {
         to_step_major(dpred, rows, dims, da);
         // u = g * t: d loss / d u comes from the head band by band, each band turned into dg
         // and dt while it is in cache (du itself is never stored).
-        // dt in bf16 when the tau embedding's weight gradient runs on AMX and so do the head's
-        // bands (whole 32-row blocks, which the partial sums need).
-        let dt16_on = bf16_operands::<T>(&[(h, nc, m), (m, h, h)]);
+        // dt in bf16 when the tau embedding's weight gradient, its one reader, runs on AMX.
+        let dt16_on = bf16_operands::<T>(&[(h, nc, m)]);
         let dg = par::DisjointRows::new(buf(&mut tr.dg, m * h), h);
         let dt = par::DisjointRows::new(if dt16_on { &mut [][..] } else { buf(&mut tr.dt, m * h) }, h);
         let dt16 = par::DisjointRows::new(if dt16_on { buf(&mut tr.dt16, m * h) } else { &mut [][..] }, h);
@@ -628,9 +627,8 @@ impl<T: Scalar> AiqnActor<T> {
                 matmul_a16(w_prev_grad, dgi.t(), p, true);
                 add_column_sums(&mut self.gru.bias_ih.grad, tr.gru_rest.shared_grad());
                 if bf16_operands::<T>(&[(h, nc, n)]) {
-                    // dp band by band (AMX bands: whole 32-row blocks), through the activation's
-                    // backward into bf16 with its column sums: only the embedding's weight
-                    // gradient reads it.
+                    // dp band by band, through the activation's backward into bf16 with its
+                    // column sums per block: only the embedding's weight gradient reads it.
                     let dp16 = par::DisjointRows::new(buf(&mut tr.dp16, n * h), h);
                     let sums = par::DisjointRows::new(buf(&mut tr.dp_sums, n.div_ceil(BLOCK_SUM_ROWS) * h), h);
                     let pv = &tr.p[..n * h];

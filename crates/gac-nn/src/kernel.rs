@@ -838,6 +838,9 @@ unsafe fn short_k_vectors<const V: usize>(x: &[f32], bt: &[f32], bias: &[f32], y
     }
 }
 
+/// The row unit of [`matmul_bands`]' bands: the AMX kernel's row blocks.
+pub const BAND_ROWS: usize = 32;
+
 /// The consumer of [`matmul_bands`]: `f(rows, c_rows)`.
 pub type BandFn<'a, T> = &'a (dyn Fn(std::ops::Range<usize>, &[T]) + Sync);
 
@@ -847,7 +850,9 @@ pub type BandFn<'a, T> = &'a (dyn Fn(std::ops::Range<usize>, &[T]) + Sync);
 /// cache. On the AMX path the product is never stored whole: each worker computes a band of 32
 /// rows or more into a buffer of its own, then calls `f` on it (BENCHMARKS.md, session 6).
 /// Elsewhere the product goes into `scratch` (grown to `m * n`) and `f` runs on parts of it,
-/// split as [`crate::par::parts`] splits `m` rows of `row_work`. The bits of `c_rows` are those
+/// split as [`crate::par::parts`] splits the blocks of [`BAND_ROWS`] rows. Either way every band
+/// starts at a multiple of [`BAND_ROWS`] and ends at one or at `m`, so a consumer may keep
+/// per-block partial results (the bf16 producers' column sums). The bits of `c_rows` are those
 /// of [`matmul_bias`] (or of [`matmul`] without a bias) on the same thread count.
 ///
 /// Bands may run on several threads at once and in any order: `f` must write only outputs of
@@ -939,8 +944,10 @@ pub(crate) fn matmul_bands_by_parts<T: Scalar>(
         None => matmul(c, a, b, false),
     }
     let c = &scratch[..m * n];
-    let parts = crate::par::parts(m, row_work);
-    crate::par::run((0..parts).map(|i| crate::par::part_rows(m, parts, i)), |r| {
+    let blocks = m.div_ceil(BAND_ROWS);
+    let parts = crate::par::parts(blocks, BAND_ROWS * row_work);
+    crate::par::run((0..parts).map(|i| crate::par::part_rows(blocks, parts, i)), |b| {
+        let r = b.start * BAND_ROWS..(b.end * BAND_ROWS).min(m);
         f(r.clone(), &c[r.start * n..r.end * n])
     });
 }

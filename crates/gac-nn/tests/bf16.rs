@@ -558,7 +558,8 @@ fn band_products_hand_over_every_row_once_with_the_bits_of_the_stored_product() 
     // matmul_bands never stores the product whole on AMX: each worker hands its bands of rows to
     // the callback. Every row must arrive exactly once, with the bits matmul_bias (or matmul)
     // gives: edges in m and n, chunked k, a transposed b, 1 and 2 threads, with and without a
-    // bias, in bf16 and in f32 (the stored product, then parts).
+    // bias, in bf16 and in f32 (the stored product, then parts). Bands are whole blocks of
+    // BAND_ROWS rows on both paths.
     kernel::set_bf16_parallel_threshold(0);
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     for (m, n, k, tb) in
@@ -579,6 +580,11 @@ fn band_products_hand_over_every_row_once_with_the_bits_of_the_stored_product() 
                             let bias = with_bias.then_some(&bias[..]);
                             kernel::matmul_bands(&mut scratch, case.a(), case.b(), bias, n, &|range, band| {
                                 assert_eq!(band.len(), range.len() * n, "{what}: band of {range:?}");
+                                let unit = kernel::BAND_ROWS;
+                                assert!(
+                                    range.start % unit == 0 && (range.end % unit == 0 || range.end == m),
+                                    "{what}: band {range:?} splits a block of {unit} rows"
+                                );
                                 for (i, r) in range.enumerate() {
                                     let mut slot = rows[r].lock().unwrap();
                                     assert!(slot.is_none(), "{what}: row {r} handed over twice");
