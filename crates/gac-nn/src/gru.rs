@@ -113,6 +113,18 @@ impl<T: Scalar> GruCache<T> {
         self.a16.then(|| &self.dgi16[..self.steps * self.rows * 3 * self.hidden])
     }
 
+    /// `dh += dgh_t W_hh` for step `t` of the backward, from dgh's bf16 bits where it stored them.
+    fn add_dgh_w_hh(&mut self, t: usize, w_hh: MatRef<'_, T>) {
+        let (rows, hd) = (self.rows, self.hidden);
+        let rg = t * rows * 3 * hd..(t + 1) * rows * 3 * hd;
+        let dh = MatMut::row_major(&mut self.dh[..rows * hd], rows, hd);
+        if self.a16 {
+            matmul_a16(dh, MatRef::row_major(&self.dgh16[rg], rows, 3 * hd), w_hh, true);
+        } else {
+            matmul(dh, MatRef::row_major(&self.dgh[rg], rows, 3 * hd), w_hh, true);
+        }
+    }
+
     /// The number of groups of the last grouped run: one more than its largest row group.
     pub fn groups(&self) -> usize {
         self.groups
@@ -636,13 +648,7 @@ impl<T: Scalar> Gru<T> {
             }
             let needs_carry = t > 0 || (dh0.is_some() && !c.h0_zero && !h0_groups);
             if needs_carry {
-                let dh = MatMut::row_major(&mut c.dh[..bh], rows, hd);
-                let w_hh = MatRef::row_major(&self.weight_hh.value, g, hd);
-                if a16 {
-                    matmul_a16(dh, MatRef::row_major(&c.dgh16[go..go + rows * g], rows, g), w_hh, true);
-                } else {
-                    matmul(dh, MatRef::row_major(&c.dgh[go..go + rows * g], rows, g), w_hh, true);
-                }
+                c.add_dgh_w_hh(t, MatRef::row_major(&self.weight_hh.value, g, hd));
             }
         }
         let w_hh = MatRef::row_major(&self.weight_hh.value, g, hd);
@@ -658,12 +664,7 @@ impl<T: Scalar> Gru<T> {
             } else {
                 if c.h0_zero {
                     // h0 = 0 is not an input then, but its gradient is still well defined.
-                    let dh = MatMut::row_major(&mut c.dh[..bh], rows, hd);
-                    if a16 {
-                        matmul_a16(dh, MatRef::row_major(&c.dgh16[..rows * g], rows, g), w_hh, true);
-                    } else {
-                        matmul(dh, MatRef::row_major(&c.dgh[..rows * g], rows, g), w_hh, true);
-                    }
+                    c.add_dgh_w_hh(0, w_hh);
                 }
                 dh0[..bh].copy_from_slice(&c.dh[..bh]);
             }

@@ -193,8 +193,7 @@ impl<T: Scalar> Mlp<T> {
         let blocks = rows.div_ceil(SUM_ROWS);
         ensure_len(&mut self.grad16, rows * i);
         ensure_len(&mut self.grad_sums, blocks * i);
-        self.activation(last).backward_in_place(&self.acts[last][..rows], &mut self.grad_a[..rows]);
-        self.layers[last].backward_from(&self.acts[0][..rows * i], &self.grad_a[..rows], rows, None, false);
+        self.scalar_output_backward(last, rows);
         let (w, y, g) = (&self.layers[last].weight.value[..i], &self.acts[0][..rows * i], &self.grad_a[..rows]);
         let act = self.activation(0);
         let out = DisjointRows::new(&mut self.grad16[..rows * i], i);
@@ -218,6 +217,14 @@ impl<T: Scalar> Mlp<T> {
                 }
             })
         });
+    }
+
+    /// The scalar head's output layer (`last`, `grad_a` holding d loss / d y): its activation's
+    /// backward in place and its own gradients.
+    fn scalar_output_backward(&mut self, last: usize, rows: usize) {
+        let i = self.layers[last].in_features;
+        self.activation(last).backward_in_place(&self.acts[last][..rows], &mut self.grad_a[..rows]);
+        self.layers[last].backward_from(&self.acts[last - 1][..rows * i], &self.grad_a[..rows], rows, None, false);
     }
 
     fn backward_impl(&mut self, x: &[T], dy: &[T], dx: Option<&mut [T]>, dx_bands: Option<BandFn<'_, T>>) {
@@ -251,8 +258,7 @@ impl<T: Scalar> Mlp<T> {
         if fused {
             let last = plain;
             let i = self.layers[last].in_features;
-            self.activation(last).backward_in_place(&self.acts[last][..rows], &mut self.grad_a[..rows]);
-            self.layers[last].backward_from(&self.acts[last - 1][..rows * i], &self.grad_a[..rows], rows, None, false);
+            self.scalar_output_backward(last, rows);
             let (w, y, g) =
                 (&self.layers[last].weight.value[..i], &self.acts[last - 1][..rows * i], &self.grad_a[..rows]);
             let act = self.activation(last - 1);
