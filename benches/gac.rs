@@ -81,19 +81,21 @@ fn sampling(c: &mut Criterion) {
         let taus: Vec<f32> = (0..4096 * k * ACT).map(|_| rng.random()).collect();
         let mut out = vec![0.0f32; 4096 * k * ACT];
         // As the sampler runs it: blocks of `sampler_block` states, one task each, single-threaded
-        // products inside a task.
+        // products inside a task, and the weights packed once per call per thread (a frozen
+        // scope, as `Sampler::evaluate` makes one per call).
         let block = cfg.sampler_block;
         let mut scratch: Vec<SampleScratch<f32>> = (0..4096 / block).map(|_| SampleScratch::default()).collect();
         let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap();
         group.throughput(Throughput::Elements((4096 * k) as u64));
         group.bench_function(format!("aiqn_{preset}_4096x{k}"), |b| {
             b.iter(|| {
+                let frozen = gac::nn::kernel::FrozenWeights::new();
                 pool.install(|| {
                     scratch.par_iter_mut().zip(out.par_chunks_mut(block * k * ACT)).enumerate().for_each(
                         |(i, (sc, out))| {
                             let s = &states[i * block * OBS..(i + 1) * block * OBS];
                             let tau = &taus[i * block * k * ACT..(i + 1) * block * k * ACT];
-                            gac::nn::kernel::with_threads(1, || actor.sample(sc, s, block, k, tau, out));
+                            gac::nn::kernel::with_threads(1, || frozen.run(|| actor.sample(sc, s, block, k, tau, out)));
                         },
                     )
                 })
