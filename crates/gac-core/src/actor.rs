@@ -163,6 +163,16 @@ pub struct SampleScratch<T> {
     iqn_out: Vec<T>,
 }
 
+/// What sampling computes from an actor's weights alone ([`Actor::sample_constants`]): valid for
+/// that actor while its weights stay unchanged.
+#[derive(Clone, Debug, Default)]
+pub struct SampleConstants<T> {
+    /// AIQN: the previous-action term of the first recurrent step (empty for IQN).
+    c0: Vec<T>,
+    /// The address of the actor's GRU input weight, to catch constants of another actor.
+    owner: usize,
+}
+
 /// The autoregressive implicit quantile network of `../shared/REFERENCE.md`.
 #[derive(Clone, Debug)]
 pub struct AiqnActor<T> {
@@ -276,19 +286,9 @@ impl<T: Scalar> AiqnActor<T> {
             .cols_range(self.hidden, self.hidden)
     }
 
-    /// Per-state work shared by all of a state's samples: the state embedding `s`, its share of
-    /// the GRU input projection plus `b_ih`, and the previous-action term of step 0 (`c0`).
-    #[allow(clippy::too_many_arguments)]
-    fn per_state(
-        &self,
-        states: &[T],
-        n: usize,
-        s: &mut Vec<T>,
-        proj: &mut Vec<T>,
-        cos0: &mut Vec<T>,
-        p0: &mut Vec<T>,
-        c0: &mut Vec<T>,
-    ) {
+    /// Per-state work shared by all of a state's samples: the state embedding `s` and its share
+    /// of the GRU input projection plus `b_ih`.
+    fn per_state(&self, states: &[T], n: usize, s: &mut Vec<T>, proj: &mut Vec<T>) {
         let (h, g) = (self.hidden, 3 * self.hidden);
         let s = buf(s, n * h);
         self.state_emb.forward_into(states, n, s);
@@ -300,7 +300,12 @@ impl<T: Scalar> AiqnActor<T> {
             self.w_state().t(),
             &self.gru.bias_ih.value,
         );
-        // The first coordinate's previous action is 0.
+    }
+
+    /// The previous-action term of step 0, which depends on the weights alone: the first
+    /// coordinate's previous action is 0, so `c0 = W_prev p0` with `p0 = leaky(prev_emb(cos0))`.
+    fn step0_term(&self, cos0: &mut Vec<T>, p0: &mut Vec<T>, c0: &mut Vec<T>) {
+        let (h, g) = (self.hidden, 3 * self.hidden);
         let cos0 = buf(cos0, self.n_cos);
         self.cos.forward_into(&[self.prev_input(T::zero())], cos0);
         let p0 = buf(p0, h);
@@ -310,6 +315,15 @@ impl<T: Scalar> AiqnActor<T> {
         // p0 W_prev^T the product walks W_ih down its columns, 800 values apart).
         let c0 = buf(c0, g);
         matmul(MatMut::row_major(c0, g, 1), self.w_prev(), MatRef::row_major(p0, h, 1), false);
+    }
+
+    /// What sampling computes from the weights alone, for many calls on these weights while they
+    /// stay unchanged (the sampler makes it once per evaluation, not once per block: it reads
+    /// the f32 W_ih, 1.9 MB, from memory).
+    pub fn sample_constants(&self, out: &mut SampleConstants<T>) {
+        let (mut cos0, mut p0) = (Vec::new(), Vec::new());
+        self.step0_term(&mut cos0, &mut p0, &mut out.c0);
+        out.owner = self.gru.weight_ih.value.as_ptr() as usize;
     }
 
     /// Samples `per_state` actions for each of `n_states` states (`[n_states, obs]`), with taus
@@ -323,7 +337,7 @@ impl<T: Scalar> AiqnActor<T> {
         taus: &[T],
         out: &mut [T],
     ) {
-        self.prepare_states(scratch, states, n_states);
+        self.prepare_states(scratch, states, n_states, None);
         self.sample_prepared(scratch, n_states, per_state, taus, out);
     }
 
@@ -340,19 +354,54 @@ impl<T: Scalar> AiqnActor<T> {
         (taus_a, out_a): (&[T], &mut [T]),
         (taus_b, out_b): (&[T], &mut [T]),
     ) {
-        self.prepare_states(scratch, states, n_states);
+        self.sample_twice_with(None, scratch, states, n_states, per_state, (taus_a, out_a), (taus_b, out_b))
+    }
+
+    /// [`AiqnActor::sample_twice`] with the weights' part made beforehand
+    /// ([`AiqnActor::sample_constants`] of this actor, its weights unchanged since); the same bits.
+    #[allow(clippy::too_many_arguments)]
+    pub fn sample_twice_with(
+        &self,
+        constants: Option<&SampleConstants<T>>,
+        scratch: &mut SampleScratch<T>,
+        states: &[T],
+        n_states: usize,
+        per_state: usize,
+        (taus_a, out_a): (&[T], &mut [T]),
+        (taus_b, out_b): (&[T], &mut [T]),
+    ) {
+        self.prepare_states(scratch, states, n_states, constants);
         self.sample_prepared(scratch, n_states, per_state, taus_a, out_a);
         self.sample_prepared(scratch, n_states, per_state, taus_b, out_b);
     }
 
     /// The per-state part of sampling, into the scratch: the state's projection and h1, the
     /// output of the first recurrent step (its previous action is the constant 0).
-    fn prepare_states(&self, sc: &mut SampleScratch<T>, states: &[T], n_states: usize) {
+    fn prepare_states(
+        &self,
+        sc: &mut SampleScratch<T>,
+        states: &[T],
+        n_states: usize,
+        constants: Option<&SampleConstants<T>>,
+    ) {
         let (h, g) = (self.hidden, 3 * self.hidden);
-        self.per_state(states, n_states, &mut sc.s, &mut sc.state_proj, &mut sc.cos0, &mut sc.p0, &mut sc.c0);
+        self.per_state(states, n_states, &mut sc.s, &mut sc.state_proj);
+        let c0 = match constants {
+            Some(k) => {
+                assert!(
+                    k.owner == self.gru.weight_ih.value.as_ptr() as usize && k.c0.len() == g,
+                    "AIQN sample: constants made by another actor"
+                );
+                &k.c0[..g]
+            }
+            None => {
+                self.step0_term(&mut sc.cos0, &mut sc.p0, &mut sc.c0);
+                &sc.c0[..g]
+            }
+        };
         let first = sc.gru_first.projection_mut(1, n_states, h);
         for (row, proj) in first.chunks_exact_mut(g).zip(sc.state_proj.chunks_exact(g)) {
-            for ((x, &p), &c) in row.iter_mut().zip(proj).zip(&sc.c0[..g]) {
+            for ((x, &p), &c) in row.iter_mut().zip(proj).zip(c0) {
                 *x = p + c;
             }
         }
@@ -450,7 +499,8 @@ impl<T: Scalar> AiqnActor<T> {
         tr.row_state.clear();
         tr.row_state.extend_from_slice(row_state);
         buf(&mut tr.states, n_states * self.obs_dim).copy_from_slice(&states[..n_states * self.obs_dim]);
-        self.per_state(states, n_states, &mut tr.s, &mut tr.state_proj, &mut tr.ones, &mut tr.p0, &mut tr.c0);
+        self.per_state(states, n_states, &mut tr.s, &mut tr.state_proj);
+        self.step0_term(&mut tr.ones, &mut tr.p0, &mut tr.c0);
         // Step 0 once per state.
         let first = tr.gru_first.projection_mut(1, n_states, h);
         for (row, proj) in first.chunks_exact_mut(g).zip(tr.state_proj.chunks_exact(g)) {
@@ -1000,6 +1050,14 @@ impl<T: Scalar> Actor<T> {
         }
     }
 
+    /// What sampling computes from the weights alone, once for many calls of
+    /// [`Actor::sample_twice_with`] while the weights stay unchanged (AIQN only; IQN has none).
+    pub fn sample_constants(&self, out: &mut SampleConstants<T>) {
+        if let Actor::Aiqn(actor) = self {
+            actor.sample_constants(out);
+        }
+    }
+
     /// Two independent sets of samples at the same states; see [`AiqnActor::sample_twice`].
     #[allow(clippy::too_many_arguments)]
     pub fn sample_twice(
@@ -1011,8 +1069,24 @@ impl<T: Scalar> Actor<T> {
         a: (&[T], &mut [T]),
         b: (&[T], &mut [T]),
     ) {
+        self.sample_twice_with(None, scratch, states, n_states, per_state, a, b)
+    }
+
+    /// [`Actor::sample_twice`] with [`Actor::sample_constants`] of this actor made beforehand;
+    /// the same bits.
+    #[allow(clippy::too_many_arguments)]
+    pub fn sample_twice_with(
+        &self,
+        constants: Option<&SampleConstants<T>>,
+        scratch: &mut SampleScratch<T>,
+        states: &[T],
+        n_states: usize,
+        per_state: usize,
+        a: (&[T], &mut [T]),
+        b: (&[T], &mut [T]),
+    ) {
         match self {
-            Actor::Aiqn(actor) => actor.sample_twice(scratch, states, n_states, per_state, a, b),
+            Actor::Aiqn(actor) => actor.sample_twice_with(constants, scratch, states, n_states, per_state, a, b),
             Actor::Iqn(actor) => {
                 actor.sample(scratch, states, n_states, per_state, a.0, a.1);
                 actor.sample(scratch, states, n_states, per_state, b.0, b.1);

@@ -11,7 +11,7 @@ use gac_nn::{kernel, Mlp, MlpScratch};
 use rand::RngExt;
 use rayon::prelude::*;
 
-use crate::actor::{Actor, SampleScratch};
+use crate::actor::{Actor, SampleConstants, SampleScratch};
 use crate::config::GacConfig;
 use crate::rng::{normal, stream, Purpose};
 
@@ -55,6 +55,8 @@ type BlockTask<'a> = (usize, ((((&'a mut BlockScratch, &'a mut [f32]), &'a mut [
 #[derive(Default)]
 pub struct Sampler {
     blocks: Vec<BlockScratch>,
+    /// The delayed actor's weight-only terms, made once per evaluation for all blocks.
+    constants: SampleConstants<f32>,
 }
 
 fn grow(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
@@ -117,6 +119,9 @@ impl Sampler {
         // The target networks are borrowed for the whole call: their packed weights may be kept
         // from one block to the next (each pool thread packs each weight once per call).
         let frozen = kernel::FrozenWeights::new();
+        // One thread, as inside the blocks: the same bits as computing them there.
+        kernel::with_threads(1, || nets.actor.sample_constants(&mut self.constants));
+        let constants = &self.constants;
         let run = |(b, ((((scratch, value_target), state_value), candidates), candidate_q)): BlockTask<'_>| {
             let first = b * block;
             let m = value_target.len();
@@ -127,6 +132,7 @@ impl Sampler {
                     evaluate_block(
                         scratch,
                         nets,
+                        constants,
                         cfg,
                         seed,
                         iteration,
@@ -150,6 +156,7 @@ impl Sampler {
 fn evaluate_block(
     sc: &mut BlockScratch,
     nets: &TargetNets<'_>,
+    constants: &SampleConstants<f32>,
     cfg: &GacConfig,
     seed: u64,
     iteration: u64,
@@ -186,7 +193,8 @@ fn evaluate_block(
     let value_actions = grow(&mut sc.value_actions, m * k * dims);
     let delayed = grow(&mut sc.delayed, m * k * dims);
     if value_states == states {
-        nets.actor.sample_twice(&mut sc.actor, states, m, k, (value_taus, value_actions), (cand_taus, delayed));
+        let (value, candidates) = ((&*value_taus, &mut *value_actions), (&*cand_taus, &mut *delayed));
+        nets.actor.sample_twice_with(Some(constants), &mut sc.actor, states, m, k, value, candidates);
     } else {
         nets.actor.sample(&mut sc.actor, value_states, m, k, value_taus, value_actions);
         nets.actor.sample(&mut sc.actor, states, m, k, cand_taus, delayed);

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use gac_core::actor::{AiqnActor, IqnActor, SampleScratch};
+use gac_core::actor::{AiqnActor, IqnActor, SampleConstants, SampleScratch};
 use gac_nn::gradcheck::{check, test_values};
 use gac_nn::io::TensorFile;
 use gac_nn::param::Module;
@@ -127,6 +127,19 @@ fn two_sample_sets_at_the_same_states_give_the_bits_of_two_calls() {
     assert_eq!(bits(&a1), bits(&a2));
     assert_eq!(bits(&b1), bits(&b2));
     assert_ne!(a1, b1, "the two sets differ");
+    // The weights' part made once beforehand (the sampler's way) gives the same bits; made by
+    // another actor, it is refused.
+    let mut constants = SampleConstants::default();
+    actor.sample_constants(&mut constants);
+    let (mut a3, mut b3) = (vec![0.0f32; n * per * dims], vec![0.0f32; n * per * dims]);
+    actor.sample_twice_with(Some(&constants), &mut scratch, &states, n, per, (&ta, &mut a3), (&tb, &mut b3));
+    assert_eq!(bits(&a1), bits(&a3));
+    assert_eq!(bits(&b1), bits(&b3));
+    let other = AiqnActor::<f32>::new(obs, dims, 16, 8, &mut rng(5));
+    let misuse = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        other.sample_twice_with(Some(&constants), &mut scratch, &states, n, per, (&ta, &mut a3), (&tb, &mut b3))
+    }));
+    assert!(misuse.is_err(), "constants of another actor must be refused");
 }
 
 #[test]
