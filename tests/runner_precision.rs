@@ -1,7 +1,8 @@
 //! The runner's `--precision`: it reaches the run's config and the kernel, and a resumed run keeps
 //! the checkpoint's precision (it changes the numbers, unlike `--threads`). The run asks for f32,
-//! which is not the default (bf16), so that each step tells the two apart. A binary of its own:
-//! precision is process-wide, and the bridge tests compare runs bit for bit.
+//! which is not the default (bf16), so that each step tells the two apart; `runtime.toml` records
+//! the precision each session really ran in. A binary of its own: precision is process-wide, and
+//! the bridge tests compare runs bit for bit.
 
 use gac::core::config::{Config, Precision};
 use gac_py::runner::{self, Args, Outcome};
@@ -40,5 +41,30 @@ fn precision_flag_is_stored_and_kept_on_resume() {
     gac::nn::kernel::set_precision(Precision::Bf16);
     assert_eq!(runner::run(&resume(None)), Ok(Outcome::Finished { step: 400 }));
     assert_eq!(gac::nn::kernel::precision(), Precision::F32, "the resumed run set the checkpoint's precision");
+    // runtime.toml: one session per start, each with what the products really ran in.
+    let sessions = |dir: &std::path::Path| -> Vec<toml::Table> {
+        let text = std::fs::read_to_string(dir.join(runner::RUNTIME)).unwrap();
+        let table: toml::Table = text.parse().unwrap();
+        table["session"].as_array().unwrap().iter().map(|s| s.as_table().unwrap().clone()).collect()
+    };
+    let ran = sessions(&out);
+    assert_eq!(ran.len(), 2, "the first run and the resume");
+    assert_eq!(ran.iter().map(|s| s["start_step"].as_integer().unwrap()).collect::<Vec<_>>(), [0, 300]);
+    for s in &ran {
+        assert_eq!((s["precision_requested"].as_str(), s["precision_effective"].as_str()), (Some("f32"), Some("f32")));
+        assert!(s["threads"].as_integer().unwrap() >= 1 && s["amx"].as_str().is_some());
+    }
+    // Asked for bf16, the products run in it only where AMX is there, and the file says which.
+    let bf16 = root.join("bf16");
+    let args = Args { precision: Some(Precision::Bf16), out: Some(bf16.clone()), ..args };
+    assert_eq!(runner::run(&args), Ok(Outcome::Finished { step: 300 }));
+    let ran = sessions(&bf16);
+    let expected = if gac::nn::kernel::bf16_available() { "bf16" } else { "f32" };
+    assert_eq!(ran.len(), 1);
+    assert_eq!(
+        (ran[0]["precision_requested"].as_str(), ran[0]["precision_effective"].as_str()),
+        (Some("bf16"), Some(expected))
+    );
+    assert_eq!(ran[0]["amx"].as_str() == Some("available"), gac::nn::kernel::bf16_available());
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -17,7 +17,11 @@
 //! - `curve.png`: training-episode returns and evaluation returns against steps, redrawn after
 //!   each evaluation;
 //! - `checkpoint.safetensors`: everything needed to continue exactly (`gac_core::checkpoint`),
-//!   written atomically after each evaluation, on Ctrl-C and at the end.
+//!   written atomically after each evaluation, on Ctrl-C and at the end;
+//! - `runtime.toml`: one `[[session]]` per start (the first and each resume) with what ran, which
+//!   the config cannot say: the precision the products really ran in (`precision_effective`:
+//!   bf16 falls back to f32 where AMX is unavailable, `amx` says why), the product threads, the
+//!   gac version and the step it started from.
 //!
 //! Ctrl-C once: stop at the end of the current episode, save, exit with status 130. Twice: stop
 //! after the current step (a mid-episode checkpoint, which resume replays exactly). Three times:
@@ -126,6 +130,8 @@ pub const DEFAULT_ENV: &str = "Hopper-v5";
 pub const CHECKPOINT: &str = "checkpoint.safetensors";
 pub const CSV: &str = "progress.csv";
 pub const CURVE: &str = "curve.png";
+/// What each session of the run really ran with (see the module docs).
+pub const RUNTIME: &str = "runtime.toml";
 /// The log's partial sums of the episode in progress at the last checkpoint, so that a resumed
 /// run writes the same CSV rows as an uninterrupted one.
 pub const LOG_STATE: &str = "progress.state";
@@ -355,6 +361,34 @@ impl Frontend for Cli {
     }
 }
 
+/// Appends this session to `runtime.toml` (written atomically): the trainer has applied the
+/// run's precision by now, so the kernel says what the products will run in.
+fn record_session(path: &Path, config: &Config, start_step: u64) -> Result<(), String> {
+    let mut text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+        Err(e) => return Err(format!("reading {}: {e}", path.display())),
+    };
+    if !text.is_empty() && !text.ends_with('\n') {
+        text.push('\n');
+    }
+    let amx = match gac_nn::amx::status() {
+        Ok(()) => "available".to_string(),
+        Err(why) => format!("unavailable: {why}"),
+    };
+    let unix_s = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    text.push_str(&format!(
+        "[[session]]\nstart_step = {start_step}\nstarted_unix_s = {unix_s}\nprecision_requested = \"{}\"\n\
+         precision_effective = \"{}\"\namx = {:?}\nthreads = {}\ngac_version = \"{}\"\n\n",
+        config.train.precision,
+        gac_nn::kernel::effective_precision(),
+        amx,
+        gac_nn::kernel::threads(),
+        env!("CARGO_PKG_VERSION"),
+    ));
+    gac_nn::io::atomic_write(path, text.as_bytes()).map_err(|e| format!("writing {}: {e}", path.display()))
+}
+
 /// Runs the whole program with `frontend`'s Python, envs and interrupts.
 pub fn run_with(args: &Args, frontend: &mut dyn Frontend) -> Result<Outcome, RunError> {
     let plan = plan(args).map_err(RunError::Usage)?;
@@ -444,6 +478,7 @@ fn train<A: Agent>(
         None => Trainer::new(agent, env, eval_env, config.train.clone()).map_err(|e| e.to_string())?,
     };
     let start_step = trainer.step();
+    record_session(&plan.out.join(RUNTIME), config, start_step)?;
     let mut log = Log::open(&csv_path, stat_names, start_step, plan.resume.is_some())?;
     if plan.resume.is_some() {
         log.load_state(&plan.out.join(LOG_STATE), start_step);

@@ -105,10 +105,13 @@ def run(
     error, as are preset/config/eval_every/eval_episodes/warmup). config: a TOML file (as
     written to <out>/config.toml) or a dict of config fields as in GAC(**overrides).
     Writes config.toml, progress.csv, curve.png and checkpoint.safetensors under out, exactly
-    as the example does, so either can resume the other's runs bit-identically.
+    as the example does, so either can resume the other's runs bit-identically, and
+    runtime.toml: per start (and resume) the precision the products really ran in, the threads
+    and the gac version.
 
     precision: the products' operands, "bf16" (the config's default: AMX tiles; f32 with a notice
-    where the CPU has none) or "f32"; with resume=True it must match the checkpoint's.
+    where the CPU has none, which runtime.toml records) or "f32"; with resume=True it must match
+    the checkpoint's.
 
     callback is called after every evaluation (and its checkpoint) with an EvalReport; an
     exception from it stops the run, which is saved, and is raised. Ctrl-C: once, stop at the end

@@ -36,7 +36,7 @@ def test_run_writes_the_examples_files_and_resumes_bit_identically(tmp_path):
     assert pathlib.Path(report["out"]) == tmp_path / "straight"
     assert [e["step"] for e in evals] == [250, 500] and [s for s, _ in report["evaluations"]] == [250, 500]
     assert report["eval_return"] == evals[-1]["eval_return"] and len(evals[0]["returns"]) == 2
-    for name in ("config.toml", "progress.csv", "curve.png", "checkpoint.safetensors"):
+    for name in ("config.toml", "progress.csv", "curve.png", "checkpoint.safetensors", "runtime.toml"):
         assert (tmp_path / "straight" / name).stat().st_size > 0, name
     header = rows(tmp_path / "straight")[0]
     assert header[:5] == ["step", "episode", "episode_return", "episode_length", "eval_return"]
