@@ -208,7 +208,8 @@ fn bf16_operands_change_only_the_bias_sums_and_do_not_depend_on_the_thread_count
     // that only products read as bf16 bits (the GRU's dgi and dgh, the head's hidden gradient),
     // rounded as the packing would round them. Against the run that stores them in f32: every
     // weight gradient has the same bits; the biases, whose sums now come per state or per block
-    // of rows, agree to f32 rounding (and differ somewhere, so the bf16 path ran); 1 and 2
+    // of rows, and the head's output weight, summed per block in the pass that writes the hidden
+    // gradient, agree to f32 rounding (and differ somewhere, so the bf16 path ran); 1 and 2
     // threads give the same bits.
     use gac_nn::kernel::{self, Precision};
     let (obs, dims, hidden, n_cos, n_states, rows) = (5, 3, 48, 16, 60, 2400);
@@ -241,7 +242,7 @@ fn bf16_operands_change_only_the_bias_sums_and_do_not_depend_on_the_thread_count
     for ((name, a), (_, b)) in two.iter().zip(&f32_stored) {
         let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
         assert!(scale > 0.0, "{name}: the gradient flowed");
-        if name.contains("bias") {
+        if name.contains("bias") || name == "head.2.weight" {
             assert!(a.iter().zip(b).all(|(u, v)| (u - v).abs() <= 1e-5 * scale), "{name}: within f32 rounding");
             differing_biases += a.iter().zip(b).any(|(u, v)| u.to_bits() != v.to_bits()) as usize;
         } else {

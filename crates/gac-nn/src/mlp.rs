@@ -33,6 +33,8 @@ pub struct Mlp<T> {
     /// pre-activation as bf16 bits, and its column sums per [`SUM_ROWS`] rows in f32.
     grad16: Vec<u16>,
     grad_sums: Vec<T>,
+    /// With them, the scalar output layer's gradients summed per [`SUM_ROWS`] rows.
+    out_sums: Vec<T>,
     rows: usize,
     cached: bool,
     /// The last training forward copied its input (else the caller keeps it for the backward).
@@ -65,6 +67,7 @@ impl<T: Scalar> Mlp<T> {
             grad_b: Vec::new(),
             grad16: Vec::new(),
             grad_sums: Vec::new(),
+            out_sums: Vec::new(),
             rows: 0,
             cached: false,
             input_cached: false,
@@ -188,35 +191,57 @@ impl<T: Scalar> Mlp<T> {
     /// the hidden activation, written as bf16 bits to `grad16`, with the f32 column sums of
     /// each [`SUM_ROWS`] rows in `grad_sums` (the parts own whole blocks of rows, so the sums
     /// do not depend on the thread count). The last layer's own gradients as in the f32 pass.
+    ///
+    /// The last layer's weight gradient (`sum_r g[r] y[r]`, g its d loss / d pre-activation, y
+    /// the hidden activations) is summed in the same pass, per block of rows and then over the
+    /// blocks in order: one read of the 20 MB of activations instead of two.
     fn scalar_head_grad_bf16(&mut self, rows: usize) {
         let (last, i) = (1, self.layers[1].in_features);
         let blocks = rows.div_ceil(SUM_ROWS);
         ensure_len(&mut self.grad16, rows * i);
         ensure_len(&mut self.grad_sums, blocks * i);
-        self.scalar_output_backward(last, rows);
+        // Per block: the last layer's weight gradient (i values) and its bias gradient (1).
+        ensure_len(&mut self.out_sums, blocks * (i + 1));
+        self.activation(last).backward_in_place(&self.acts[last][..rows], &mut self.grad_a[..rows]);
         let (w, y, g) = (&self.layers[last].weight.value[..i], &self.acts[0][..rows * i], &self.grad_a[..rows]);
         let act = self.activation(0);
         let out = DisjointRows::new(&mut self.grad16[..rows * i], i);
         let sums = DisjointRows::new(&mut self.grad_sums[..blocks * i], i);
+        let out_sums = DisjointRows::new(&mut self.out_sums[..blocks * (i + 1)], i + 1);
         let parts = par::parts(blocks, SUM_ROWS * i);
         par::run((0..parts).map(|p| par::part_rows(blocks, parts, p)), |bs| {
             let rs = bs.start * SUM_ROWS..(bs.end * SUM_ROWS).min(rows);
             // SAFETY: the parts' blocks, and so their rows, are disjoint.
-            let (out, sums) = unsafe { (out.rows(rs.clone()), sums.rows(bs.clone())) };
+            let (out, sums, out_sums) =
+                unsafe { (out.rows(rs.clone()), sums.rows(bs.clone()), out_sums.rows(bs.clone())) };
             sums.fill(T::zero());
+            out_sums.fill(T::zero());
             let mut row = vec![T::zero(); i];
             with_elementwise!(act, a => {
                 for (r, out) in rs.clone().zip(out.chunks_exact_mut(i)) {
                     let (y, s) = (&y[r * i..(r + 1) * i], g[r]);
-                    let sum = &mut sums[(r / SUM_ROWS - bs.start) * i..][..i];
-                    for (((o, &y), &w), acc) in row.iter_mut().zip(y).zip(w).zip(sum.iter_mut()) {
+                    let block = r / SUM_ROWS - bs.start;
+                    let sum = &mut sums[block * i..][..i];
+                    let (w_sum, b_sum) = out_sums[block * (i + 1)..][..i + 1].split_at_mut(i);
+                    for ((((o, &y), &w), acc), w_acc) in
+                        row.iter_mut().zip(y).zip(w).zip(sum.iter_mut()).zip(w_sum.iter_mut())
+                    {
                         *o = a.grad_of(y, s * w);
                         *acc += *o;
+                        *w_acc = crate::math::mul_add(s, y, *w_acc);
                     }
+                    b_sum[0] += s;
                     crate::kernel::store_bf16(&row, out);
                 }
             })
         });
+        let layer = &mut self.layers[last];
+        for block in self.out_sums[..blocks * (i + 1)].chunks_exact(i + 1) {
+            for (g, &v) in layer.weight.grad[..i].iter_mut().zip(&block[..i]) {
+                *g += v;
+            }
+            layer.bias.grad[0] += block[i];
+        }
     }
 
     /// The scalar head's output layer (`last`, `grad_a` holding d loss / d y): its activation's

@@ -1071,8 +1071,9 @@ fn scalar_head_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one(
     // The actor's head (one hidden layer, a scalar output, the input gradient in bands): with its
     // products on AMX the hidden layer's d loss / d pre-activation is stored as bf16 bits and
     // its column sums come from the f32 rows per block of rows. The products give the bits of
-    // the f32-stored run (the weight gradients, every band of d loss / d input), the hidden
-    // bias's gradient agrees to f32 rounding; 1 and 2 threads, a row count with a partial block.
+    // the f32-stored run (the hidden weight's gradient, every band of d loss / d input); the
+    // hidden bias's gradient and the output layer's, summed per block in the same pass, agree to
+    // f32 rounding; 1 and 2 threads, a row count with a partial block.
     use gac_nn::{Activation, Mlp};
     let (rows, n_in, hidden) = (333, 72, 96);
     let x = values(rows * n_in, 61);
@@ -1117,10 +1118,10 @@ fn scalar_head_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one(
         );
         // Parameters in order: 0.weight, 0.bias, 2.weight, 2.bias.
         for (p, (a, b)) in g16.iter().zip(&g32).enumerate() {
-            if p == 1 {
+            if p >= 1 {
                 let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-                assert!(scale > 1e-3, "the hidden bias's gradient flowed");
-                assert!(a.iter().zip(b).all(|(u, v)| (u - v).abs() <= 1e-5 * scale), "hidden bias gradient");
+                assert!(scale > 1e-3, "parameter {p}: the gradient flowed");
+                assert!(a.iter().zip(b).all(|(u, v)| (u - v).abs() <= 1e-5 * scale), "parameter {p}: to f32 rounding");
             } else {
                 assert!(
                     a.iter().zip(b).all(|(u, v)| u.to_bits() == v.to_bits()),
