@@ -226,6 +226,10 @@ struct AiqnTrain<T> {
     cos_tau: Vec<T>,
     t: Vec<T>,
     u: Vec<T>,
+    /// u as bf16 bits, where the head's products (its forward and its weight gradient), u's
+    /// only readers, run on AMX (`u16_on`); `u` is then not written.
+    u16: Vec<u16>,
+    u16_on: bool,
     pred: Vec<T>,
     // backward scratch
     da: Vec<T>,
@@ -555,24 +559,46 @@ impl<T: Scalar> AiqnActor<T> {
         let cos_tau = buf(&mut tr.cos_tau, dims * rows * nc);
         self.cos.forward_into(tau_sm, cos_tau);
         // The tau embedding t (kept for the backward) and u = g * t, from each band of t while
-        // it is in cache.
-        let t = par::DisjointRows::new(buf(&mut tr.t, dims * rows * h), h);
-        let u = par::DisjointRows::new(buf(&mut tr.u, dims * rows * h), h);
+        // it is in cache; u in bf16 where only bf16 products read it.
+        let m = dims * rows;
+        tr.u16_on = bf16_operands::<T>(&[(m, h, h), (h, h, m)]);
+        let u16_on = tr.u16_on;
+        let t = par::DisjointRows::new(buf(&mut tr.t, m * h), h);
+        let u = par::DisjointRows::new(if u16_on { &mut [][..] } else { buf(&mut tr.u, m * h) }, h);
+        let u16 = par::DisjointRows::new(if u16_on { buf(&mut tr.u16, m * h) } else { &mut [][..] }, h);
         let hidden = HiddenRows::new(tr.gru_first.outputs(), &tr.row_state, &tr.gru_rest, h, rest);
         // (`tr.dt`, the backward's buffer of the same shape, is the fallback's scratch.)
-        self.tau_emb.forward_bands(cos_tau, dims * rows, &mut tr.dt, &|range, band| {
+        self.tau_emb.forward_bands(cos_tau, m, &mut tr.dt, &|range, band| {
             // SAFETY: every band or part comes with rows of its own.
-            let (t, u) = unsafe { (t.rows(range.clone()), u.rows(range.clone())) };
+            let t = unsafe { t.rows(range.clone()) };
             t.copy_from_slice(band);
-            for (i, (u, t)) in range.zip(u.chunks_exact_mut(h).zip(t.chunks_exact(h))) {
-                for ((u, &gv), &tv) in u.iter_mut().zip(hidden.row(i)).zip(t) {
-                    *u = gv * tv;
+            if u16_on {
+                // SAFETY: as above.
+                let u16 = unsafe { u16.rows(range.clone()) };
+                let mut row = vec![T::zero(); h];
+                for (i, (u16, t)) in range.zip(u16.chunks_exact_mut(h).zip(t.chunks_exact(h))) {
+                    for ((u, &gv), &tv) in row.iter_mut().zip(hidden.row(i)).zip(t) {
+                        *u = gv * tv;
+                    }
+                    store_bf16(&row, u16);
+                }
+            } else {
+                // SAFETY: as above.
+                let u = unsafe { u.rows(range.clone()) };
+                for (i, (u, t)) in range.zip(u.chunks_exact_mut(h).zip(t.chunks_exact(h))) {
+                    for ((u, &gv), &tv) in u.iter_mut().zip(hidden.row(i)).zip(t) {
+                        *u = gv * tv;
+                    }
                 }
             }
         });
         // The head caches its own activations (it is the one sub-network run in Train mode);
-        // its input u stays here, in `tr.u`, for the backward.
-        let a = self.head.forward_train_borrowed(&tr.u[..dims * rows * h], dims * rows);
+        // its input u stays here, in `tr.u` (or `tr.u16`), for the backward.
+        let a = if u16_on {
+            self.head.forward_train_borrowed_bf16(&tr.u16[..m * h], m)
+        } else {
+            self.head.forward_train_borrowed(&tr.u[..m * h], m)
+        };
         let pred = buf(&mut tr.pred, rows * dims);
         from_step_major(a, rows, dims, pred);
     }
@@ -604,7 +630,7 @@ impl<T: Scalar> AiqnActor<T> {
         let dt_sums = par::DisjointRows::new(buf(&mut tr.dt_sums, sum_len), h);
         let t = &tr.t[..m * h];
         let hidden = HiddenRows::new(tr.gru_first.outputs(), &tr.row_state, &tr.gru_rest, h, dims - 1);
-        self.head.backward_with_input_bands(&tr.u[..m * h], da, &|range, du| {
+        let du_bands = |range: std::ops::Range<usize>, du: &[T]| {
             // SAFETY: every band or part comes with rows of its own.
             let dg = unsafe { dg.rows(range.clone()) };
             if !dt16_on {
@@ -642,7 +668,12 @@ impl<T: Scalar> AiqnActor<T> {
                 }
                 store_bf16(&row, dt16);
             }
-        });
+        };
+        if tr.u16_on {
+            self.head.backward_with_bf16_input_bands(&tr.u16[..m * h], da, &du_bands);
+        } else {
+            self.head.backward_with_input_bands(&tr.u[..m * h], da, &du_bands);
+        }
         let dg = &tr.dg[..m * h];
         if dt16_on {
             let (dt16, sums) = (&tr.dt16[..m * h], &tr.dt_sums[..sum_len]);

@@ -143,7 +143,7 @@ pub fn status() -> Result<(), &'static str> {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use imp::{matmul, matmul_a16, matmul_bands, matmul_bands_a16};
+pub(crate) use imp::{matmul, matmul_a16, matmul_ab16, matmul_bands, matmul_bands_a16};
 
 /// `dst[i] = f32_to_bf16(src[i])`, 32 at a time on AVX-512 (the packing's conversion; subnormal
 /// inputs may become zero with the CPU's conversion, as `tdpbf16ps` treats them anyway).
@@ -437,6 +437,30 @@ mod imp {
         }
     }
 
+    /// The B operand: f32 values (converted by the packing) or bf16 bits already rounded
+    /// (row-major only).
+    #[derive(Clone, Copy)]
+    enum BSrc<'a> {
+        F32(MatRef<'a, f32>),
+        Bf16(MatRef<'a, u16>),
+    }
+
+    /// `c (+)= a * b` with both operands given as bf16 bits (`a` row-major or transposed with
+    /// unit row stride, `b` row-major), on AMX: the bits of [`matmul`] on the f32 values these
+    /// bits were rounded from.
+    pub(crate) fn matmul_ab16(
+        mut c: MatMut<'_, f32>,
+        a: MatRef<'_, u16>,
+        b: MatRef<'_, u16>,
+        accumulate: bool,
+        threads: usize,
+    ) {
+        assert_eq!(b.col_stride(), 1, "matmul_ab16: b must be row-major");
+        let out =
+            Output { ptr: OutPtr(c.as_mut_ptr()), rs: c.row_stride(), cs: c.col_stride(), m: c.rows(), n: c.cols() };
+        product_b(out, None, ASrc::Bf16(a), BSrc::Bf16(b), accumulate, None, None, threads)
+    }
+
     /// `c (+)= a * b` with `a` given as bf16 bits (row-major, or transposed with unit row
     /// stride), on AMX; as [`matmul`] otherwise. The products' bits are those of [`matmul`] on
     /// the f32 values these bits were rounded from.
@@ -516,6 +540,20 @@ mod imp {
         a_sums: Option<&mut [f32]>,
         threads: usize,
     ) {
+        product_b(out, bands, a, BSrc::F32(b), accumulate, bias, a_sums, threads)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn product_b(
+        out: Output,
+        bands: Option<super::BandFn<'_>>,
+        a: ASrc<'_>,
+        b: BSrc<'_>,
+        accumulate: bool,
+        bias: Option<&[f32]>,
+        a_sums: Option<&mut [f32]>,
+        threads: usize,
+    ) {
         assert!(
             a_sums.as_ref().is_none_or(|v| v.len() == out.m && a.row_stride() == 1 && matches!(a, ASrc::F32(_))),
             "a_sums: one value per row of a transposed f32 a"
@@ -532,9 +570,12 @@ mod imp {
         // A weight seen earlier in this frozen scope (see `kernel::FrozenWeights`): its
         // packed copy, taken out of the cache for the call (a nested product on this thread
         // misses and packs its own) and put back after.
-        let frozen = crate::kernel::frozen_scope()
-            .filter(|_| b.row_stride() == 1 && b.col_stride() != 1)
-            .map(|scope| (scope, (b.data().as_ptr() as usize, k, n, b.col_stride())));
+        let frozen = match b {
+            BSrc::F32(b) => crate::kernel::frozen_scope()
+                .filter(|_| b.row_stride() == 1 && b.col_stride() != 1)
+                .map(|scope| (scope, (b.data().as_ptr() as usize, k, n, b.col_stride()))),
+            BSrc::Bf16(_) => None,
+        };
         if let Some((scope, key)) = frozen {
             let cached = FROZEN.with(|f| {
                 let mut f = f.borrow_mut();
@@ -585,10 +626,10 @@ mod imp {
                             js.len() * per_block,
                         )
                     };
-                    pack_b(b, js, steps, blocks);
+                    pack_b_src(b, js, steps, blocks);
                 });
             } else {
-                pack_b(b, 0..n16, steps, buf);
+                pack_b_src(b, 0..n16, steps, buf);
             }
         }
 
@@ -1403,6 +1444,18 @@ mod imp {
         unsafe { pack_b_avx512(b, js, steps, out) }
     }
 
+    /// [`pack_b`] for either source.
+    fn pack_b_src(b: BSrc<'_>, js: std::ops::Range<usize>, steps: usize, out: &mut [u16]) {
+        match b {
+            BSrc::F32(b) => pack_b(b, js, steps, out),
+            BSrc::Bf16(b) => {
+                assert!(out.len() >= js.len() * steps * TILE && b.col_stride() == 1);
+                // SAFETY: as in `pack_a`.
+                unsafe { pack_b16_avx512(b, js, steps, out) }
+            }
+        }
+    }
+
     use std::arch::x86_64::*;
 
     /// f32 lanes rounded to bf16 in their upper 16 bits (the lower 16 are garbage): round to
@@ -1782,6 +1835,45 @@ mod imp {
         }
     }
 
+    /// [`pack_b_avx512`]'s layout from row-major bf16 bits: rows 2r and 2r + 1 of a step paired
+    /// into 32-bit lanes, the steps outermost (as for row-major f32 b).
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    unsafe fn pack_b16_avx512(b: MatRef<'_, u16>, js: std::ops::Range<usize>, steps: usize, out: &mut [u16]) {
+        let (k, n, rs, data) = (b.rows(), b.cols(), b.row_stride(), b.data());
+        let dst = out.as_mut_ptr().cast::<__m512i>();
+        // SAFETY (whole function): every load starts at an element inside `b` and reads at most
+        // the `cols` elements its row holds from there (masked); every store is one 64-byte row
+        // of the js.len() * steps tiles of `out`.
+        unsafe {
+            for s in 0..steps {
+                for (i, j) in js.clone().enumerate() {
+                    let n0 = 16 * j;
+                    let cols = n.saturating_sub(n0).min(16);
+                    let mask = if cols == 0 { 0 } else { (u32::MAX >> (32 - cols)) as u16 };
+                    for r in 0..16 {
+                        let ke = 32 * s + 2 * r;
+                        if ke + 33 < k && cols > 0 {
+                            _mm_prefetch::<_MM_HINT_T0>(data.as_ptr().add((ke + 32) * rs + n0).cast());
+                            _mm_prefetch::<_MM_HINT_T0>(data.as_ptr().add((ke + 33) * rs + n0).cast());
+                        }
+                        let row = |kx: usize| {
+                            if kx < k && cols > 0 {
+                                _mm512_cvtepu16_epi32(_mm256_maskz_loadu_epi16(
+                                    mask,
+                                    data.as_ptr().add(kx * rs + n0).cast(),
+                                ))
+                            } else {
+                                _mm512_setzero_si512()
+                            }
+                        };
+                        let pair = _mm512_or_si512(row(ke), _mm512_slli_epi32::<16>(row(ke + 1)));
+                        _mm512_storeu_si512(dst.add((i * steps + s) * 16 + r), pair);
+                    }
+                }
+            }
+        }
+    }
+
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     unsafe fn pack_b_strip_avx512(b: MatRef<'_, f32>, j: usize, steps: usize, out: &mut [u16]) {
         let hw = hw_conversion();
@@ -1872,6 +1964,18 @@ pub(crate) fn matmul_bands_a16(
     _b: crate::kernel::MatRef<'_, f32>,
     _bias: Option<&[f32]>,
     _f: BandFn<'_>,
+    _threads: usize,
+) {
+    unreachable!("the AMX kernel exists only on x86_64")
+}
+
+/// Never reached off x86_64, as [`matmul`].
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) fn matmul_ab16(
+    _c: crate::kernel::MatMut<'_, f32>,
+    _a: crate::kernel::MatRef<'_, u16>,
+    _b: crate::kernel::MatRef<'_, u16>,
+    _accumulate: bool,
     _threads: usize,
 ) {
     unreachable!("the AMX kernel exists only on x86_64")

@@ -262,6 +262,34 @@ pub fn matmul_a16<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRef<'_,
     matmul_checked(c, a, b, accumulate, T::matmul_a16_dispatch)
 }
 
+/// `c (+)= a * b` with both operands given as bf16 bits (`a` row-major or transposed, `b`
+/// row-major): for a weight gradient `d^T x` whose `d` and `x` only bf16 products read. The
+/// bits of [`matmul`] on the values the bits were rounded from, under `Bf16` on AMX; elsewhere
+/// both are widened and multiplied as [`matmul`] multiplies.
+#[track_caller]
+pub fn matmul_ab16<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRef<'_, u16>, accumulate: bool) {
+    matmul_checked(c, a, b, accumulate, T::matmul_ab16_dispatch)
+}
+
+/// The portable [`matmul_ab16`]: both widened to `T`, then [`matmul`].
+pub(crate) fn matmul_ab16_widened<T: Scalar>(
+    c: MatMut<'_, T>,
+    a: MatRef<'_, u16>,
+    b: MatRef<'_, u16>,
+    accumulate: bool,
+) {
+    let wide_b = widen(b);
+    matmul_a16(c, a, MatRef::row_major(&wide_b, b.rows, b.cols), accumulate)
+}
+
+pub(crate) fn matmul_ab16_f32(c: MatMut<'_, f32>, a: MatRef<'_, u16>, b: MatRef<'_, u16>, accumulate: bool) {
+    if bf16_ready() && (a.cs == 1 || a.rs == 1) && b.cs == 1 {
+        let threads = amx_call_threads(c.rows, c.cols, a.cols);
+        return crate::amx::matmul_ab16(c, a, b, accumulate, threads);
+    }
+    matmul_ab16_widened(c, a, b, accumulate)
+}
+
 /// The portable [`matmul_a16`]: `a` widened to `T`, then [`matmul`].
 pub(crate) fn matmul_a16_widened<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRef<'_, T>, accumulate: bool) {
     let wide = widen(a);
@@ -317,12 +345,12 @@ pub fn store_bf16<T: Scalar>(src: &[T], dst: &mut [u16]) {
 }
 
 #[track_caller]
-fn matmul_checked<T: Scalar, A>(
+fn matmul_checked<T: Scalar, A, B>(
     c: MatMut<'_, T>,
     a: MatRef<'_, A>,
-    b: MatRef<'_, T>,
+    b: MatRef<'_, B>,
     accumulate: bool,
-    run: impl FnOnce(MatMut<'_, T>, MatRef<'_, A>, MatRef<'_, T>, bool),
+    run: impl FnOnce(MatMut<'_, T>, MatRef<'_, A>, MatRef<'_, B>, bool),
 ) {
     check_shapes(&c, &a, &b);
     if c.rows == 0 || c.cols == 0 {
@@ -338,7 +366,7 @@ fn matmul_checked<T: Scalar, A>(
 }
 
 #[track_caller]
-fn check_shapes<T, A>(c: &MatMut<'_, T>, a: &MatRef<'_, A>, b: &MatRef<'_, T>) {
+fn check_shapes<T, A, B>(c: &MatMut<'_, T>, a: &MatRef<'_, A>, b: &MatRef<'_, B>) {
     assert!(
         c.rows == a.rows && c.cols == b.cols && a.cols == b.rows,
         "matmul shapes: c {}x{} = a {}x{} * b {}x{}",

@@ -3,7 +3,8 @@
 use rand::Rng;
 
 use crate::kernel::{
-    matmul, matmul_a16, matmul_bands, matmul_bands_a16, matmul_bias, matmul_tn_column_sums, BandFn, MatMut, MatRef,
+    matmul, matmul_a16, matmul_ab16, matmul_bands, matmul_bands_a16, matmul_bias, matmul_tn_column_sums, BandFn,
+    MatMut, MatRef,
 };
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
@@ -111,6 +112,15 @@ impl<T: Scalar> Linear<T> {
         );
     }
 
+    /// [`Linear::forward_bands`] on an input given as bf16 bits ([`matmul_bands_a16`]).
+    #[track_caller]
+    pub fn forward_bands_a16(&self, x: &[u16], rows: usize, scratch: &mut Vec<T>, f: BandFn<'_, T>) {
+        let (i, o) = (self.in_features, self.out_features);
+        assert!(x.len() >= rows * i, "Linear {}: input holds {} values, need {rows}x{i}", self.weight.name, x.len());
+        let w_t = MatRef::row_major(&self.weight.value, o, i).t();
+        matmul_bands_a16(scratch, MatRef::row_major(&x[..rows * i], rows, i), w_t, Some(&self.bias.value), 4 * o, f);
+    }
+
     /// Backward given the input the forward saw: `dW += dy^T x`, `db += sum_rows dy`, and
     /// `dx (+)= dy W` when asked (`accumulate_dx` adds into `dx` instead of overwriting it).
     #[track_caller]
@@ -168,10 +178,35 @@ impl<T: Scalar> Linear<T> {
         scratch: &mut Vec<T>,
         f: BandFn<'_, T>,
     ) {
-        let (i, o) = (self.in_features, self.out_features);
         self.backward_weights_a16(x, dy, dy_sums, rows);
+        self.input_grad_bands_a16(dy, rows, scratch, f);
+    }
+
+    /// `d loss / d x = dy W` band by band, `dy` as bf16 bits.
+    fn input_grad_bands_a16(&self, dy: &[u16], rows: usize, scratch: &mut Vec<T>, f: BandFn<'_, T>) {
+        let (i, o) = (self.in_features, self.out_features);
         let dy = MatRef::row_major(&dy[..rows * o], rows, o);
         matmul_bands_a16(scratch, dy, MatRef::row_major(&self.weight.value, o, i), None, 4 * i, f);
+    }
+
+    /// [`Linear::backward_from_bands_a16`] with the input `x` as bf16 bits too (its producer
+    /// stored it so: only bf16 products read it), the weight gradient from [`matmul_ab16`].
+    #[track_caller]
+    pub fn backward_from_bands_ab16(
+        &mut self,
+        x: &[u16],
+        dy: &[u16],
+        dy_sums: &[T],
+        rows: usize,
+        scratch: &mut Vec<T>,
+        f: BandFn<'_, T>,
+    ) {
+        let (i, o) = (self.in_features, self.out_features);
+        assert!(dy.len() >= rows * o && x.len() >= rows * i, "Linear {}: backward buffers too small", self.weight.name);
+        let (dy16, x) = (MatRef::row_major(&dy[..rows * o], rows, o), MatRef::row_major(&x[..rows * i], rows, i));
+        matmul_ab16(MatMut::row_major(&mut self.weight.grad, o, i), dy16.t(), x, true);
+        crate::par::add_column_sums(&mut self.bias.grad, dy_sums);
+        self.input_grad_bands_a16(dy, rows, scratch, f);
     }
 
     /// The weight and bias gradients of [`Linear::backward_from`] (no dx) with `dy` as bf16

@@ -118,6 +118,51 @@ impl<T: Scalar> Mlp<T> {
         self.forward_impl(x, rows, Mode::Train, false)
     }
 
+    /// [`Mlp::forward_train_borrowed`] of a scalar head of one hidden layer
+    /// ([`Mlp::scalar_head_from`] is 0: the AIQN actor's head) on an input given as bf16 bits,
+    /// which only its products read: the bits of the f32 input's run where those products run on
+    /// AMX (elsewhere, of the widened values). Its backward is
+    /// [`Mlp::backward_with_bf16_input_bands`].
+    #[track_caller]
+    pub fn forward_train_borrowed_bf16(&mut self, x: &[u16], rows: usize) -> &[T] {
+        assert_eq!(self.scalar_head_from(), 0, "Mlp: a bf16 input needs a scalar head of one hidden layer");
+        let n_in = self.in_features();
+        assert!(x.len() >= rows * n_in, "Mlp: input holds {} values, need {rows}x{n_in}", x.len());
+        self.rows = rows;
+        self.cached = true;
+        self.input_cached = false;
+        let width = self.layers[0].out_features;
+        let (hidden, y) = self.acts.split_at_mut(1);
+        ensure_len(&mut hidden[0], rows * width);
+        ensure_len(&mut y[0], rows);
+        let (kept, ys) = (&mut hidden[0][..rows * width], &mut y[0][..rows]);
+        let layers = (&self.layers[0], &self.layers[1]);
+        let input = Input::Bf16(&x[..rows * n_in]);
+        scalar_head(layers, (self.hidden, self.output), input, rows, &mut self.grad_a, Some(kept), ys);
+        &self.acts[1][..rows]
+    }
+
+    /// The backward of [`Mlp::forward_train_borrowed_bf16`] given the bf16 input it saw, with
+    /// `d loss / d x` handed to `f` band by band as in [`Mlp::backward_with_input_bands`].
+    #[track_caller]
+    pub fn backward_with_bf16_input_bands(&mut self, x: &[u16], dy: &[T], f: BandFn<'_, T>) {
+        assert!(self.cached, "Mlp::backward_with_bf16_input_bands without a training-mode forward");
+        assert_eq!(self.scalar_head_from(), 0, "Mlp: a bf16 input needs a scalar head of one hidden layer");
+        let (rows, n_in, i) = (self.rows, self.in_features(), self.layers[0].out_features);
+        assert!(x.len() >= rows * n_in, "Mlp backward: input holds {} values, need {rows}x{n_in}", x.len());
+        assert!(dy.len() >= rows, "Mlp backward: dy holds {} values, need {rows}", dy.len());
+        if !crate::kernel::bf16_operands::<T>(&[(i, n_in, rows), (rows, n_in, i)]) {
+            // Off AMX: the f32 backward on the widened input.
+            let wide: Vec<T> = x[..rows * n_in].iter().map(|&h| T::of(crate::amx::bf16_to_f32(h) as f64)).collect();
+            return self.backward_impl(&wide, dy, None, Some(f));
+        }
+        ensure_len(&mut self.grad_a, rows);
+        self.grad_a[..rows].copy_from_slice(&dy[..rows]);
+        self.scalar_head_grad_bf16(rows);
+        let (grad16, sums) = (&self.grad16[..rows * i], &self.grad_sums[..rows.div_ceil(SUM_ROWS) * i]);
+        self.layers[0].backward_from_bands_ab16(&x[..rows * n_in], grad16, sums, rows, &mut self.grad_b, f);
+    }
+
     #[track_caller]
     fn forward_impl(&mut self, x: &[T], rows: usize, mode: Mode, copy_input: bool) -> &[T] {
         let n_in = self.in_features();
@@ -150,7 +195,7 @@ impl<T: Scalar> Mlp<T> {
             let input = if l == 0 { x } else { &before[l - 1][..] };
             let (kept, ys) = (&mut hidden[0][..rows * width], &mut y[0][..rows]);
             let layers = (&self.layers[l], &self.layers[l + 1]);
-            scalar_head(layers, (self.hidden, self.output), input, rows, &mut self.grad_a, Some(kept), ys);
+            scalar_head(layers, (self.hidden, self.output), Input::F32(input), rows, &mut self.grad_a, Some(kept), ys);
         }
         let last = self.acts.last().expect("an Mlp has layers");
         &last[..rows * self.out_features()]
@@ -337,6 +382,7 @@ impl<T: Scalar> Mlp<T> {
                 // output goes to a buffer of its own.
                 ensure_len(&mut scratch.out, rows);
                 let layers = (layer, &self.layers[l + 1]);
+                let input = Input::F32(input);
                 scalar_head(layers, (self.hidden, self.output), input, rows, dst, None, &mut scratch.out[..rows]);
                 return &scratch.out[..rows];
             }
@@ -362,7 +408,7 @@ impl<T: Scalar> Mlp<T> {
 fn scalar_head<T: Scalar>(
     (hidden, last): (&Linear<T>, &Linear<T>),
     (act, out_act): (Activation, Activation),
-    input: &[T],
+    input: Input<'_, T>,
     rows: usize,
     scratch: &mut Vec<T>,
     kept: Option<&mut [T]>,
@@ -372,7 +418,7 @@ fn scalar_head<T: Scalar>(
     let (w, b) = (&last.weight.value[..width], last.bias.value[0]);
     let kept = kept.map(|k| DisjointRows::new(k, width));
     let ys = DisjointRows::new(ys, 1);
-    hidden.forward_bands(input, rows, scratch, &|range, band| {
+    let f = |range: std::ops::Range<usize>, band: &[T]| {
         // SAFETY: every band or part comes with rows of its own.
         let ys = unsafe { ys.rows(range.clone()) };
         match &kept {
@@ -380,7 +426,18 @@ fn scalar_head<T: Scalar>(
             Some(kept) => T::head_rows_dispatch::<true>((act, out_act), band, w, b, unsafe { kept.rows(range) }, ys),
             None => T::head_rows_dispatch::<false>((act, out_act), band, w, b, &mut [], ys),
         }
-    });
+    };
+    match input {
+        Input::F32(x) => hidden.forward_bands(x, rows, scratch, &f),
+        Input::Bf16(x) => hidden.forward_bands_a16(x, rows, scratch, &f),
+    }
+}
+
+/// A layer's input: values, or bf16 bits of them.
+#[derive(Clone, Copy)]
+enum Input<'a, T> {
+    F32(&'a [T]),
+    Bf16(&'a [u16]),
 }
 
 /// Per row of `pres` (rows of `w.len()` pre-activations): `ys[r] = out_act(act(pre) . w + b)`,

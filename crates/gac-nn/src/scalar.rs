@@ -72,6 +72,10 @@ pub trait Scalar:
     fn matmul_a16_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, u16>, b: MatRef<'_, Self>, accumulate: bool) {
         crate::kernel::matmul_a16_widened(c, a, b, accumulate)
     }
+    /// `c (+)= a b` with both as bf16 bits; see [`crate::kernel::matmul_ab16`].
+    fn matmul_ab16_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, u16>, b: MatRef<'_, u16>, accumulate: bool) {
+        crate::kernel::matmul_ab16_widened(c, a, b, accumulate)
+    }
     /// `f` on the bands of `a b + bias` with `a` as bf16 bits; see
     /// [`crate::kernel::matmul_bands_a16`].
     fn matmul_bands_a16_dispatch(
@@ -141,6 +145,9 @@ impl Scalar for f32 {
         sums: &mut [Self],
     ) {
         crate::kernel::matmul_tn_column_sums_f32(c, d, x, accumulate, sums)
+    }
+    fn matmul_ab16_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, u16>, b: MatRef<'_, u16>, accumulate: bool) {
+        crate::kernel::matmul_ab16_f32(c, a, b, accumulate)
     }
     fn matmul_a16_dispatch(c: MatMut<'_, Self>, a: MatRef<'_, u16>, b: MatRef<'_, Self>, accumulate: bool) {
         crate::kernel::matmul_a16_f32(c, a, b, accumulate)

@@ -1067,6 +1067,47 @@ fn bf16_operands_give_the_bits_of_the_product_of_the_values_they_were_rounded_fr
 }
 
 #[test]
+fn both_operands_in_bf16_give_the_bits_of_the_product_of_the_values_they_were_rounded_from() {
+    // kernel::matmul_ab16 takes a and b as bf16 bits (a weight gradient d^T x whose x a producer
+    // stored in bf16): the bits of the bf16 product of the f32 values on AMX, for row-major and
+    // transposed a, b row-major with padded rows, edges in every dimension (n not a multiple of
+    // 16, k not of 32), chunked k, accumulating, 1 and 2 threads; elsewhere those of the f32
+    // product of the widened values.
+    kernel::set_bf16_parallel_threshold(0);
+    for (m, n, k, ta) in
+        [(17, 7, 31, false), (33, 45, 700, true), (70, 301, 2100, true), (300, 41, 2100, false), (47, 31, 129, true)]
+    {
+        let case = Case::new(m, n, k, ta, false, 3, 71, false);
+        let mut a16 = vec![0u16; case.a_store.len()];
+        let mut b16 = vec![0u16; case.b_store.len()];
+        kernel::store_bf16(&case.a_store, &mut a16);
+        kernel::store_bf16(&case.b_store, &mut b16);
+        let (wa, wb): (Vec<f32>, Vec<f32>) =
+            (a16.iter().map(|&h| bf16_to_f32(h)).collect(), b16.iter().map(|&h| bf16_to_f32(h)).collect());
+        let a_view = |s| if ta { MatRef::strided(s, k, m, m + 3, 1).t() } else { MatRef::strided(s, m, k, k + 3, 1) };
+        let a_view16 =
+            if ta { MatRef::strided(&a16, k, m, m + 3, 1).t() } else { MatRef::strided(&a16, m, k, k + 3, 1) };
+        let (b_wide, b_view16) = (MatRef::strided(&wb, k, n, n + 3, 1), MatRef::strided(&b16, k, n, n + 3, 1));
+        for threads in [1, 2] {
+            let start = values(m * n, 72);
+            let (mut want, mut got) = (start.clone(), start);
+            kernel::with_threads(threads, || {
+                if expect_amx() {
+                    bf16_product(MatMut::row_major(&mut want, m, n), case.a(), case.b(), true);
+                } else {
+                    kernel::with_precision(Precision::F32, || {
+                        kernel::matmul(MatMut::row_major(&mut want, m, n), a_view(&wa), b_wide, true)
+                    });
+                }
+                kernel::matmul_ab16(MatMut::row_major(&mut got, m, n), a_view16, b_view16, true);
+            });
+            let differ = want.iter().zip(&got).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+            assert_eq!(differ, 0, "{m}x{n}x{k}, a transposed: {ta}, {threads} threads");
+        }
+    }
+}
+
+#[test]
 fn scalar_head_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one() {
     // The actor's head (one hidden layer, a scalar output, the input gradient in bands): with its
     // products on AMX the hidden layer's d loss / d pre-activation is stored as bf16 bits and
@@ -1075,11 +1116,15 @@ fn scalar_head_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one(
     // hidden bias's gradient and the output layer's, summed per block in the same pass, agree to
     // f32 rounding; 1 and 2 threads, a row count with a partial block.
     use gac_nn::{Activation, Mlp};
+    // The input is given as bf16 values, so that its bf16 bits (forward_train_borrowed_bf16,
+    // the actor's u) must give every bit of the f32 run too, with or without AMX.
     let (rows, n_in, hidden) = (333, 72, 96);
-    let x = values(rows * n_in, 61);
+    let x: Vec<f32> = values(rows * n_in, 61).into_iter().map(round_to_bf16).collect();
+    let mut x16 = vec![0u16; x.len()];
+    kernel::store_bf16(&x, &mut x16);
     let dy = values(rows, 62);
     for threads in [1, 2] {
-        let run = |a16: bool| {
+        let run = |a16: bool, input16: bool| {
             kernel::with_precision(Precision::Bf16, || {
                 kernel::with_bf16_operands(a16, || {
                     kernel::with_threads(threads, || {
@@ -1091,24 +1136,40 @@ fn scalar_head_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one(
                             Activation::Tanh,
                             &mut rng,
                         );
-                        head.forward_train_borrowed(&x, rows);
+                        let ys: Vec<u32> = if input16 {
+                            head.forward_train_borrowed_bf16(&x16, rows).iter().map(|v| v.to_bits()).collect()
+                        } else {
+                            head.forward_train_borrowed(&x, rows).iter().map(|v| v.to_bits()).collect()
+                        };
                         let dx: Vec<std::sync::atomic::AtomicU32> =
                             (0..rows * n_in).map(|_| std::sync::atomic::AtomicU32::new(u32::MAX)).collect();
-                        head.backward_with_input_bands(&x, &dy, &|range, band| {
+                        let take = |range: std::ops::Range<usize>, band: &[f32]| {
                             for (r, row) in range.zip(band.chunks_exact(n_in)) {
                                 for (j, v) in row.iter().enumerate() {
                                     dx[r * n_in + j].store(v.to_bits(), Ordering::Relaxed);
                                 }
                             }
-                        });
+                        };
+                        if input16 {
+                            head.backward_with_bf16_input_bands(&x16, &dy, &take);
+                        } else {
+                            head.backward_with_input_bands(&x, &dy, &take);
+                        }
                         let mut grads = Vec::new();
                         head.visit_params(&mut |p| grads.push(p.grad.clone()));
-                        (dx.iter().map(|v| v.load(Ordering::Relaxed)).collect::<Vec<u32>>(), grads)
+                        (dx.iter().map(|v| v.load(Ordering::Relaxed)).collect::<Vec<u32>>(), grads, ys)
                     })
                 })
             })
         };
-        let ((dx16, g16), (dx32, g32)) = (run(true), run(false));
+        let ((dx16, g16, ys16), (dx32, g32, ys32)) = (run(true, false), run(false, false));
+        let (dx_in16, g_in16, ys_in16) = run(true, true);
+        assert!(ys16 == ys32 && ys_in16 == ys16, "outputs");
+        assert!(dx_in16 == dx16, "d loss / d input from the bf16 input");
+        let same = |a: &[Vec<f32>], b: &[Vec<f32>]| {
+            a.iter().zip(b).all(|(u, v)| u.iter().zip(v).all(|(x, y)| x.to_bits() == y.to_bits()))
+        };
+        assert!(same(&g_in16, &g16), "gradients from the bf16 input, {threads} threads");
         assert!(dx32.iter().all(|&v| v != u32::MAX), "every row of d loss / d input handed over");
         assert!(
             dx16 == dx32,
