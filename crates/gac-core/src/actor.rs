@@ -14,7 +14,8 @@
 //! instead of once per sample. `tests/actor_savings.rs` shows equality with the plain computation.
 
 use gac_nn::kernel::{
-    bf16_operands, matmul, matmul_a16, matmul_bands_a16, matmul_bias, matmul_tn_column_sums, store_bf16, MatMut, MatRef,
+    bf16_operands, bf16_to_f32, matmul, matmul_a16, matmul_ab16, matmul_bands_a16, matmul_bias, matmul_tn_column_sums,
+    store_bf16, MatMut, MatRef,
 };
 use gac_nn::par::{self, add_column_sums};
 use gac_nn::param::{Module, Param};
@@ -230,6 +231,10 @@ struct AiqnTrain<T> {
     /// only readers, run on AMX (`u16_on`); `u` is then not written.
     u16: Vec<u16>,
     u16_on: bool,
+    /// Likewise p, the previous-action embedding (read by the GRU's input products, W_prev's
+    /// gradient, and for its sign by its activation's backward); `p` is then not written.
+    p16: Vec<u16>,
+    p16_on: bool,
     pred: Vec<T>,
     // backward scratch
     da: Vec<T>,
@@ -524,24 +529,47 @@ impl<T: Scalar> AiqnActor<T> {
             }
             let cos_prev = buf(&mut tr.cos_prev, rest * rows * nc);
             self.cos.forward_into(prev, cos_prev);
-            let p = par::DisjointRows::new(buf(&mut tr.p, rest * rows * h), h);
+            let (n, later) = (rest * rows, (rest - 1) * rows);
+            // p in bf16 where every product that reads it runs on AMX.
+            let mut readers = vec![(rows, g, h), (g, h, n)];
+            if later > 0 {
+                readers.push((later, g, h));
+            }
+            tr.p16_on = bf16_operands::<T>(&readers);
+            let p16_on = tr.p16_on;
+            let p = par::DisjointRows::new(if p16_on { &mut [][..] } else { buf(&mut tr.p, n * h) }, h);
+            let p16 = par::DisjointRows::new(if p16_on { buf(&mut tr.p16, n * h) } else { &mut [][..] }, h);
             // (`tr.dp`, the backward's buffer of the same shape, is the fallback's scratch.)
-            self.prev_emb.forward_bands(cos_prev, rest * rows, &mut tr.dp, &|range, band| {
-                // SAFETY: every band or part comes with rows of its own.
-                LEAKY.apply_into(band, unsafe { p.rows(range) })
+            self.prev_emb.forward_bands(cos_prev, n, &mut tr.dp, &|range, band| {
+                if p16_on {
+                    // SAFETY: every band or part comes with rows of its own.
+                    let p16 = unsafe { p16.rows(range) };
+                    let mut row = vec![T::zero(); h];
+                    for (band, p16) in band.chunks_exact(h).zip(p16.chunks_exact_mut(h)) {
+                        LEAKY.apply_into(band, &mut row);
+                        store_bf16(&row, p16);
+                    }
+                } else {
+                    // SAFETY: as above.
+                    LEAKY.apply_into(band, unsafe { p.rows(range) })
+                }
             });
             // gi = p W_prev^T here; the state's projection is added in the gates. The first of
             // these steps (h per state) takes its product band by band into the gates.
             let gi = tr.gru_rest.projection_mut(rest, rows, h);
-            let later = (rest - 1) * rows;
             if later > 0 {
-                matmul(
-                    MatMut::row_major(&mut gi[rows * g..], later, g),
-                    MatRef::row_major(&tr.p[rows * h..rest * rows * h], later, h),
-                    self.w_prev().t(),
-                    false,
-                );
+                let gi = MatMut::row_major(&mut gi[rows * g..], later, g);
+                if p16_on {
+                    matmul_a16(gi, MatRef::row_major(&tr.p16[rows * h..n * h], later, h), self.w_prev().t(), false);
+                } else {
+                    matmul(gi, MatRef::row_major(&tr.p[rows * h..n * h], later, h), self.w_prev().t(), false);
+                }
             }
+            let first = if p16_on {
+                Projection::Product16(MatRef::row_major(&tr.p16[..rows * h], rows, h), self.w_prev().t())
+            } else {
+                Projection::Product(MatRef::row_major(&tr.p[..rows * h], rows, h), self.w_prev().t())
+            };
             self.gru.forward_projected_shared_with(
                 &mut tr.gru_rest,
                 rest,
@@ -550,7 +578,7 @@ impl<T: Scalar> AiqnActor<T> {
                 Mode::Train,
                 &tr.state_proj,
                 row_state,
-                Some((MatRef::row_major(&tr.p[..rows * h], rows, h), self.w_prev().t())),
+                Some(first),
             );
         }
         // Hidden state of every (dimension, candidate), its tau embedding, and the head.
@@ -698,21 +726,35 @@ impl<T: Scalar> AiqnActor<T> {
             // Previous-action block of W_ih, b_ih, and the previous-action embedding.
             let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);
             let n = rest * rows;
-            let p = MatRef::row_major(&tr.p[..n * h], n, h);
+            let dp16_on = tr.gru_rest.projection_grad_bf16().is_some() && bf16_operands::<T>(&[(h, nc, n)]);
+            if tr.p16_on && !dp16_on {
+                // A path that reads p as values: widened from its bf16 bits.
+                let p = buf(&mut tr.p, n * h);
+                for (v, &b) in p.iter_mut().zip(&tr.p16[..n * h]) {
+                    *v = T::of(bf16_to_f32(b) as f64);
+                }
+            }
+            let p = || MatRef::row_major(&tr.p[..n * h], n, h);
             let w_prev = MatRef::row_major(&self.gru.weight_ih.value, g, 2 * h).cols_range(h, h);
             let cos_prev = &tr.cos_prev[..n * nc];
             if let Some(dgi) = tr.gru_rest.projection_grad_bf16() {
                 // dgi in bf16 (only bf16 products read it); its column sums, b_ih's share, are
                 // those of the shared projection's gradient, summed per state from f32 rows.
                 let dgi = MatRef::row_major(dgi, n, g);
-                matmul_a16(w_prev_grad, dgi.t(), p, true);
+                if tr.p16_on && dp16_on {
+                    matmul_ab16(w_prev_grad, dgi.t(), MatRef::row_major(&tr.p16[..n * h], n, h), true);
+                } else {
+                    matmul_a16(w_prev_grad, dgi.t(), p(), true);
+                }
                 add_column_sums(&mut self.gru.bias_ih.grad, tr.gru_rest.shared_grad());
-                if bf16_operands::<T>(&[(h, nc, n)]) {
+                if dp16_on {
                     // dp band by band, through the activation's backward into bf16 with its
                     // column sums per block: only the embedding's weight gradient reads it.
                     let dp16 = par::DisjointRows::new(buf(&mut tr.dp16, n * h), h);
                     let sums = par::DisjointRows::new(buf(&mut tr.dp_sums, n.div_ceil(BLOCK_SUM_ROWS) * h), h);
-                    let pv = &tr.p[..n * h];
+                    // p's values, or for its sign (all that LeakyReLU's backward reads) its bits.
+                    let (pv, pv16) = if tr.p16_on { (&[][..], &tr.p16[..n * h]) } else { (&tr.p[..n * h], &[][..]) };
+                    let p16_on = tr.p16_on;
                     matmul_bands_a16(&mut tr.dp, dgi, w_prev, None, 4 * h, &|range, band| {
                         let blocks = block_range(&range, n);
                         // SAFETY: every band comes with rows of its own, and so (checked by
@@ -722,9 +764,18 @@ impl<T: Scalar> AiqnActor<T> {
                         let mut row = vec![T::zero(); h];
                         for ((i, dp16), band) in range.zip(dp16.chunks_exact_mut(h)).zip(band.chunks_exact(h)) {
                             let sum = &mut sums[(i / BLOCK_SUM_ROWS - blocks.start) * h..][..h];
-                            for (((d, &y), &g), acc) in row.iter_mut().zip(&pv[i * h..(i + 1) * h]).zip(band).zip(sum) {
-                                *d = LEAKY.grad_of(y, g);
-                                *acc += *d;
+                            if p16_on {
+                                let ys = &pv16[i * h..(i + 1) * h];
+                                for (((d, &y), &g), acc) in row.iter_mut().zip(ys).zip(band).zip(sum) {
+                                    *d = LEAKY.grad_of(T::of(bf16_to_f32(y) as f64), g);
+                                    *acc += *d;
+                                }
+                            } else {
+                                let ys = &pv[i * h..(i + 1) * h];
+                                for (((d, &y), &g), acc) in row.iter_mut().zip(ys).zip(band).zip(sum) {
+                                    *d = LEAKY.grad_of(y, g);
+                                    *acc += *d;
+                                }
                             }
                             store_bf16(&row, dp16);
                         }
@@ -739,7 +790,7 @@ impl<T: Scalar> AiqnActor<T> {
                 }
             } else {
                 let dgi = tr.gru_rest.projection_grad();
-                matmul_tn_column_sums(w_prev_grad, dgi, n, p, true, &mut self.gru.bias_ih.grad);
+                matmul_tn_column_sums(w_prev_grad, dgi, n, p(), true, &mut self.gru.bias_ih.grad);
                 let dp = buf(&mut tr.dp, n * h);
                 matmul(MatMut::row_major(dp, n, h), MatRef::row_major(dgi, n, g), w_prev, false);
                 LEAKY.backward_in_place(&tr.p[..n * h], dp);

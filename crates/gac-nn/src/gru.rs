@@ -15,7 +15,9 @@
 
 use rand::Rng;
 
-use crate::kernel::{matmul, matmul_a16, matmul_bands, matmul_bias, matmul_tn_column_sums, store_bf16, MatMut, MatRef};
+use crate::kernel::{
+    matmul, matmul_a16, matmul_bands, matmul_bands_a16, matmul_bias, matmul_tn_column_sums, store_bf16, MatMut, MatRef,
+};
 use crate::par;
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
@@ -246,11 +248,11 @@ impl<T: Scalar> Gru<T> {
         mode: Mode,
         shared: &[T],
         row_state: &[usize],
-        first: Option<(MatRef<'_, T>, MatRef<'_, T>)>,
+        first: Option<Projection<'_, T>>,
     ) {
         let g = 3 * self.hidden;
-        if let Some((x, w)) = first {
-            assert!(x.rows() == rows && w.cols() == g, "GRU: the first step's product is not {rows}x{g}");
+        if let Some(p) = first {
+            assert!(p.shape() == Some((rows, g)), "GRU: the first step's product is not {rows}x{g}");
         }
         assert!(row_state.len() >= rows, "GRU: {} row groups for {rows} rows", row_state.len());
         let groups = row_state[..rows].iter().max().map_or(0, |&s| s + 1);
@@ -273,7 +275,7 @@ impl<T: Scalar> Gru<T> {
         h0: Option<&[T]>,
         mode: Mode,
         shared: Option<(&[T], Group<'_>)>,
-        first: Option<(MatRef<'_, T>, MatRef<'_, T>)>,
+        first: Option<Projection<'_, T>>,
     ) {
         let hd = self.hidden;
         let (bh, g) = (rows * hd, 3 * hd);
@@ -307,8 +309,8 @@ impl<T: Scalar> Gru<T> {
         // The first step's own projection as a product: band by band into the gates when h0 is
         // per group (never stored), else stored as step 0 of the projections.
         let first = first.filter(|_| steps > 0);
-        if let (Some((x, w)), false) = (first, h0_groups) {
-            matmul(MatMut::row_major(&mut c.gi[..rows * g], rows, g), x, w, false);
+        if let (Some(p), false) = (first, h0_groups) {
+            p.product_rows(0, rows, &mut c.gi[..rows * g]);
         }
         let keep = c.cached;
         for t in 0..steps {
@@ -341,7 +343,7 @@ impl<T: Scalar> Gru<T> {
                 let prev = Prev::Groups { gh, h, group: Group::Of(&c.row_state[..rows]) };
                 match first {
                     // (The backward's dgi buffer is the fallback's scratch.)
-                    Some((x, w)) => matmul_bands(&mut c.dgi, x, w, None, 12 * hd, &|range, gi| {
+                    Some(p) => p.product_bands(&mut c.dgi, 12 * hd, &|range, gi| {
                         let row0 = range.start;
                         gates(range, (gi, row0), prev)
                     }),
@@ -405,7 +407,7 @@ impl<T: Scalar> Gru<T> {
         let gq = rows / per;
         let own_rows = match gi_own {
             Projection::Rows(gi) => gi.len() >= rows * g,
-            Projection::Product(x, w) => x.rows() == rows && w.cols() == g,
+            _ => gi_own.shape() == Some((rows, g)),
         };
         assert!(own_rows && gi_shared.len() >= gq * g, "GRU shared step: projections for {rows} rows missing");
         let h_len = if h_prev_grouped { gq * hd } else { bh };
@@ -432,7 +434,7 @@ impl<T: Scalar> Gru<T> {
                     par::run((0..parts).map(|i| par::part_rows(rows, parts, i)), |range| gates(range, (gi, 0), prev));
                 }
                 // gi_own band by band into the gates: it is not stored whole.
-                Projection::Product(x, w) => matmul_bands(gi_buf, x, w, None, 12 * hd, &|range, gi| {
+                _ => gi_own.product_bands(gi_buf, 12 * hd, &|range, gi| {
                     let first = range.start;
                     gates(range, (gi, first), prev)
                 }),
@@ -444,16 +446,16 @@ impl<T: Scalar> Gru<T> {
             let h = &h_prev[..bh];
             let chunk = match gi_own {
                 Projection::Rows(_) => rows,
-                Projection::Product(..) => STEP_CHUNK_ROWS.min(rows),
+                _ => STEP_CHUNK_ROWS.min(rows),
             };
             let mut c0 = 0;
             while c0 < rows {
                 let n = chunk.min(rows - c0);
                 let gi = match gi_own {
                     Projection::Rows(gi) => (&gi[..rows * g], 0),
-                    Projection::Product(x, w) => {
+                    _ => {
                         ensure_len(gi_buf, n * g);
-                        matmul(MatMut::row_major(&mut gi_buf[..n * g], n, g), x.rows_range(c0, n), w, false);
+                        gi_own.product_rows(c0, n, &mut gi_buf[..n * g]);
                         (&gi_buf[..n * g], c0)
                     }
                 };
@@ -811,6 +813,39 @@ fn gate_grad_rows_impl<T: Scalar, const CARRY: bool>(
 pub enum Projection<'a, T> {
     Rows(&'a [T]),
     Product(MatRef<'a, T>, MatRef<'a, T>),
+    /// The product with the input given as bf16 bits (its producer stored it so: only bf16
+    /// products read it); the bits of `Product` on the values they were rounded from.
+    Product16(MatRef<'a, u16>, MatRef<'a, T>),
+}
+
+impl<T: Scalar> Projection<'_, T> {
+    /// Rows and columns of the projection.
+    fn shape(&self) -> Option<(usize, usize)> {
+        match self {
+            Projection::Rows(_) => None,
+            Projection::Product(x, w) => Some((x.rows(), w.cols())),
+            Projection::Product16(x, w) => Some((x.rows(), w.cols())),
+        }
+    }
+
+    /// Rows `r0..r0 + n` of the product into `out` (`[n, 3H]`); not for `Rows`.
+    fn product_rows(&self, r0: usize, n: usize, out: &mut [T]) {
+        let g = out.len() / n.max(1);
+        match *self {
+            Projection::Rows(_) => unreachable!("Projection::Rows is no product"),
+            Projection::Product(x, w) => matmul(MatMut::row_major(out, n, g), x.rows_range(r0, n), w, false),
+            Projection::Product16(x, w) => matmul_a16(MatMut::row_major(out, n, g), x.rows_range(r0, n), w, false),
+        }
+    }
+
+    /// The product band by band into `f` ([`matmul_bands`]); not for `Rows`.
+    fn product_bands(&self, scratch: &mut Vec<T>, row_work: usize, f: crate::kernel::BandFn<'_, T>) {
+        match *self {
+            Projection::Rows(_) => unreachable!("Projection::Rows is no product"),
+            Projection::Product(x, w) => matmul_bands(scratch, x, w, None, row_work, f),
+            Projection::Product16(x, w) => matmul_bands_a16(scratch, x, w, None, row_work, f),
+        }
+    }
 }
 
 /// Rows per chunk of [`Gru::step_shared_infer`]'s own projection: 600 KB of gi in f32 at the

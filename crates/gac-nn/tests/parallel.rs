@@ -376,7 +376,7 @@ fn grouped_training_run_equals_the_gathered_run() {
                 Mode::Train,
                 &shared,
                 row_state,
-                first,
+                first.map(|(x, w)| gac_nn::Projection::Product(x, w)),
             );
         }
         let out = cache.outputs().to_vec();
@@ -426,7 +426,7 @@ fn grouped_training_run_equals_the_gathered_run() {
                 Mode::Train,
                 &shared32,
                 &sorted,
-                first,
+                first.map(|(x, w)| gac_nn::Projection::Product(x, w)),
             );
             let out = bits(cache.outputs());
             let mut dh0 = vec![0.0f32; groups * hidden];
