@@ -25,7 +25,8 @@
 //!
 //! bf16 operands: where every product that reads an operand runs on AMX ([`bf16_operands`]), its
 //! producer may store it as bf16 bits ([`store_bf16`], the packing's rounding) and the products
-//! take it as such ([`matmul_a16`], [`matmul_bands_a16`]): the same product bits, half the bytes.
+//! take it as such ([`matmul_a16`], [`matmul_bands_a16`] for a bf16 left operand,
+//! [`matmul_ab16`] for both): the same product bits, half the bytes.
 
 use std::sync::atomic::{AtomicBool, AtomicU8, AtomicUsize, Ordering};
 
