@@ -830,11 +830,12 @@ impl<T: Scalar> Projection<'_, T> {
 
     /// Rows `r0..r0 + n` of the product into `out` (`[n, 3H]`); not for `Rows`.
     fn product_rows(&self, r0: usize, n: usize, out: &mut [T]) {
-        let g = out.len() / n.max(1);
         match *self {
             Projection::Rows(_) => unreachable!("Projection::Rows is no product"),
-            Projection::Product(x, w) => matmul(MatMut::row_major(out, n, g), x.rows_range(r0, n), w, false),
-            Projection::Product16(x, w) => matmul_a16(MatMut::row_major(out, n, g), x.rows_range(r0, n), w, false),
+            Projection::Product(x, w) => matmul(MatMut::row_major(out, n, w.cols()), x.rows_range(r0, n), w, false),
+            Projection::Product16(x, w) => {
+                matmul_a16(MatMut::row_major(out, n, w.cols()), x.rows_range(r0, n), w, false)
+            }
         }
     }
 

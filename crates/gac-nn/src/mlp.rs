@@ -107,7 +107,7 @@ impl<T: Scalar> Mlp<T> {
     /// Forward over `rows` rows of `x` (`[rows, in]`); returns `[rows, out]`.
     #[track_caller]
     pub fn forward(&mut self, x: &[T], rows: usize, mode: Mode) -> &[T] {
-        self.forward_impl(x, rows, mode, true)
+        self.forward_impl(Input::F32(x), rows, mode, true)
     }
 
     /// A training forward that keeps no copy of its input: the caller keeps `x` unchanged and
@@ -115,7 +115,7 @@ impl<T: Scalar> Mlp<T> {
     /// the actor keeps anyway: the copy was a pass over 20 MB).
     #[track_caller]
     pub fn forward_train_borrowed(&mut self, x: &[T], rows: usize) -> &[T] {
-        self.forward_impl(x, rows, Mode::Train, false)
+        self.forward_impl(Input::F32(x), rows, Mode::Train, false)
     }
 
     /// [`Mlp::forward_train_borrowed`] of a scalar head of one hidden layer
@@ -126,20 +126,7 @@ impl<T: Scalar> Mlp<T> {
     #[track_caller]
     pub fn forward_train_borrowed_bf16(&mut self, x: &[u16], rows: usize) -> &[T] {
         assert_eq!(self.scalar_head_from(), 0, "Mlp: a bf16 input needs a scalar head of one hidden layer");
-        let n_in = self.in_features();
-        assert!(x.len() >= rows * n_in, "Mlp: input holds {} values, need {rows}x{n_in}", x.len());
-        self.rows = rows;
-        self.cached = true;
-        self.input_cached = false;
-        let width = self.layers[0].out_features;
-        let (hidden, y) = self.acts.split_at_mut(1);
-        ensure_len(&mut hidden[0], rows * width);
-        ensure_len(&mut y[0], rows);
-        let (kept, ys) = (&mut hidden[0][..rows * width], &mut y[0][..rows]);
-        let layers = (&self.layers[0], &self.layers[1]);
-        let input = Input::Bf16(&x[..rows * n_in]);
-        scalar_head(layers, (self.hidden, self.output), input, rows, &mut self.grad_a, Some(kept), ys);
-        &self.acts[1][..rows]
+        self.forward_impl(Input::Bf16(x), rows, Mode::Train, false)
     }
 
     /// The backward of [`Mlp::forward_train_borrowed_bf16`] given the bf16 input it saw, with
@@ -148,29 +135,20 @@ impl<T: Scalar> Mlp<T> {
     pub fn backward_with_bf16_input_bands(&mut self, x: &[u16], dy: &[T], f: BandFn<'_, T>) {
         assert!(self.cached, "Mlp::backward_with_bf16_input_bands without a training-mode forward");
         assert_eq!(self.scalar_head_from(), 0, "Mlp: a bf16 input needs a scalar head of one hidden layer");
-        let (rows, n_in, i) = (self.rows, self.in_features(), self.layers[0].out_features);
-        assert!(x.len() >= rows * n_in, "Mlp backward: input holds {} values, need {rows}x{n_in}", x.len());
-        assert!(dy.len() >= rows, "Mlp backward: dy holds {} values, need {rows}", dy.len());
-        if !crate::kernel::bf16_operands::<T>(&[(i, n_in, rows), (rows, n_in, i)]) {
-            // Off AMX: the f32 backward on the widened input.
-            let wide: Vec<T> = x[..rows * n_in].iter().map(|&h| T::of(crate::amx::bf16_to_f32(h) as f64)).collect();
-            return self.backward_impl(&wide, dy, None, Some(f));
-        }
-        ensure_len(&mut self.grad_a, rows);
-        self.grad_a[..rows].copy_from_slice(&dy[..rows]);
-        self.scalar_head_grad_bf16(rows);
-        let (grad16, sums) = (&self.grad16[..rows * i], &self.grad_sums[..rows.div_ceil(SUM_ROWS) * i]);
-        self.layers[0].backward_from_bands_ab16(&x[..rows * n_in], grad16, sums, rows, &mut self.grad_b, f);
+        let n_in = self.in_features();
+        assert!(x.len() >= self.rows * n_in, "Mlp backward: input holds {} values, need {}x{n_in}", x.len(), self.rows);
+        self.backward_impl(Input::Bf16(x), dy, None, Some(f));
     }
 
     #[track_caller]
-    fn forward_impl(&mut self, x: &[T], rows: usize, mode: Mode, copy_input: bool) -> &[T] {
+    fn forward_impl(&mut self, x: Input<'_, T>, rows: usize, mode: Mode, copy_input: bool) -> &[T] {
         let n_in = self.in_features();
         assert!(x.len() >= rows * n_in, "Mlp: input holds {} values, need {rows}x{n_in}", x.len());
         self.rows = rows;
         self.cached = mode == Mode::Train;
         self.input_cached = self.cached && copy_input;
         if self.input_cached {
+            let Input::F32(x) = x else { unreachable!("only f32 inputs are copied") };
             ensure_len(&mut self.input, rows * n_in);
             crate::par::copy(&mut self.input[..rows * n_in], &x[..rows * n_in]);
         }
@@ -181,7 +159,11 @@ impl<T: Scalar> Mlp<T> {
             let (before, rest) = self.acts.split_at_mut(l);
             let out = &mut rest[0];
             ensure_len(out, out_len);
-            let input = if l == 0 { x } else { &before[l - 1][..] };
+            let input = match (l, x) {
+                (0, Input::F32(x)) => x,
+                (0, Input::Bf16(_)) => unreachable!("a bf16 input goes straight into a scalar head"),
+                _ => &before[l - 1][..],
+            };
             self.layers[l].forward_act_into(input, rows, &mut out[..out_len], act);
         }
         if fused < self.layers.len() {
@@ -192,10 +174,10 @@ impl<T: Scalar> Mlp<T> {
             let (hidden, y) = rest.split_at_mut(1);
             ensure_len(&mut hidden[0], rows * width);
             ensure_len(&mut y[0], rows);
-            let input = if l == 0 { x } else { &before[l - 1][..] };
+            let input = if l == 0 { x } else { Input::F32(&before[l - 1][..]) };
             let (kept, ys) = (&mut hidden[0][..rows * width], &mut y[0][..rows]);
             let layers = (&self.layers[l], &self.layers[l + 1]);
-            scalar_head(layers, (self.hidden, self.output), Input::F32(input), rows, &mut self.grad_a, Some(kept), ys);
+            scalar_head(layers, (self.hidden, self.output), input, rows, &mut self.grad_a, Some(kept), ys);
         }
         let last = self.acts.last().expect("an Mlp has layers");
         &last[..rows * self.out_features()]
@@ -208,7 +190,7 @@ impl<T: Scalar> Mlp<T> {
         assert!(self.cached, "Mlp::backward without a training-mode forward");
         assert!(self.input_cached, "Mlp::backward after forward_train_borrowed: use backward_with_input");
         let input = std::mem::take(&mut self.input);
-        self.backward_impl(&input, dy, dx, None);
+        self.backward_impl(Input::F32(&input), dy, dx, None);
         self.input = input;
     }
 
@@ -218,7 +200,7 @@ impl<T: Scalar> Mlp<T> {
         assert!(self.cached, "Mlp::backward_with_input without a training-mode forward");
         let n_in = self.in_features();
         assert!(x.len() >= self.rows * n_in, "Mlp backward: input holds {} values, need {}x{n_in}", x.len(), self.rows);
-        self.backward_impl(x, dy, dx, None);
+        self.backward_impl(Input::F32(x), dy, dx, None);
     }
 
     /// [`Mlp::backward_with_input`] with `d loss / d x` handed to `f` band by band instead of
@@ -229,7 +211,7 @@ impl<T: Scalar> Mlp<T> {
         assert!(self.cached, "Mlp::backward_with_input_bands without a training-mode forward");
         let n_in = self.in_features();
         assert!(x.len() >= self.rows * n_in, "Mlp backward: input holds {} values, need {}x{n_in}", x.len(), self.rows);
-        self.backward_impl(x, dy, None, Some(f));
+        self.backward_impl(Input::F32(x), dy, None, Some(f));
     }
 
     /// The scalar head's backward pass (`grad_a` holds d loss / d y) through its last layer and
@@ -297,7 +279,7 @@ impl<T: Scalar> Mlp<T> {
         self.layers[last].backward_from(&self.acts[last - 1][..rows * i], &self.grad_a[..rows], rows, None, false);
     }
 
-    fn backward_impl(&mut self, x: &[T], dy: &[T], dx: Option<&mut [T]>, dx_bands: Option<BandFn<'_, T>>) {
+    fn backward_impl(&mut self, x: Input<'_, T>, dy: &[T], dx: Option<&mut [T]>, dx_bands: Option<BandFn<'_, T>>) {
         let rows = self.rows;
         let n_out = self.out_features();
         assert!(dy.len() >= rows * n_out, "Mlp backward: dy holds {} values, need {rows}x{n_out}", dy.len());
@@ -321,10 +303,23 @@ impl<T: Scalar> Mlp<T> {
             if crate::kernel::bf16_operands::<T>(&[(i, n_in, rows), (rows, n_in, i)]) {
                 self.scalar_head_grad_bf16(rows);
                 let (grad16, sums) = (&self.grad16[..rows * i], &self.grad_sums[..rows.div_ceil(SUM_ROWS) * i]);
-                self.layers[0].backward_from_bands_a16(&x[..rows * n_in], grad16, sums, rows, &mut self.grad_b, f);
+                let (layer, scratch) = (&mut self.layers[0], &mut self.grad_b);
+                match x {
+                    Input::F32(x) => layer.backward_from_bands_a16(&x[..rows * n_in], grad16, sums, rows, scratch, f),
+                    Input::Bf16(x) => layer.backward_from_bands_ab16(&x[..rows * n_in], grad16, sums, rows, scratch, f),
+                }
                 return;
             }
         }
+        // The f32 passes below read the input as values: a bf16 input (off AMX) is widened.
+        let wide: Vec<T>;
+        let x = match x {
+            Input::F32(x) => x,
+            Input::Bf16(x) => {
+                wide = x.iter().map(|&h| T::of(crate::amx::bf16_to_f32(h) as f64)).collect();
+                &wide
+            }
+        };
         if fused {
             let last = plain;
             let i = self.layers[last].in_features;
@@ -438,6 +433,15 @@ fn scalar_head<T: Scalar>(
 enum Input<'a, T> {
     F32(&'a [T]),
     Bf16(&'a [u16]),
+}
+
+impl<T> Input<'_, T> {
+    fn len(&self) -> usize {
+        match self {
+            Input::F32(x) => x.len(),
+            Input::Bf16(x) => x.len(),
+        }
+    }
 }
 
 /// Per row of `pres` (rows of `w.len()` pre-activations): `ys[r] = out_act(act(pre) . w + b)`,

@@ -364,28 +364,29 @@ impl Frontend for Cli {
 /// Appends this session to `runtime.toml` (written atomically): the trainer has applied the
 /// run's precision by now, so the kernel says what the products will run in.
 fn record_session(path: &Path, config: &Config, start_step: u64) -> Result<(), String> {
-    let mut text = match std::fs::read_to_string(path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+    let mut file: toml::Table = match std::fs::read_to_string(path) {
+        Ok(t) => t.parse().map_err(|e| format!("reading {}: {e}", path.display()))?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => toml::Table::new(),
         Err(e) => return Err(format!("reading {}: {e}", path.display())),
     };
-    if !text.is_empty() && !text.ends_with('\n') {
-        text.push('\n');
-    }
     let amx = match gac_nn::amx::status() {
         Ok(()) => "available".to_string(),
         Err(why) => format!("unavailable: {why}"),
     };
     let unix_s = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-    text.push_str(&format!(
-        "[[session]]\nstart_step = {start_step}\nstarted_unix_s = {unix_s}\nprecision_requested = \"{}\"\n\
-         precision_effective = \"{}\"\namx = {:?}\nthreads = {}\ngac_version = \"{}\"\n\n",
-        config.train.precision,
-        gac_nn::kernel::effective_precision(),
-        amx,
-        gac_nn::kernel::threads(),
-        env!("CARGO_PKG_VERSION"),
-    ));
+    let mut session = toml::Table::new();
+    session.insert("start_step".into(), (start_step as i64).into());
+    session.insert("started_unix_s".into(), (unix_s as i64).into());
+    session.insert("precision_requested".into(), config.train.precision.to_string().into());
+    session.insert("precision_effective".into(), gac_nn::kernel::effective_precision().to_string().into());
+    session.insert("amx".into(), amx.into());
+    session.insert("threads".into(), (gac_nn::kernel::threads() as i64).into());
+    session.insert("gac_version".into(), env!("CARGO_PKG_VERSION").into());
+    match file.entry("session").or_insert_with(|| toml::Value::Array(Vec::new())) {
+        toml::Value::Array(sessions) => sessions.push(session.into()),
+        _ => return Err(format!("{}: `session` is not a list of sessions", path.display())),
+    }
+    let text = toml::to_string(&file).map_err(|e| format!("writing {}: {e}", path.display()))?;
     gac_nn::io::atomic_write(path, text.as_bytes()).map_err(|e| format!("writing {}: {e}", path.display()))
 }
 
