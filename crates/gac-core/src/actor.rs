@@ -741,7 +741,7 @@ impl<T: Scalar> AiqnActor<T> {
                 // dgi in bf16 (only bf16 products read it); its column sums, b_ih's share, are
                 // those of the shared projection's gradient, summed per state from f32 rows.
                 let dgi = MatRef::row_major(dgi, n, g);
-                if tr.p16_on && dp16_on {
+                if tr.p16_on {
                     matmul_ab16(w_prev_grad, dgi.t(), MatRef::row_major(&tr.p16[..n * h], n, h), true);
                 } else {
                     matmul_a16(w_prev_grad, dgi.t(), p(), true);
