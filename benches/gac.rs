@@ -1,11 +1,13 @@
 //! Criterion benches of gac-core at Hopper sizes (obs 11, action 3): a full GAC iteration of the
 //! `paper` and `fast` presets, a TD3 update, and actor sampling. Threads from `GAC_THREADS`
-//! (default 2), product precision from `GAC_PRECISION` (`f32`, the default, or `bf16`). The GAC
+//! (default 2), product precision from `GAC_PRECISION` (`f32`, the default, or `bf16`), the f32
+//! kernel from `GAC_BACKEND` (`auto`, the default, `faer` or `gemm`). The GAC
 //! iterations keep half of each state's candidates (`bench_keep_fraction`), as
 //! `benches/reference/gac_iteration.py --keep-fraction 0.5` does, so both sides do the same actor
-//! work. Results and the PyTorch ratios are in BENCHMARKS.md.
+//! work. `GAC_BENCH_BACKENDS=auto,faer` compares f32 kernels on the iteration instead
+//! ([`backends_interleaved`]; with `GAC_GEMM_THRESHOLD=122880000`, `auto` is the AVX-512 rule). Results and the PyTorch ratios are in BENCHMARKS.md.
 
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use criterion::{Criterion, Throughput};
 use gac::core::actor::{Actor, SampleScratch};
 use gac::core::agent::Agent;
 use gac::core::config::Config;
@@ -32,6 +34,16 @@ fn set_precision() {
     }
 }
 
+/// `GAC_BACKEND=faer|gemm` forces one f32 kernel (default `auto`, the per-shape rule);
+/// `GAC_GEMM_THRESHOLD=work` moves `auto`'s switch to gemm (default: this CPU's).
+fn set_backend() {
+    let backend = std::env::var("GAC_BACKEND").map_or(Ok(Default::default()), |v| v.parse());
+    gac::nn::kernel::set_backend(backend.unwrap_or_else(|e| panic!("GAC_BACKEND: {e}")));
+    if let Ok(work) = std::env::var("GAC_GEMM_THRESHOLD") {
+        gac::nn::kernel::set_gemm_threshold(work.parse().expect("GAC_GEMM_THRESHOLD: a number"));
+    }
+}
+
 fn replay() -> ReplayBuffer {
     let mut replay = ReplayBuffer::new(20_000, OBS, ACT).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
@@ -44,18 +56,25 @@ fn replay() -> ReplayBuffer {
     replay
 }
 
+/// A GAC agent of `preset` that keeps half of each state's candidates, after one warm-up update.
+fn bench_agent(preset: &str, threads: usize, replay: &ReplayBuffer) -> Gac {
+    let cfg = Config::preset(preset).unwrap();
+    let mut agent = Gac::new(OBS, ACT, &cfg.gac, 0, threads);
+    agent.bench_keep_fraction = Some(0.5);
+    agent.update(replay);
+    agent
+}
+
 fn iterations(c: &mut Criterion) {
     let t = threads();
     gac::nn::kernel::set_threads(t);
     set_precision();
+    set_backend();
     let replay = replay();
     let mut group = c.benchmark_group("iteration");
     group.sample_size(10);
     for preset in ["paper", "fast"] {
-        let cfg = Config::preset(preset).unwrap();
-        let mut agent = Gac::new(OBS, ACT, &cfg.gac, 0, t);
-        agent.bench_keep_fraction = Some(0.5);
-        agent.update(&replay);
+        let mut agent = bench_agent(preset, t, &replay);
         group.bench_function(format!("gac_{preset}"), |b| b.iter(|| agent.update(&replay)));
     }
     let cfg = Config::paper();
@@ -70,6 +89,7 @@ fn sampling(c: &mut Criterion) {
     let t = threads();
     gac::nn::kernel::set_threads(t);
     set_precision();
+    set_backend();
     let mut group = c.benchmark_group("sampling");
     group.sample_size(10);
     for preset in ["paper", "fast"] {
@@ -105,5 +125,65 @@ fn sampling(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, iterations, sampling);
-criterion_main!(benches);
+/// `GAC_BENCH_BACKENDS=auto,faer[,gemm]`: instead of criterion, GAC iterations of
+/// `GAC_BENCH_PRESET` (default `paper`) with the f32 kernel alternating between the listed
+/// backends, one update each (the order reversed every other round), `GAC_BENCH_ROUNDS` rounds
+/// (default 16). Prints each backend's median and the median, min and max over rounds of its time
+/// over the first backend's in the same round: on a shared machine whose speed drifts by tens of
+/// percent within minutes, neighbouring updates compare where separate criterion runs do not.
+fn backends_interleaved(list: &str) {
+    let backends: Vec<gac::nn::kernel::Backend> =
+        list.split(',').map(|b| b.parse().unwrap_or_else(|e| panic!("GAC_BENCH_BACKENDS: {e}"))).collect();
+    assert!(backends.len() >= 2, "GAC_BENCH_BACKENDS: name two backends or more");
+    let preset = std::env::var("GAC_BENCH_PRESET").unwrap_or_else(|_| "paper".into());
+    let rounds: usize = std::env::var("GAC_BENCH_ROUNDS").ok().and_then(|v| v.parse().ok()).unwrap_or(16);
+    let t = threads();
+    gac::nn::kernel::set_threads(t);
+    set_precision();
+    set_backend();
+    let replay = replay();
+    let mut agent = bench_agent(&preset, t, &replay);
+    // Short iterations are timed over several updates so each sample lasts about as long.
+    let reps = if preset == "paper" { 1 } else { 20 };
+    let mut times = vec![Vec::with_capacity(rounds); backends.len()];
+    for round in 0..rounds {
+        for i in 0..backends.len() {
+            let i = if round % 2 == 0 { i } else { backends.len() - 1 - i };
+            gac::nn::kernel::set_backend(backends[i]);
+            let start = std::time::Instant::now();
+            for _ in 0..reps {
+                agent.update(&replay);
+            }
+            times[i].push(start.elapsed().as_secs_f64() * 1e3 / reps as f64);
+        }
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    println!(
+        "GAC iteration `{preset}`, {t} threads, {rounds} rounds, ms per update (median; per-round ratio to {:?})",
+        backends[0]
+    );
+    for (b, ts) in backends.iter().zip(&times) {
+        let ratios: Vec<f64> = ts.iter().zip(&times[0]).map(|(x, first)| x / first).collect();
+        let (lo, hi) = ratios.iter().fold((f64::MAX, 0.0f64), |(lo, hi), &r| (lo.min(r), hi.max(r)));
+        println!(
+            "{b:?}: {:.1} ms (min {:.1}); ratio median {:.3} (min {lo:.3}, max {hi:.3})",
+            median(ts.clone()),
+            ts.iter().cloned().fold(f64::MAX, f64::min),
+            median(ratios.clone())
+        );
+    }
+}
+
+fn main() {
+    if let Ok(list) = std::env::var("GAC_BENCH_BACKENDS") {
+        backends_interleaved(&list);
+        return;
+    }
+    let mut c = Criterion::default().configure_from_args();
+    iterations(&mut c);
+    sampling(&mut c);
+    c.final_summary();
+}

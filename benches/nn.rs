@@ -62,12 +62,8 @@ fn env_threads() -> usize {
 }
 
 fn env_backend() -> Backend {
-    match std::env::var("GAC_BACKEND").as_deref() {
-        Err(_) | Ok("auto") => Backend::Auto,
-        Ok("faer") => Backend::Faer,
-        Ok("gemm") => Backend::Gemm,
-        Ok(other) => panic!("GAC_BACKEND={other:?}: expected auto, faer or gemm"),
-    }
+    let backend = std::env::var("GAC_BACKEND").map_or(Ok(Backend::Auto), |v| v.parse());
+    backend.unwrap_or_else(|e| panic!("GAC_BACKEND: {e}"))
 }
 
 fn random_vec(rng: &mut StdRng, len: usize, lo: f32, hi: f32) -> Vec<f32> {
@@ -365,7 +361,7 @@ impl Knobs {
             backend: Backend::Auto,
             threads,
             parallel_threshold: kernel::DEFAULT_PARALLEL_THRESHOLD,
-            gemm_threshold: kernel::DEFAULT_GEMM_THRESHOLD,
+            gemm_threshold: kernel::default_gemm_threshold(),
         }
     }
     fn apply(&self) {
@@ -914,7 +910,7 @@ fn sweep() {
         target_line(),
         env_threads(),
         kernel::DEFAULT_PARALLEL_THRESHOLD,
-        kernel::DEFAULT_GEMM_THRESHOLD,
+        kernel::default_gemm_threshold(),
         timer.rounds,
         timer.min_time
     );
@@ -949,7 +945,7 @@ fn main() {
         target_line(),
         kernel::backend(),
         kernel::parallel_threshold(),
-        kernel::DEFAULT_GEMM_THRESHOLD
+        kernel::gemm_threshold()
     );
     let mut c = Criterion::default().configure_from_args();
     criterion_benches(&mut c);

@@ -3,7 +3,7 @@
 //! Every product of every layer is `c (+)= a * b` on strided views ([`MatRef`], [`MatMut`]), so a
 //! transpose is a swap of strides and a column block of a weight is a narrower view of the same
 //! buffer. Behind [`matmul`] sit two f32 kernels by the same author, faer and the gemm crate with
-//! its AVX-512 path; which one runs is chosen per shape ([`Backend::Auto`]), and a later bf16 tile
+//! its AVX-512 path; which one runs is chosen per shape and CPU ([`Backend::Auto`]), and a later bf16 tile
 //! kernel slots in here without the layers changing.
 //!
 //! Threads: [`set_threads`] is the knob; products whose work `m * n * k` is below
@@ -154,10 +154,12 @@ impl<'a, T> MatMut<'a, T> {
 }
 
 /// Which f32 kernel runs a product.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 #[repr(u8)]
 pub enum Backend {
-    /// Per shape: gemm's AVX-512 path for large products, faer for small ones (measured).
+    /// Per shape: gemm's AVX-512 path for large products, faer for small ones and for every
+    /// product on CPUs without AVX-512 (measured: [`default_gemm_threshold`]).
+    #[default]
     Auto = 0,
     /// faer 0.24 everywhere.
     Faer = 1,
@@ -165,21 +167,34 @@ pub enum Backend {
     Gemm = 2,
 }
 
+impl std::str::FromStr for Backend {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "auto" => Ok(Backend::Auto),
+            "faer" => Ok(Backend::Faer),
+            "gemm" => Ok(Backend::Gemm),
+            other => Err(format!("unknown backend {other:?}: expected \"auto\", \"faer\" or \"gemm\"")),
+        }
+    }
+}
+
 static THREADS: AtomicUsize = AtomicUsize::new(0);
 /// Work (`m * n * k`) below which a product runs on the calling thread.
 static PARALLEL_THRESHOLD: AtomicUsize = AtomicUsize::new(DEFAULT_PARALLEL_THRESHOLD);
-/// Work above which [`Backend::Auto`] picks gemm rather than faer.
-static GEMM_THRESHOLD: AtomicUsize = AtomicUsize::new(DEFAULT_GEMM_THRESHOLD);
+/// Work at and above which [`Backend::Auto`] picks gemm rather than faer; 0 until set, meaning
+/// this CPU's [`default_gemm_threshold`].
+static GEMM_THRESHOLD: AtomicUsize = AtomicUsize::new(0);
 static BACKEND: AtomicU8 = AtomicU8::new(Backend::Auto as u8);
 
-/// Default for [`set_parallel_threshold`] (BENCHMARKS.md, "Kernel defaults"): splitting a
+/// Default for [`set_parallel_threshold`] (BENCHMARKS.md, "gac-nn kernels and layers (issue 2)"): splitting a
 /// product over 2 threads lost up to 256 x 300 x 400 (work 31M: 419-438 us on one thread against
 /// 464-499 us on two) and won from 128 x 1200 x 400 and 1024 x 300 x 400 on (61M: 843 against
 /// 1053 us; 123M: 1.29 against 1.65 ms); in between it is a wash. Every product of the 128-row
 /// critic step (at most 128 x 400 x 300, 15M) stays on one thread: the step took 1.27 ms so
 /// against 2.15 ms split.
 pub const DEFAULT_PARALLEL_THRESHOLD: usize = 4 * 128 * 400 * 300;
-/// Default work at and above which `Auto` uses gemm (BENCHMARKS.md, "Kernel defaults"). On one
+/// Default work at and above which `Auto` uses gemm (BENCHMARKS.md, "gac-nn kernels and layers (issue 2)"). On one
 /// thread gemm was 10-20% faster than faer per product from 128 x 300 x 400 up; on two threads
 /// the two tie between 61M and 250M of work, and gemm wins on the large shapes (2048^3: 80 against
 /// 96 ms; the 8192-row GRU products 250 against 195-210 GFLOP/s). But gemm allocates one or two
@@ -187,7 +202,22 @@ pub const DEFAULT_PARALLEL_THRESHOLD: usize = 4 * 128 * 400 * 300;
 /// nothing, so below this size, where calls are short, faer keeps the steady state free of
 /// allocations (tests/no_alloc.rs); the whole 128-row critic step on faer is as fast as on gemm
 /// within the noise (1.27-1.33 against 1.20-1.41 ms).
-pub const DEFAULT_GEMM_THRESHOLD: usize = 1024 * 400 * 300;
+pub const GEMM_THRESHOLD_AVX512: usize = 1024 * 400 * 300;
+
+/// The work at and above which `Auto` uses gemm on this CPU: [`GEMM_THRESHOLD_AVX512`] where the
+/// CPU has AVX-512, since gemm's win was its AVX-512 kernel. Without AVX-512 (measured on an AMD
+/// EPYC of the Zen 1 family, AVX2 only: BENCHMARKS.md, "An AVX2-only machine") faer's AVX2 kernel
+/// was faster than gemm's on 9 of the 11 large shapes at 2 threads (by 10-40%; gemm won only the
+/// GRU's 8192x1200x800 input product) and the paper iteration ran about 11% faster on faer alone,
+/// so there `Auto` is faer everywhere (`usize::MAX`), which also allocates nothing per call. Other
+/// architectures keep the AVX-512 rule: nothing was measured there.
+pub fn default_gemm_threshold() -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if !crate::avx512() {
+        return usize::MAX;
+    }
+    GEMM_THRESHOLD_AVX512
+}
 
 /// Sets the number of threads products may use (0: rayon's global pool size).
 pub fn set_threads(n: usize) {
@@ -228,9 +258,18 @@ pub fn parallel_threshold() -> usize {
     PARALLEL_THRESHOLD.load(Ordering::Relaxed)
 }
 
-/// With [`Backend::Auto`], products with `m * n * k` at or above this use gemm, below it faer.
+/// With [`Backend::Auto`], products with `m * n * k` at or above this use gemm, below it faer
+/// (`usize::MAX`: faer always; 0: back to [`default_gemm_threshold`]).
 pub fn set_gemm_threshold(work: usize) {
     GEMM_THRESHOLD.store(work, Ordering::Relaxed);
+}
+
+/// The threshold [`Backend::Auto`] uses now.
+pub fn gemm_threshold() -> usize {
+    match GEMM_THRESHOLD.load(Ordering::Relaxed) {
+        0 => default_gemm_threshold(),
+        work => work,
+    }
 }
 
 pub fn set_backend(backend: Backend) {
@@ -1003,13 +1042,17 @@ pub(crate) fn matmul_f32(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f
     matmul_f32_kernels(c, a, b, accumulate)
 }
 
-fn matmul_f32_kernels(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
-    let use_gemm = match backend() {
+/// Whether an f32 product of this shape runs on gemm (else faer).
+fn uses_gemm(m: usize, n: usize, k: usize) -> bool {
+    match backend() {
         Backend::Faer => false,
         Backend::Gemm => true,
-        Backend::Auto => work(c.rows, c.cols, a.cols) >= GEMM_THRESHOLD.load(Ordering::Relaxed),
-    };
-    if use_gemm {
+        Backend::Auto => work(m, n, k) >= gemm_threshold(),
+    }
+}
+
+fn matmul_f32_kernels(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
+    if uses_gemm(c.rows, c.cols, a.cols) {
         matmul_gemm(c, a, b, accumulate)
     } else {
         matmul_faer(c, a, b, accumulate)
@@ -1103,6 +1146,23 @@ mod tests {
                 ((s >> 33) as f64 / (1u64 << 31) as f64) - 0.5
             })
             .collect()
+    }
+
+    /// `Auto` takes gemm from the threshold's work on where the CPU has AVX-512, and never on
+    /// x86_64 without it (on AVX2 faer and gemm gave the same bits for 1024x400x300, so the
+    /// choice is checked, not the kernel's output).
+    #[test]
+    fn auto_picks_the_kernel_this_cpu_measured_faster() {
+        assert_eq!(backend(), Backend::Auto, "no unit test sets the backend");
+        assert_eq!(gemm_threshold(), default_gemm_threshold(), "no unit test sets the threshold");
+        #[cfg(target_arch = "x86_64")]
+        {
+            let avx512 = crate::avx512();
+            assert_eq!(default_gemm_threshold(), if avx512 { GEMM_THRESHOLD_AVX512 } else { usize::MAX });
+            assert_eq!(uses_gemm(1024, 400, 300), avx512, "at the AVX-512 threshold");
+            assert_eq!(uses_gemm(8192, 1200, 800), avx512, "the GRU's largest product");
+        }
+        assert!(!uses_gemm(1023, 400, 300), "below the threshold faer runs everywhere");
     }
 
     #[test]
