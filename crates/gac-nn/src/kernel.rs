@@ -207,9 +207,9 @@ pub const GEMM_THRESHOLD_AVX512: usize = 1024 * 400 * 300;
 /// The work at and above which `Auto` uses gemm on this CPU: [`GEMM_THRESHOLD_AVX512`] where the
 /// CPU has AVX-512, since gemm's win was its AVX-512 kernel. Without AVX-512 (measured on an AMD
 /// EPYC of the Zen 1 family, AVX2 only: BENCHMARKS.md, "An AVX2-only machine") faer's AVX2 kernel
-/// was faster than gemm's on 9 of the 11 large shapes at 2 threads (by 10-40%; gemm won only the
-/// GRU's 8192x1200x800 input product) and the paper iteration ran about 11% faster on faer alone,
-/// so there `Auto` is faer everywhere (`usize::MAX`), which also allocates nothing per call. Other
+/// was faster than gemm's on 9 of the 11 large shapes at 2 threads in each of two sittings (by up
+/// to 55%; which two gemm won varied) and the paper iteration ran 5-13% faster on faer alone, so
+/// there `Auto` is faer everywhere (`usize::MAX`), which also allocates nothing per call. Other
 /// architectures keep the AVX-512 rule: nothing was measured there.
 pub fn default_gemm_threshold() -> usize {
     #[cfg(target_arch = "x86_64")]
