@@ -1,11 +1,12 @@
 //! Criterion benches of gac-core at Hopper sizes (obs 11, action 3): a full GAC iteration of the
 //! `paper` and `fast` presets, a TD3 update, and actor sampling. Threads from `GAC_THREADS`
 //! (default 2), product precision from `GAC_PRECISION` (`f32`, the default, or `bf16`), the f32
-//! kernel from `GAC_BACKEND` (`auto`, the default, `faer` or `gemm`). The GAC
-//! iterations keep half of each state's candidates (`bench_keep_fraction`), as
-//! `benches/reference/gac_iteration.py --keep-fraction 0.5` does, so both sides do the same actor
-//! work. `GAC_BENCH_BACKENDS=auto,faer` compares f32 kernels on the iteration instead
-//! ([`backends_interleaved`]; with `GAC_GEMM_THRESHOLD=122880000`, `auto` is the AVX-512 rule). Results and the PyTorch ratios are in BENCHMARKS.md.
+//! kernel from `GAC_BACKEND` (`auto`, the default, `faer` or `gemm`). The GAC iterations keep half
+//! of each state's candidates (`bench_keep_fraction`), as `benches/reference/gac_iteration.py
+//! --keep-fraction 0.5` does, so both sides do the same actor work. `GAC_BENCH_BACKENDS=auto,faer`
+//! compares f32 kernels on the iteration instead ([`backends_interleaved`]; with
+//! `GAC_GEMM_THRESHOLD=122880000`, `auto` is the AVX-512 rule). Results and the PyTorch ratios
+//! are in BENCHMARKS.md.
 
 use criterion::{Criterion, Throughput};
 use gac::core::actor::{Actor, SampleScratch};

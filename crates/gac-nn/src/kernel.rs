@@ -3,8 +3,8 @@
 //! Every product of every layer is `c (+)= a * b` on strided views ([`MatRef`], [`MatMut`]), so a
 //! transpose is a swap of strides and a column block of a weight is a narrower view of the same
 //! buffer. Behind [`matmul`] sit two f32 kernels by the same author, faer and the gemm crate with
-//! its AVX-512 path; which one runs is chosen per shape and CPU ([`Backend::Auto`]), and a later bf16 tile
-//! kernel slots in here without the layers changing.
+//! its AVX-512 path; which one runs is chosen per shape and CPU ([`Backend::Auto`]), and a later
+//! bf16 tile kernel slots in here without the layers changing.
 //!
 //! Threads: [`set_threads`] is the knob; products whose work `m * n * k` is below
 //! [`set_parallel_threshold`] run on the calling thread, since splitting small products across
@@ -187,15 +187,15 @@ static PARALLEL_THRESHOLD: AtomicUsize = AtomicUsize::new(DEFAULT_PARALLEL_THRES
 static GEMM_THRESHOLD: AtomicUsize = AtomicUsize::new(0);
 static BACKEND: AtomicU8 = AtomicU8::new(Backend::Auto as u8);
 
-/// Default for [`set_parallel_threshold`] (BENCHMARKS.md, "gac-nn kernels and layers (issue 2)"): splitting a
-/// product over 2 threads lost up to 256 x 300 x 400 (work 31M: 419-438 us on one thread against
+/// Default for [`set_parallel_threshold`] (BENCHMARKS.md, "gac-nn kernels and layers (issue 2)"):
+/// splitting a product over 2 threads lost up to 256 x 300 x 400 (work 31M: 419-438 us on one thread against
 /// 464-499 us on two) and won from 128 x 1200 x 400 and 1024 x 300 x 400 on (61M: 843 against
 /// 1053 us; 123M: 1.29 against 1.65 ms); in between it is a wash. Every product of the 128-row
 /// critic step (at most 128 x 400 x 300, 15M) stays on one thread: the step took 1.27 ms so
 /// against 2.15 ms split.
 pub const DEFAULT_PARALLEL_THRESHOLD: usize = 4 * 128 * 400 * 300;
-/// Default work at and above which `Auto` uses gemm (BENCHMARKS.md, "gac-nn kernels and layers (issue 2)"). On one
-/// thread gemm was 10-20% faster than faer per product from 128 x 300 x 400 up; on two threads
+/// Work at and above which `Auto` uses gemm on CPUs with AVX-512 (BENCHMARKS.md, "gac-nn kernels
+/// and layers (issue 2)"). On one thread gemm was 10-20% faster than faer per product from 128 x 300 x 400 up; on two threads
 /// the two tie between 61M and 250M of work, and gemm wins on the large shapes (2048^3: 80 against
 /// 96 ms; the 8192-row GRU products 250 against 195-210 GFLOP/s). But gemm allocates one or two
 /// packing buffers on every call (up to 512 KB for the critic's shapes) where faer allocates
