@@ -12,17 +12,30 @@ use rand::SeedableRng;
 
 struct Counting;
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+/// Allocations made on threads that set this (the single-threaded test's own thread).
+static ALLOCATIONS_HERE: AtomicUsize = AtomicUsize::new(0);
+
+thread_local! {
+    static COUNT_HERE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn count() {
+    ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+    if COUNT_HERE.try_with(|c| c.get()).unwrap_or(false) {
+        ALLOCATIONS_HERE.fetch_add(1, Ordering::SeqCst);
+    }
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        count();
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        count();
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
@@ -56,10 +69,14 @@ fn warm_forward_backward_does_not_allocate() {
         gru.backward(&dh[..steps * r * hidden], Some(&mut dseq[..steps * r * 2 * hidden]), None);
     };
     run(false);
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    // Everything runs on this thread, so only its allocations count: the test harness's threads
+    // (reporting the other test, say) allocate meanwhile, which made a global count flaky.
+    COUNT_HERE.with(|c| c.set(true));
+    let before = ALLOCATIONS_HERE.load(Ordering::SeqCst);
     run(false);
     run(true);
-    let after = ALLOCATIONS.load(Ordering::SeqCst);
+    let after = ALLOCATIONS_HERE.load(Ordering::SeqCst);
+    COUNT_HERE.with(|c| c.set(false));
     assert_eq!(after - before, 0, "warm forward+backward allocated {} times", after - before);
 }
 
