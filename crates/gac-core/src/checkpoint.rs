@@ -13,8 +13,12 @@
 //! break [`Trainer::run`]).
 //!
 //! Files are written atomically ([`gac_nn::io::atomic_write`]): a crash while saving leaves the
-//! previous checkpoint intact. A truncated or corrupt file is an error naming the file, never a
-//! panic.
+//! previous checkpoint intact, and the new file replaces it only once it has read back whole.
+//! Each carries a checksum of its tensors and metadata ([`gac_nn::io::CHECKSUM_KEY`]), so a
+//! damaged file (a flipped bit, a partial copy, an edit) is refused on load; a truncated or corrupt
+//! file is an error naming the file, never a panic (`tests/checkpoint_fuzz.rs` mutates files
+//! thousands of ways to hold that). Checkpoints from before checksums load without the check
+//! ([`Checkpoint::has_checksum`]).
 
 use std::fmt;
 use std::path::Path;
@@ -54,7 +58,7 @@ pub enum CheckpointError {
     },
     Train {
         path: String,
-        source: TrainError,
+        source: Box<TrainError>,
     },
 }
 
@@ -76,7 +80,7 @@ impl std::error::Error for CheckpointError {
             CheckpointError::File(e) => Some(e),
             CheckpointError::Config { source, .. } => Some(source),
             CheckpointError::Env { source, .. } => Some(source),
-            CheckpointError::Train { source, .. } => Some(source),
+            CheckpointError::Train { source, .. } => Some(source.as_ref()),
             CheckpointError::Invalid { .. } => None,
         }
     }
@@ -122,7 +126,15 @@ pub struct Checkpoint {
 
 impl Checkpoint {
     pub fn open(path: &Path) -> Result<Self, CheckpointError> {
-        let file = TensorFile::open(path)?;
+        Self::from_file(TensorFile::open(path)?)
+    }
+
+    /// A checkpoint's bytes, read elsewhere; `origin` names them in errors.
+    pub fn from_bytes(origin: &str, bytes: Vec<u8>) -> Result<Self, CheckpointError> {
+        Self::from_file(TensorFile::from_bytes(origin.to_string(), bytes)?)
+    }
+
+    fn from_file(file: TensorFile) -> Result<Self, CheckpointError> {
         let invalid = |message: String| CheckpointError::Invalid { path: file.path().to_string(), message };
         match file.meta("format") {
             Some(FORMAT) => {}
@@ -133,6 +145,12 @@ impl Checkpoint {
         let config =
             stored_config(text).map_err(|source| CheckpointError::Config { path: file.path().to_string(), source })?;
         Ok(Self { file, config })
+    }
+
+    /// Whether the file carried a checksum (which matched: a mismatch fails to open). Files
+    /// written before gac had checksums do not; callers say they were loaded unchecked.
+    pub fn has_checksum(&self) -> bool {
+        self.file.has_checksum()
     }
 
     /// The run's configuration, with the `train` section the trainer was saved with.
@@ -176,7 +194,7 @@ impl Checkpoint {
             }
         }
         let mut trainer = Trainer::new(agent, env, eval_env, self.config.train.clone())
-            .map_err(|source| CheckpointError::Train { path: path.clone(), source })?;
+            .map_err(|source| CheckpointError::Train { path: path.clone(), source: Box::new(source) })?;
         trainer.agent.read_checkpoint("agent", f)?;
         trainer.replay = read_replay(f, trainer.replay.capacity(), trainer.agent.obs_dim(), trainer.agent.act_dim())?;
         let step: u64 = parse_meta(f, "trainer.step")?;

@@ -315,6 +315,9 @@ pub struct TrainConfig {
     pub eval_every: u64,
     /// Evaluation episodes, with seeds distinct from training.
     pub eval_episodes: usize,
+    /// An evaluation episode longer than this is an error rather than a loop that never ends
+    /// (an env without a time limit); gymnasium's MuJoCo tasks stop at 1000.
+    pub eval_max_episode_steps: u64,
     /// Threads for products and the sampler (0: all cores).
     pub threads: usize,
     /// Operands of the matrix products: `"f32"` (the default, the paper's and the reference's
@@ -339,6 +342,7 @@ impl Default for TrainConfig {
             replay_capacity: 200_000,
             eval_every: 5_000,
             eval_episodes: 10,
+            eval_max_episode_steps: 100_000,
             threads: 0,
             precision: Precision::F32,
         }
@@ -683,6 +687,9 @@ impl Config {
         positive("train.updates_per_step", tr.updates_per_step)?;
         if tr.update_every == 0 {
             return Err(ConfigError("train.update_every must be at least 1, got 0".into()));
+        }
+        if tr.eval_max_episode_steps == 0 {
+            return Err(ConfigError("train.eval_max_episode_steps must be at least 1, got 0".into()));
         }
         if tr.eval_every > 0 && tr.eval_episodes == 0 {
             return Err(ConfigError("train.eval_episodes must be at least 1 when train.eval_every > 0".into()));

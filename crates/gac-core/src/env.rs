@@ -152,6 +152,9 @@ pub enum EnvError {
     InvalidConfig(String),
     /// `step` before the first `reset`, or after the episode ended.
     NotReset,
+    /// Output outside the env's contract: an observation of the wrong length or not numeric, a
+    /// reward that is not a number, a result of the wrong arity.
+    Malformed(String),
     /// A failure inside an external backend (e.g. a Python exception's message).
     Backend(String),
 }
@@ -167,6 +170,7 @@ impl fmt::Display for EnvError {
             }
             EnvError::InvalidConfig(msg) => write!(f, "invalid environment config: {msg}"),
             EnvError::NotReset => write!(f, "step called before reset or after the episode ended; call reset first"),
+            EnvError::Malformed(msg) => write!(f, "{msg}"),
             EnvError::Backend(msg) => write!(f, "environment backend error: {msg}"),
         }
     }
@@ -185,8 +189,8 @@ fn check_finite(what: &'static str, values: &[f64]) -> Result<(), EnvError> {
 /// [`EnvError::NonFinite`] instead of a poisoned replay buffer, and a wrong-length action or
 /// observation is caught at the boundary rather than deep inside a matrix multiply.
 ///
-/// An observation of the wrong length is reported as [`EnvError::Backend`], since it means the
-/// env broke its own declared space.
+/// An observation of the wrong length is [`EnvError::Malformed`]: the env broke its own declared
+/// space.
 #[derive(Clone, Debug)]
 pub struct Checked<E: Env> {
     inner: E,
@@ -209,7 +213,7 @@ impl<E: Env> Checked<E> {
     fn check_obs(&self, obs: &[f64]) -> Result<(), EnvError> {
         let expected = self.inner.observation_space().dim();
         if obs.len() != expected {
-            return Err(EnvError::Backend(format!(
+            return Err(EnvError::Malformed(format!(
                 "{} returned an observation of length {} but its observation space has {expected} dimensions",
                 self.inner.id(),
                 obs.len()
@@ -343,7 +347,7 @@ mod tests {
     fn checked_reports_wrong_observation_length_as_backend_error() {
         let mut env = Checked::new(Scripted::new(vec![0.0, 0.0, 0.0], 0.0));
         match env.reset(None) {
-            Err(EnvError::Backend(msg)) => assert!(msg.contains("length 3"), "{msg}"),
+            Err(EnvError::Malformed(msg)) => assert!(msg.contains("length 3"), "{msg}"),
             other => panic!("expected Backend error, got {other:?}"),
         }
     }

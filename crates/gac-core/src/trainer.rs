@@ -46,19 +46,85 @@ pub struct EvalResult {
     pub lengths: Vec<u64>,
 }
 
+/// Which of the trainer's two envs failed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EnvRole {
+    Training,
+    /// With the evaluation's episode (0-based) and how many it runs.
+    Evaluation {
+        episode: usize,
+        episodes: usize,
+    },
+}
+
 /// Why the loop stopped with an error.
 #[derive(Debug)]
 pub enum TrainError {
-    Env(EnvError),
+    /// An env's `reset` or `step` failed, after `step` training steps; `env` is its id.
+    Env {
+        env: String,
+        role: EnvRole,
+        call: &'static str,
+        step: u64,
+        source: EnvError,
+    },
+    /// An evaluation episode ran `limit` steps without terminating or truncating.
+    EndlessEpisode {
+        env: String,
+        limit: u64,
+        step: u64,
+    },
     Replay(ReplayError),
     /// The agent and the envs disagree (dimensions, unbounded action space, ...).
     Setup(String),
 }
 
+impl TrainError {
+    /// The env's own error, if an env call failed.
+    pub fn env_error(&self) -> Option<&EnvError> {
+        match self {
+            TrainError::Env { source, .. } => Some(source),
+            _ => None,
+        }
+    }
+
+    /// Whether the cause is a value the env returned or was given that breaks its contract (a
+    /// NaN, a wrong shape, a malformed result) or a setup that cannot work, rather than a
+    /// failure inside the env (an exception) or the loop: Python raises the first as
+    /// `ValueError`, the second as `RuntimeError`.
+    pub fn is_bad_value(&self) -> bool {
+        match self {
+            TrainError::Env { source, .. } => matches!(
+                source,
+                EnvError::NonFinite { .. }
+                    | EnvError::Malformed(_)
+                    | EnvError::ActionShape { .. }
+                    | EnvError::InvalidConfig(_)
+            ),
+            TrainError::Setup(_) => true,
+            TrainError::EndlessEpisode { .. } | TrainError::Replay(_) => false,
+        }
+    }
+}
+
 impl fmt::Display for TrainError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            TrainError::Env(e) => write!(f, "environment: {e}"),
+            TrainError::Env { env, role: EnvRole::Training, call, step, source } => {
+                write!(f, "training env `{env}` failed in `{call}` after {step} steps: {source}")
+            }
+            TrainError::Env { env, role: EnvRole::Evaluation { episode, episodes }, call, step, source } => write!(
+                f,
+                "evaluation env `{env}` failed in `{call}` (episode {} of {episodes}, evaluating after {step} training \
+                 steps): {source}",
+                episode + 1
+            ),
+            TrainError::EndlessEpisode { env, limit, step } => write!(
+                f,
+                "evaluation env `{env}`: an episode ran {limit} steps without terminating or truncating (evaluating \
+                 after {step} training steps); give the env a time limit (gymnasium.wrappers.TimeLimit) or raise \
+                 train.eval_max_episode_steps"
+            ),
             TrainError::Replay(e) => write!(f, "replay buffer: {e}"),
             TrainError::Setup(msg) => write!(f, "trainer setup: {msg}"),
         }
@@ -68,16 +134,10 @@ impl fmt::Display for TrainError {
 impl std::error::Error for TrainError {
     fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
         match self {
-            TrainError::Env(e) => Some(e),
+            TrainError::Env { source, .. } => Some(source),
             TrainError::Replay(e) => Some(e),
-            TrainError::Setup(_) => None,
+            TrainError::EndlessEpisode { .. } | TrainError::Setup(_) => None,
         }
-    }
-}
-
-impl From<EnvError> for TrainError {
-    fn from(e: EnvError) -> Self {
-        TrainError::Env(e)
     }
 }
 
@@ -255,7 +315,7 @@ impl<A: Agent> Trainer<A> {
             None => {
                 let seed = self.train_reset_seed(self.episode);
                 self.current = EpisodeState::default();
-                to_f32(&self.env.reset(Some(seed))?)
+                to_f32(&self.env.reset(Some(seed)).map_err(|e| self.training_error("reset", e))?)
             }
         };
         let t = self.step;
@@ -268,7 +328,7 @@ impl<A: Agent> Trainer<A> {
             self.agent.explore(&obs, t, &mut self.unit_action);
         }
         self.action_space.from_unit(&self.unit_action, &mut self.env_action);
-        let s = self.env.step(&self.env_action)?;
+        let s = self.env.step(&self.env_action).map_err(|e| self.training_error("step", e))?;
         let next_obs = to_f32(&s.obs);
         self.replay.push(&obs, &self.unit_action, s.reward as f32, &next_obs, s.terminated);
         self.step += 1;
@@ -305,23 +365,45 @@ impl<A: Agent> Trainer<A> {
         Ok(stop)
     }
 
+    fn training_error(&self, call: &'static str, source: EnvError) -> TrainError {
+        TrainError::Env { env: self.env.id().to_string(), role: EnvRole::Training, call, step: self.step, source }
+    }
+
     /// `episodes` episodes of the deterministic policy on the evaluation env, episode `i` reset
     /// with [`Trainer::eval_reset_seed`]`(i)`. Touches neither the training env nor any
-    /// counter, so evaluating does not change the training run. An env must end its episodes
-    /// (gymnasium's time limits do), or this does not return.
-    pub fn evaluate(&mut self, episodes: usize) -> Result<EvalResult, EnvError> {
+    /// counter, so evaluating does not change the training run. An episode that passes
+    /// `eval_max_episode_steps` without ending is an error ([`TrainError::EndlessEpisode`]), not
+    /// a loop that never returns.
+    pub fn evaluate(&mut self, episodes: usize) -> Result<EvalResult, TrainError> {
         let ad = self.agent.act_dim();
         let mut unit = vec![0.0f32; ad];
         let mut action = vec![0.0f64; ad];
         let mut returns = Vec::with_capacity(episodes);
         let mut lengths = Vec::with_capacity(episodes);
+        let limit = self.cfg.eval_max_episode_steps;
         for i in 0..episodes {
-            let mut obs = to_f32(&self.eval_env.reset(Some(self.eval_reset_seed(i as u64)))?);
+            let failed = |env: &dyn Env, step: u64, call: &'static str, source: EnvError| TrainError::Env {
+                env: env.id().to_string(),
+                role: EnvRole::Evaluation { episode: i, episodes },
+                call,
+                step,
+                source,
+            };
+            let seed = self.eval_reset_seed(i as u64);
+            let first = self.eval_env.reset(Some(seed)).map_err(|e| failed(&*self.eval_env, self.step, "reset", e))?;
+            let mut obs = to_f32(&first);
             let (mut ret, mut len) = (0.0, 0u64);
             loop {
+                if len >= limit {
+                    return Err(TrainError::EndlessEpisode {
+                        env: self.eval_env.id().to_string(),
+                        limit,
+                        step: self.step,
+                    });
+                }
                 self.agent.predict(&obs, 1, true, &mut unit);
                 self.action_space.from_unit(&unit, &mut action);
-                let s = self.eval_env.step(&action)?;
+                let s = self.eval_env.step(&action).map_err(|e| failed(&*self.eval_env, self.step, "step", e))?;
                 ret += s.reward;
                 len += 1;
                 if s.terminated || s.truncated {

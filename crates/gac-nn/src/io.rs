@@ -4,6 +4,11 @@
 //! `module.load_state_dict(safetensors.torch.load_file(path))`. Reading never panics on bad
 //! input: a truncated or corrupt file, a missing tensor, a shape, dtype or NaN problem is an
 //! [`NnError`] that names the file and the tensor.
+//!
+//! Every file written here carries a checksum in its metadata ([`CHECKSUM_KEY`]), checked when it
+//! is read, so that a flipped bit or a hand edit is refused instead of loading different numbers.
+//! Files without one (written by other tools, or by gac before it had checksums) still load;
+//! [`TensorFile::has_checksum`] tells a caller that wants to say so.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs;
@@ -20,7 +25,8 @@ use crate::param::{prefixed, Module};
 use crate::scalar::Scalar;
 
 /// Writes `bytes` to `path` so that a crash leaves either the old file or the new one: write a
-/// temporary file beside it, fsync it, rename it over the target, then fsync the directory.
+/// temporary file beside it, fsync it, read it back and compare, rename it over the target, then
+/// fsync the directory. The old file is only replaced by a new one known to be whole.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     fs::create_dir_all(dir)?;
@@ -31,6 +37,13 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         file.write_all(bytes)?;
         file.sync_all()?;
         drop(file);
+        if fs::read(&tmp)? != bytes {
+            return Err(std::io::Error::other(format!(
+                "{} did not read back as written; {} was left as it was",
+                tmp.display(),
+                path.display()
+            )));
+        }
         fs::rename(&tmp, path)?;
         if let Ok(d) = fs::File::open(dir) {
             // Not every filesystem supports syncing a directory; the rename is done either way.
@@ -42,6 +55,53 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         let _ = fs::remove_file(&tmp);
     }
     result
+}
+
+/// The metadata entry holding a file's checksum: `crc32:` and 8 hex digits, the CRC-32 of the
+/// header's content (each tensor's name, dtype, shape and offsets, and every other metadata
+/// entry, in name order) followed by the data. Whitespace in the header does not count.
+pub const CHECKSUM_KEY: &str = "checksum";
+
+fn checksum(metadata: &Metadata, data: &[u8]) -> String {
+    let mut h = crc32fast::Hasher::new();
+    let mut tensors: Vec<_> = metadata.tensors().into_iter().collect();
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    for (name, info) in tensors {
+        let (start, end) = info.data_offsets;
+        h.update(format!("{name}\0{:?}\0{:?}\0{start}\0{end}\n", info.dtype, info.shape).as_bytes());
+    }
+    if let Some(meta) = metadata.metadata() {
+        let mut entries: Vec<_> = meta.iter().filter(|(k, _)| k.as_str() != CHECKSUM_KEY).collect();
+        entries.sort();
+        for (k, v) in entries {
+            h.update(format!("{}\0{k}\0{v}\n", k.len()).as_bytes());
+        }
+    }
+    h.update(data);
+    format!("crc32:{:08x}", h.finalize())
+}
+
+/// A safetensors file's bytes with its checksum recomputed, for a file edited on purpose (by
+/// hand or by a tool that keeps the metadata but not the checksum); anything else about the file
+/// is left as it is. Bytes that are not a readable safetensors file are an error.
+pub fn reseal(bytes: &[u8]) -> Result<Vec<u8>, NnError> {
+    let invalid = |e: String| NnError::Invalid(format!("resealing: {e}"));
+    let (header_len, parsed) = SafeTensors::read_metadata(bytes).map_err(|e| invalid(e.to_string()))?;
+    let data = &bytes[8 + header_len..];
+    let mut header: serde_json::Value =
+        serde_json::from_slice(&bytes[8..8 + header_len]).map_err(|e| invalid(e.to_string()))?;
+    let object = header.as_object_mut().ok_or_else(|| invalid("the header is not a JSON object".into()))?;
+    let meta = object.entry("__metadata__").or_insert_with(|| serde_json::Value::Object(Default::default()));
+    let meta = meta.as_object_mut().ok_or_else(|| invalid("__metadata__ is not a JSON object".into()))?;
+    meta.insert(CHECKSUM_KEY.into(), serde_json::Value::String(checksum(&parsed, data)));
+    let mut text = serde_json::to_vec(&header).map_err(|e| invalid(e.to_string()))?;
+    // safetensors pads its header with spaces to a multiple of 8 bytes, so the data stays aligned.
+    text.resize(text.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + text.len() + data.len());
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(data);
+    Ok(out)
 }
 
 /// Collects named tensors and string metadata, then writes one safetensors file.
@@ -105,18 +165,32 @@ impl TensorWriter {
         self
     }
 
+    /// The file's bytes, with its checksum ([`CHECKSUM_KEY`]) in the metadata.
     pub fn to_bytes(&self) -> Result<Vec<u8>, NnError> {
-        let views = self
-            .tensors
-            .iter()
-            .map(|(name, (dtype, shape, bytes))| {
-                TensorView::new(*dtype, shape.clone(), bytes)
-                    .map(|v| (name.clone(), v))
-                    .map_err(|e| NnError::Invalid(format!("tensor {name}: {e}")))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let meta = if self.metadata.is_empty() { None } else { Some(self.metadata.clone()) };
-        safetensors::serialize(views, meta).map_err(|e| NnError::Invalid(format!("serialising tensors: {e}")))
+        let views = || {
+            self.tensors
+                .iter()
+                .map(|(name, (dtype, shape, bytes))| {
+                    TensorView::new(*dtype, shape.clone(), bytes)
+                        .map(|v| (name.clone(), v))
+                        .map_err(|e| NnError::Invalid(format!("tensor {name}: {e}")))
+                })
+                .collect::<Result<Vec<_>, _>>()
+        };
+        let serialize = |meta: HashMap<String, String>| {
+            safetensors::serialize(views()?, Some(meta))
+                .map_err(|e| NnError::Invalid(format!("serialising tensors: {e}")))
+        };
+        let mut meta = self.metadata.clone();
+        meta.remove(CHECKSUM_KEY);
+        // The data's layout does not depend on the metadata, so the checksum of a first
+        // serialisation is the checksum of the final one.
+        let unsigned = serialize(meta.clone())?;
+        let (header_len, parsed) = SafeTensors::read_metadata(&unsigned)
+            .map_err(|e| NnError::Invalid(format!("reading back the serialised header: {e}")))?;
+        meta.insert(CHECKSUM_KEY.to_string(), checksum(&parsed, &unsigned[8 + header_len..]));
+        drop(unsigned);
+        serialize(meta)
     }
 
     /// Writes the file atomically (see [`atomic_write`]).
@@ -134,6 +208,7 @@ pub struct TensorFile {
     data_start: usize,
     index: HashMap<String, (Dtype, Vec<usize>, Range<usize>)>,
     metadata: HashMap<String, String>,
+    has_checksum: bool,
 }
 
 impl TensorFile {
@@ -143,7 +218,8 @@ impl TensorFile {
         Self::from_bytes(display, bytes)
     }
 
-    /// Parses bytes as safetensors; `origin` names them in errors.
+    /// Parses bytes as safetensors and checks their checksum if they carry one; `origin` names
+    /// them in errors.
     pub fn from_bytes(origin: String, bytes: Vec<u8>) -> Result<Self, NnError> {
         let format = |message: String| NnError::Format { path: origin.clone(), message };
         let (header_len, metadata): (usize, Metadata) =
@@ -158,7 +234,25 @@ impl TensorFile {
             .map(|(name, info)| (name, (info.dtype, info.shape.clone(), info.data_offsets.0..info.data_offsets.1)))
             .collect();
         let meta = metadata.metadata().clone().unwrap_or_default();
-        Ok(Self { path: origin, bytes, data_start, index, metadata: meta })
+        let has_checksum = match meta.get(CHECKSUM_KEY) {
+            Some(stored) => {
+                let computed = checksum(&metadata, &bytes[data_start..]);
+                if *stored != computed {
+                    return Err(format(format!(
+                        "checksum mismatch: the file records {stored}, its contents give {computed}; it changed after \
+                         it was written (a flipped bit, a partial copy or an edit) and is refused"
+                    )));
+                }
+                true
+            }
+            None => false,
+        };
+        Ok(Self { path: origin, bytes, data_start, index, metadata: meta, has_checksum })
+    }
+
+    /// Whether the file carried a checksum, which then matched (a mismatch fails to open).
+    pub fn has_checksum(&self) -> bool {
+        self.has_checksum
     }
 
     pub fn path(&self) -> &str {

@@ -4,7 +4,9 @@
 //! `terminated` and `truncated` as they are, observations and actions cross as float64 numpy
 //! arrays (flattened; actions reshaped to the action space's shape). Every Python exception
 //! becomes an [`EnvError::Backend`] carrying the exception's type and message, with the fix
-//! spelled out where there is one (a missing package). Nothing here panics.
+//! spelled out where there is one (a missing package); a result outside gymnasium's API (not a
+//! tuple, the wrong arity, an observation that is not numeric, a reward that is not a number) is
+//! an [`EnvError::Malformed`] saying what came back. Nothing here panics.
 //!
 //! The env holds a `Py<PyAny>` and attaches to the interpreter for each call, so it is `Send`:
 //! the trainer may move it to another thread. Wrap it in [`gac_core::env::Checked`] (as
@@ -241,8 +243,19 @@ impl GymEnv {
 }
 
 /// `env.close()`, ignoring errors (a failed close must not hide the error that led to it).
+///
+/// It may run while an exception is already set: a model dropped as the last reference to it
+/// goes while its method's exception is on its way to the caller (`gac.TD3(env).learn(n)`).
+/// Calling Python then, or fetching close's own error, would swallow that exception and leave
+/// `SystemError: error return without exception set`, so it is taken aside and put back.
 fn close(env: &Py<PyAny>) {
-    let _ = Python::try_attach(|py| env.bind(py).call_method0("close").map(|_| ()));
+    let _ = Python::try_attach(|py| {
+        let pending = PyErr::take(py);
+        let _ = env.bind(py).call_method0("close");
+        if let Some(e) = pending {
+            e.restore(py);
+        }
+    });
 }
 
 impl Drop for GymEnv {
@@ -251,18 +264,52 @@ impl Drop for GymEnv {
     }
 }
 
-/// Unpacks `(obs, info)` or `(obs, reward, terminated, truncated, info)`.
-fn tuple_of<'py>(x: Bound<'py, PyAny>, n: usize, call: &str) -> PyResult<Bound<'py, PyTuple>> {
-    let t = x.cast_into::<PyTuple>().map_err(|e| {
-        pyo3::exceptions::PyTypeError::new_err(format!("{call} returned {}, not a tuple", e.into_inner()))
-    })?;
+/// Unpacks `(obs, info)` or `(obs, reward, terminated, truncated, info)`; `Err` says what is
+/// wrong with the value, for [`EnvError::Malformed`].
+fn tuple_of<'py>(x: Bound<'py, PyAny>, n: usize, call: &str) -> Result<Bound<'py, PyTuple>, String> {
+    let what = x.repr().map(|r| r.to_string()).unwrap_or_else(|_| "?".into());
+    let t = x.cast_into::<PyTuple>().map_err(|_| format!("{call} returned {}, not a tuple", truncate(&what)))?;
     if t.len() != n {
-        return Err(pyo3::exceptions::PyTypeError::new_err(format!(
-            "{call} returned {} values; gymnasium's API returns {n}",
-            t.len()
-        )));
+        let expected = if n == 2 { "(obs, info)" } else { "(obs, reward, terminated, truncated, info)" };
+        return Err(format!("{call} returned {} values; gymnasium's API returns {n}: {expected}", t.len()));
     }
     Ok(t)
+}
+
+/// A value's repr cut to a readable length for an error message.
+fn truncate(s: &str) -> String {
+    const MAX: usize = 120;
+    match s.char_indices().nth(MAX) {
+        Some((i, _)) => format!("{}...", &s[..i]),
+        None => s.to_string(),
+    }
+}
+
+/// The observation of a `reset` or `step` result as float64 values.
+fn observation_of<'py>(numpy: &Bound<'py, PyModule>, x: &Bound<'py, PyAny>, call: &str) -> Result<Vec<f64>, String> {
+    to_f64_vec(numpy, x).map_err(|e| {
+        let what = x.repr().map(|r| truncate(&r.to_string())).unwrap_or_else(|_| "?".into());
+        format!("{call} returned an observation that is not a numeric array: {what} ({e})")
+    })
+}
+
+/// `(obs, reward, terminated, truncated, info)` as a [`Step`], or what is wrong with it.
+fn step_of<'py>(numpy: &Bound<'py, PyModule>, out: Bound<'py, PyAny>) -> Result<Step, String> {
+    let t = tuple_of(out, 5, "step")?;
+    let item = |i: usize| t.get_item(i).map_err(|e| e.to_string());
+    let reward = item(1)?;
+    let flag = |i: usize, name: &str| {
+        let v = item(i)?;
+        v.is_truthy().map_err(|e| format!("step returned a `{name}` that is not a bool: {v} ({e})"))
+    };
+    Ok(Step {
+        obs: observation_of(numpy, &item(0)?, "step")?,
+        reward: reward
+            .extract::<f64>()
+            .map_err(|e| format!("step returned a reward that is not a number: {reward} ({e})"))?,
+        terminated: flag(2, "terminated")?,
+        truncated: flag(3, "truncated")?,
+    })
 }
 
 impl Env for GymEnv {
@@ -286,9 +333,13 @@ impl Env for GymEnv {
                 kwargs.set_item("seed", seed)?;
             }
             let out = self.env.bind(py).call_method(pyo3::intern!(py, "reset"), (), Some(&kwargs))?;
-            let t = tuple_of(out, 2, "reset")?;
-            to_f64_vec(self.numpy.bind(py), &t.get_item(0)?)
-        })?;
+            let obs = tuple_of(out, 2, "reset").and_then(|t| {
+                let first = t.get_item(0).map_err(|e| e.to_string())?;
+                observation_of(self.numpy.bind(py), &first, "reset")
+            });
+            Ok(obs)
+        })?
+        .map_err(|m| EnvError::Malformed(format!("{}: {m}", self.id)))?;
         self.needs_reset = false;
         Ok(obs)
     }
@@ -309,14 +360,9 @@ impl Env for GymEnv {
                 a = a.call_method1(pyo3::intern!(py, "reshape"), (PyTuple::new(py, shape)?,))?;
             }
             let out = self.env.bind(py).call_method1(pyo3::intern!(py, "step"), (a,))?;
-            let t = tuple_of(out, 5, "step")?;
-            Ok(Step {
-                obs: to_f64_vec(self.numpy.bind(py), &t.get_item(0)?)?,
-                reward: t.get_item(1)?.extract::<f64>()?,
-                terminated: t.get_item(2)?.is_truthy()?,
-                truncated: t.get_item(3)?.is_truthy()?,
-            })
-        });
+            Ok(step_of(self.numpy.bind(py), out))
+        })
+        .and_then(|s| s.map_err(|m| EnvError::Malformed(format!("{}: {m}", self.id))));
         match step {
             Ok(s) => {
                 self.needs_reset = s.terminated || s.truncated;

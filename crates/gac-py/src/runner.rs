@@ -195,6 +195,9 @@ pub trait Frontend {
 pub enum RunError {
     /// The request contradicts itself or the files under `--out` (nothing was trained).
     Usage(String),
+    /// An env returned values that break its contract (a NaN, a wrong shape, a malformed
+    /// result); Python raises it as `ValueError`.
+    BadEnv(String),
     /// Making envs, training, or writing files failed.
     Failed(String),
 }
@@ -202,7 +205,7 @@ pub enum RunError {
 impl fmt::Display for RunError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            RunError::Usage(m) | RunError::Failed(m) => f.write_str(m),
+            RunError::Usage(m) | RunError::BadEnv(m) | RunError::Failed(m) => f.write_str(m),
         }
     }
 }
@@ -261,6 +264,12 @@ fn plan(args: &Args) -> Result<Plan, String> {
             return Err(format!("--resume: there is no checkpoint at {} (pass the run's --out)", path.display()));
         }
         let ckpt = Checkpoint::open(&path).map_err(|e| e.to_string())?;
+        if !ckpt.has_checksum() {
+            eprintln!(
+                "gac: notice: {} has no checksum (written before gac had them); loaded unchecked",
+                path.display()
+            );
+        }
         let file = gac_nn::io::TensorFile::open(&path).map_err(|e| e.to_string())?;
         let saved_env = file.meta("trainer.env_id").unwrap_or(DEFAULT_ENV).to_string();
         drop(file);
@@ -484,7 +493,7 @@ fn train<A: Agent>(
     eval_env: Box<dyn Env>,
     stat_names: Vec<&'static str>,
     frontend: &mut dyn Frontend,
-) -> Result<Outcome, String> {
+) -> Result<Outcome, RunError> {
     let ckpt_path = plan.out.join(CHECKPOINT);
     let csv_path = plan.out.join(CSV);
     let curve_path = plan.out.join(CURVE);
@@ -579,15 +588,13 @@ fn train<A: Agent>(
         });
         if let Err(e) = result {
             bar.abandon();
-            return Err(format!(
-                "training stopped at step {}: {e} (the last checkpoint, if any, is in {})",
-                trainer.step(),
-                ckpt_path.display()
-            ));
+            // The error names the step it happened at.
+            let message = format!("training stopped: {e} (the last checkpoint, if any, is in {})", ckpt_path.display());
+            return Err(if e.is_bad_value() { RunError::BadEnv(message) } else { RunError::Failed(message) });
         }
         if let Some(e) = error.take() {
             bar.abandon();
-            return Err(e);
+            return Err(e.into());
         }
         match stop {
             // A checkpoint at every evaluation; an interrupt that arrived during one stops here.

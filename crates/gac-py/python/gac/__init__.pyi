@@ -33,16 +33,25 @@ class _Agent:
         Calls continue one another. The GIL is released while Rust updates the agent (only the
         env's steps take it). Ctrl-C: the first press stops at the end of the episode, the second
         after the current step; the model stays consistent and KeyboardInterrupt is raised.
+
+        Errors name the env, the step and the cause: ValueError when the env returns something
+        that breaks its contract (NaN or inf, a wrong shape or dtype, a malformed result),
+        RuntimeError when the env raises (its exception's type and message included); the model
+        stays usable and the next call starts a new episode. A Rust panic (a gac bug) is a
+        RuntimeError, after which the model refuses work until a saved one is loaded.
         """
     def predict(self, obs: npt.ArrayLike, deterministic: bool = True) -> npt.NDArray[np.float32]:
         """Actions for one observation (obs_dim,) -> (act_dim,) or a batch (n, obs_dim) ->
         (n, act_dim), float32 within the env's action bounds. Returns the actions alone (not
         SB3's (actions, state)). Wrong shapes and non-finite values raise ValueError."""
     def evaluate(self, n_episodes: int = 10) -> float:
-        """Mean return of deterministic-policy episodes on the evaluation env (fixed seeds)."""
+        """Mean return of deterministic-policy episodes on the evaluation env (fixed seeds).
+        Errors as in learn(); an episode longer than train.eval_max_episode_steps (an env
+        without a time limit) is a RuntimeError."""
     def save(self, path: _Path) -> None:
         """Writes a gac checkpoint (networks, optimiser state, replay, counters, config)
-        atomically; load() continues from it bit-identically."""
+        atomically, with a checksum; load() continues from it bit-identically and refuses a
+        damaged file (ValueError naming it)."""
     @property
     def num_timesteps(self) -> int: ...
     @property

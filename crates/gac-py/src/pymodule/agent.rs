@@ -53,6 +53,9 @@ pub(crate) struct Model {
     /// Mean evaluation returns `(step, return)` of this object's `learn` calls (the config's
     /// `eval_every`); not stored in checkpoints.
     evaluations: Vec<(u64, f64)>,
+    /// Why the model refuses work: a panic (a gac bug) interrupted a call and may have left its
+    /// state half-updated.
+    broken: Option<String>,
 }
 
 /// How a `learn` call ended.
@@ -115,7 +118,7 @@ impl Model {
                 }))
             }
         };
-        Ok(Self { trainer, config, evaluations: Vec::new() })
+        Ok(Self { trainer, config, evaluations: Vec::new(), broken: None })
     }
 
     /// Restores a checkpoint file; `env` as in the constructor, or `None` for the checkpoint's
@@ -125,6 +128,10 @@ impl Model {
             return Err(PyFileNotFoundError::new_err(format!("no gac checkpoint at {}", path.display())));
         }
         let ckpt = Checkpoint::open(path).map_err(config_error)?;
+        if !ckpt.has_checksum() {
+            let message = format!("{} has no checksum (written before gac had them); loaded unchecked", path.display());
+            PyErr::warn(py, &py.get_type::<pyo3::exceptions::PyUserWarning>(), &std::ffi::CString::new(message)?, 1)?;
+        }
         let config = ckpt.config().clone();
         if config.algorithm != algorithm {
             let (have, want) = (algo_name(config.algorithm).to_uppercase(), algo_name(algorithm).to_uppercase());
@@ -181,15 +188,15 @@ impl Model {
         out
     }
 
-    fn learn(&mut self, steps: u64, progress_bar: bool, poller: &mut Poller) -> Result<Learned, String> {
+    fn learn(&mut self, steps: u64, progress_bar: bool, poller: &mut Poller) -> Result<Learned, TrainError> {
         gac_nn::kernel::set_threads(self.config.train.threads);
         let evaluations = &mut self.evaluations;
         each!(&mut self.trainer, t => learn(t, steps, progress_bar, poller, evaluations))
     }
 
-    fn evaluate(&mut self, episodes: usize) -> Result<f64, String> {
+    fn evaluate(&mut self, episodes: usize) -> Result<f64, TrainError> {
         gac_nn::kernel::set_threads(self.config.train.threads);
-        each!(&mut self.trainer, t => t.evaluate(episodes)).map(|r| r.mean_return).map_err(|e| e.to_string())
+        each!(&mut self.trainer, t => t.evaluate(episodes)).map(|r| r.mean_return)
     }
 }
 
@@ -199,7 +206,7 @@ fn learn<A: Agent>(
     progress_bar: bool,
     poller: &mut Poller,
     evaluations: &mut Vec<(u64, f64)>,
-) -> Result<Learned, String> {
+) -> Result<Learned, TrainError> {
     let start = trainer.step();
     let until = start.saturating_add(steps);
     let target = if progress_bar { ProgressDrawTarget::stderr_with_hz(4) } else { ProgressDrawTarget::hidden() };
@@ -232,7 +239,7 @@ fn learn<A: Agent>(
     });
     bar.abandon();
     match result {
-        Err(e) => Err(format!("training stopped at step {}: {e}", trainer.step())),
+        Err(e) => Err(e),
         Ok(()) if trainer.step() < until => Ok(Learned::Interrupted),
         Ok(()) => Ok(Learned::Done),
     }
@@ -241,6 +248,59 @@ fn learn<A: Agent>(
 /// Takes the model's lock without the GIL (see the module's comment).
 fn lock(model: &Mutex<Model>) -> MutexGuard<'_, Model> {
     model.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Runs `f` on the model without the GIL. A panic inside (a bug in gac, never the user's input)
+/// becomes a RuntimeError instead of crossing into Python, and marks the model unusable, since
+/// its state may be half-updated; later calls say so, and a saved checkpoint still loads.
+fn with_model<R>(
+    py: Python<'_>,
+    model: &Mutex<Model>,
+    call: &str,
+    f: impl FnOnce(&mut Model) -> R + Send,
+) -> PyResult<R>
+where
+    R: Send,
+{
+    py.detach(|| {
+        let mut m = lock(model);
+        if let Some(why) = &m.broken {
+            return Err(format!(
+                "this model is unusable: {why}. Load a saved model (`load`) to continue; `{call}` was not run"
+            ));
+        }
+        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(&mut m))) {
+            Ok(r) => Ok(r),
+            Err(payload) => {
+                let message = payload
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| payload.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "a panic without a message".into());
+                let why = format!(
+                    "an internal error in gac (a bug: please report it) stopped `{call}` after {} steps: {message}",
+                    m.step()
+                );
+                m.broken = Some(why.clone());
+                Err(format!("{why}; the model refuses further calls, since its state may be half-updated"))
+            }
+        }
+    })
+    .map_err(PyRuntimeError::new_err)
+}
+
+/// A training or evaluation error as the fitting Python exception: ValueError for values the env
+/// returned that break its contract, KeyboardInterrupt for a Ctrl-C that reached the env,
+/// RuntimeError for the rest (an exception inside the env, an episode that never ends).
+fn train_error(call: &str, e: &TrainError) -> PyErr {
+    let message = format!("{call}: {e}");
+    if e.is_bad_value() {
+        PyValueError::new_err(message)
+    } else if e.to_string().contains("KeyboardInterrupt") {
+        PyKeyboardInterrupt::new_err(message)
+    } else {
+        PyRuntimeError::new_err(message)
+    }
 }
 
 /// Reads an observation or a batch as f32 rows, refusing wrong shapes and non-finite values.
@@ -295,21 +355,21 @@ impl Drop for TempFile {
 fn learn_py(py: Python<'_>, model: &Mutex<Model>, total_timesteps: u64, progress_bar: bool) -> PyResult<()> {
     let guard = SigintGuard::install(py)?;
     let mut poller = guard.poller();
-    let result = py.detach(|| lock(model).learn(total_timesteps, progress_bar, &mut poller));
-    let presses = guard.presses();
+    let result = with_model(py, model, "learn", |m| m.learn(total_timesteps, progress_bar, &mut poller));
     drop(guard);
     if let Some(e) = poller.pending.take() {
         return Err(e);
     }
-    let step = py.detach(|| lock(model).step());
-    match result {
+    match result? {
         Ok(Learned::Done) => Ok(()),
-        Ok(Learned::Interrupted) => Err(PyKeyboardInterrupt::new_err(format!(
-            "gac: learn stopped at step {step}; the model holds that state, and learn() continues from it"
-        ))),
-        // A third press raises inside the env's step, which the trainer reports as an env error.
-        Err(e) if presses >= 2 && e.contains("KeyboardInterrupt") => Err(PyKeyboardInterrupt::new_err(e)),
-        Err(e) => Err(PyRuntimeError::new_err(e)),
+        Ok(Learned::Interrupted) => {
+            let step = py.detach(|| lock(model).step());
+            Err(PyKeyboardInterrupt::new_err(format!(
+                "gac: learn stopped at step {step}; the model holds that state, and learn() continues from it"
+            )))
+        }
+        // A third Ctrl-C raises inside the env's step, which the trainer reports as an env error.
+        Err(e) => Err(train_error("learn", &e)),
     }
 }
 
@@ -321,7 +381,7 @@ fn predict_py<'py>(
 ) -> PyResult<Bound<'py, PyAny>> {
     let (od, ad) = py.detach(|| lock(model).dims());
     let (obs, rows, single) = observations(py, obs, od)?;
-    let actions = py.detach(|| lock(model).predict(&obs, rows, deterministic));
+    let actions = with_model(py, model, "predict", |m| m.predict(&obs, rows, deterministic))?;
     let array = PyArray1::from_vec(py, actions);
     if single {
         Ok(array.into_any())
@@ -331,7 +391,7 @@ fn predict_py<'py>(
 }
 
 fn save_py(py: Python<'_>, model: &Mutex<Model>, path: &Path) -> PyResult<()> {
-    py.detach(|| lock(model).save(path)).map_err(PyOSError::new_err)
+    with_model(py, model, "save", |m| m.save(path))?.map_err(PyOSError::new_err)
 }
 
 fn checkpoint_bytes<'py>(py: Python<'py>, model: &Mutex<Model>) -> PyResult<Bound<'py, PyBytes>> {
@@ -427,7 +487,16 @@ macro_rules! agent_class {
             /// training state.
             #[pyo3(signature = (n_episodes = 10))]
             fn evaluate(&self, py: Python<'_>, n_episodes: usize) -> PyResult<f64> {
-                py.detach(|| lock(&self.inner).evaluate(n_episodes)).map_err(PyRuntimeError::new_err)
+                with_model(py, &self.inner, "evaluate", |m| m.evaluate(n_episodes))?
+                    .map_err(|e| train_error("evaluate", &e))
+            }
+
+            /// Panics inside a model call, for the test that a panic becomes a RuntimeError and
+            /// the model then refuses work. Not part of the API.
+            fn _panic_for_tests(&self, py: Python<'_>) -> PyResult<()> {
+                with_model(py, &self.inner, "_panic_for_tests", |_| -> () {
+                    panic!("a panic raised on purpose by _panic_for_tests")
+                })
             }
 
             /// Writes everything needed to continue bit-identically (networks, optimiser state,

@@ -184,7 +184,7 @@ pub(crate) fn run<'py>(
                 "gac.run stopped at step {step} with a checkpoint in {out}; continue with gac.run(out={out:?}, resume=True)"
             )));
         }
-        Err(RunError::Usage(msg)) => return Err(PyValueError::new_err(msg)),
+        Err(RunError::Usage(msg) | RunError::BadEnv(msg)) => return Err(PyValueError::new_err(msg)),
         Err(RunError::Failed(msg)) if presses >= 2 && msg.contains("KeyboardInterrupt") => {
             return Err(PyKeyboardInterrupt::new_err(msg))
         }
