@@ -32,8 +32,11 @@ use crate::env::{Env, EnvError};
 use crate::replay::ReplayBuffer;
 use crate::trainer::{EpisodeState, TrainError, Trainer};
 
-/// Written into every checkpoint; a file without it is not a gac checkpoint.
-pub const FORMAT: &str = "gac-checkpoint-v1";
+/// Written into every checkpoint; a file without it is not a gac checkpoint. Version 2 files
+/// carry a checksum and are refused without one (a removed checksum is damage too).
+pub const FORMAT: &str = "gac-checkpoint-v2";
+/// The format before checksums: still loaded, unchecked ([`Checkpoint::has_checksum`]).
+pub const FORMAT_V1: &str = "gac-checkpoint-v1";
 
 /// Why a checkpoint could not be written or used.
 #[derive(Debug)]
@@ -137,8 +140,14 @@ impl Checkpoint {
     fn from_file(file: TensorFile) -> Result<Self, CheckpointError> {
         let invalid = |message: String| CheckpointError::Invalid { path: file.path().to_string(), message };
         match file.meta("format") {
-            Some(FORMAT) => {}
-            Some(other) => return Err(invalid(format!("format `{other}` is not `{FORMAT}`"))),
+            Some(FORMAT) if !file.has_checksum() => {
+                return Err(invalid(format!(
+                    "a `{FORMAT}` checkpoint without its checksum (`{}`): the file was damaged or edited",
+                    gac_nn::io::CHECKSUM_KEY
+                )))
+            }
+            Some(FORMAT | FORMAT_V1) => {}
+            Some(other) => return Err(invalid(format!("format `{other}` is neither `{FORMAT}` nor `{FORMAT_V1}`"))),
             None => return Err(invalid("no `format` metadata: a safetensors file, but not a gac checkpoint".into())),
         }
         let text = file.meta("config").ok_or_else(|| invalid("no `config` metadata".into()))?;
@@ -148,9 +157,18 @@ impl Checkpoint {
     }
 
     /// Whether the file carried a checksum (which matched: a mismatch fails to open). Files
-    /// written before gac had checksums do not; callers say they were loaded unchecked.
+    /// written before gac had checksums (`gac-checkpoint-v1`) do not; callers say they were
+    /// loaded unchecked.
     pub fn has_checksum(&self) -> bool {
         self.file.has_checksum()
+    }
+
+    /// The id of the training env it was saved with.
+    pub fn env_id(&self) -> Result<&str, CheckpointError> {
+        self.file.meta("trainer.env_id").ok_or_else(|| CheckpointError::Invalid {
+            path: self.file.path().to_string(),
+            message: "no `trainer.env_id` metadata".into(),
+        })
     }
 
     /// The run's configuration, with the `train` section the trainer was saved with.

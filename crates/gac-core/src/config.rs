@@ -349,6 +349,14 @@ impl Default for TrainConfig {
     }
 }
 
+/// The largest layer width [`Config::validate`] accepts (a 16384 x 16384 f32 layer is 1 GiB).
+pub const MAX_WIDTH: usize = 16_384;
+/// The largest batch, sample count and the like [`Config::validate`] accepts.
+pub const MAX_SIZE: usize = 65_536;
+/// The largest replay capacity [`Config::validate`] accepts (its buffers are allocated
+/// fallibly, so more memory than the machine has is an error either way).
+pub const MAX_REPLAY: usize = 1 << 32;
+
 /// A whole run's configuration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -579,9 +587,13 @@ impl Config {
         let g = &self.gac;
         let t = &self.td3;
         let tr = &self.train;
+        // Sizes have upper bounds too, far above any use, so that a typo (or a damaged
+        // checkpoint's config) is an error rather than an allocation that aborts the process.
         let positive = |name: &str, v: usize| {
             if v == 0 {
                 Err(ConfigError(format!("{name} must be at least 1, got 0")))
+            } else if v > MAX_SIZE {
+                Err(ConfigError(format!("{name} must be at most {MAX_SIZE}, got {v}")))
             } else {
                 Ok(())
             }
@@ -609,18 +621,25 @@ impl Config {
         };
         let clip = |name: &str, v: Option<f64>| v.map_or(Ok(()), |v| rate(name, v));
         let hidden = |section: &str, nets: [&[usize]; 2]| {
-            if nets.iter().any(|h| h.is_empty() || h.contains(&0)) {
-                Err(ConfigError(format!("{section} hidden sizes must be non-empty sizes >= 1")))
+            if nets.iter().any(|h| h.is_empty() || h.iter().any(|&w| w == 0 || w > MAX_WIDTH)) {
+                Err(ConfigError(format!("{section} hidden sizes must be non-empty sizes from 1 to {MAX_WIDTH}")))
             } else {
                 Ok(())
             }
         };
-        positive("gac.actor_hidden", g.actor_hidden)?;
-        positive("gac.cosine_features", g.cosine_features)?;
-        positive("gac.iqn_hidden", g.iqn_hidden)?;
-        if g.critic_hidden.is_empty() || g.critic_hidden.contains(&0) {
+        let width = |name: &str, v: usize| {
+            if v == 0 || v > MAX_WIDTH {
+                Err(ConfigError(format!("{name} must lie in 1..={MAX_WIDTH}, got {v}")))
+            } else {
+                Ok(())
+            }
+        };
+        width("gac.actor_hidden", g.actor_hidden)?;
+        width("gac.cosine_features", g.cosine_features)?;
+        width("gac.iqn_hidden", g.iqn_hidden)?;
+        if g.critic_hidden.is_empty() || g.critic_hidden.iter().any(|&w| w == 0 || w > MAX_WIDTH) {
             return Err(ConfigError(format!(
-                "gac.critic_hidden must be non-empty sizes >= 1, got {:?}",
+                "gac.critic_hidden must be non-empty sizes from 1 to {MAX_WIDTH}, got {:?}",
                 g.critic_hidden
             )));
         }
@@ -628,6 +647,12 @@ impl Config {
         positive("gac.batch_size", g.batch_size)?;
         positive("gac.sampler_block", g.sampler_block)?;
         positive("gac.eval_samples", g.eval_samples)?;
+        if g.uniform_samples > MAX_SIZE {
+            return Err(ConfigError(format!(
+                "gac.uniform_samples must be at most {MAX_SIZE}, got {}",
+                g.uniform_samples
+            )));
+        }
         unit("gac.gamma", g.gamma, false)?;
         unit("gac.polyak", g.polyak, true)?;
         rate("gac.actor_lr", g.actor_lr)?;
@@ -683,13 +708,27 @@ impl Config {
                 return Err(ConfigError(format!("sac.target_entropy must be finite, got {h}")));
             }
         }
-        positive("train.replay_capacity", tr.replay_capacity)?;
+        if tr.replay_capacity == 0 || tr.replay_capacity > MAX_REPLAY {
+            return Err(ConfigError(format!(
+                "train.replay_capacity must lie in 1..={MAX_REPLAY}, got {}",
+                tr.replay_capacity
+            )));
+        }
         positive("train.updates_per_step", tr.updates_per_step)?;
         if tr.update_every == 0 {
             return Err(ConfigError("train.update_every must be at least 1, got 0".into()));
         }
         if tr.eval_max_episode_steps == 0 {
             return Err(ConfigError("train.eval_max_episode_steps must be at least 1, got 0".into()));
+        }
+        if tr.threads > 1024 {
+            return Err(ConfigError(format!("train.threads must be at most 1024 (0: all cores), got {}", tr.threads)));
+        }
+        if tr.eval_episodes > MAX_SIZE {
+            return Err(ConfigError(format!(
+                "train.eval_episodes must be at most {MAX_SIZE}, got {}",
+                tr.eval_episodes
+            )));
         }
         if tr.eval_every > 0 && tr.eval_episodes == 0 {
             return Err(ConfigError("train.eval_episodes must be at least 1 when train.eval_every > 0".into()));

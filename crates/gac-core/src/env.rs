@@ -171,7 +171,7 @@ impl fmt::Display for EnvError {
             EnvError::InvalidConfig(msg) => write!(f, "invalid environment config: {msg}"),
             EnvError::NotReset => write!(f, "step called before reset or after the episode ended; call reset first"),
             EnvError::Malformed(msg) => write!(f, "{msg}"),
-            EnvError::Backend(msg) => write!(f, "environment backend error: {msg}"),
+            EnvError::Backend(msg) => write!(f, "{msg}"),
         }
     }
 }
@@ -214,8 +214,7 @@ impl<E: Env> Checked<E> {
         let expected = self.inner.observation_space().dim();
         if obs.len() != expected {
             return Err(EnvError::Malformed(format!(
-                "{} returned an observation of length {} but its observation space has {expected} dimensions",
-                self.inner.id(),
+                "the observation has length {} but the observation space has {expected} dimensions",
                 obs.len()
             )));
         }
@@ -344,11 +343,11 @@ mod tests {
     }
 
     #[test]
-    fn checked_reports_wrong_observation_length_as_backend_error() {
+    fn checked_reports_wrong_observation_length_as_malformed() {
         let mut env = Checked::new(Scripted::new(vec![0.0, 0.0, 0.0], 0.0));
         match env.reset(None) {
             Err(EnvError::Malformed(msg)) => assert!(msg.contains("length 3"), "{msg}"),
-            other => panic!("expected Backend error, got {other:?}"),
+            other => panic!("expected a Malformed error, got {other:?}"),
         }
     }
 

@@ -94,13 +94,11 @@ impl TrainError {
     /// `ValueError`, the second as `RuntimeError`.
     pub fn is_bad_value(&self) -> bool {
         match self {
-            TrainError::Env { source, .. } => matches!(
-                source,
-                EnvError::NonFinite { .. }
-                    | EnvError::Malformed(_)
-                    | EnvError::ActionShape { .. }
-                    | EnvError::InvalidConfig(_)
-            ),
+            // A non-finite action is the agent's (it diverged), not the env's.
+            TrainError::Env { source: EnvError::NonFinite { what, .. }, .. } => *what != "action",
+            TrainError::Env { source, .. } => {
+                matches!(source, EnvError::Malformed(_) | EnvError::ActionShape { .. } | EnvError::InvalidConfig(_))
+            }
             TrainError::Setup(_) => true,
             TrainError::EndlessEpisode { .. } | TrainError::Replay(_) => false,
         }

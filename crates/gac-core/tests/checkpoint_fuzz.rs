@@ -48,13 +48,19 @@ fn config(algorithm: Algorithm) -> Config {
 }
 
 /// A checkpoint of `c`'s algorithm after 450 Pendulum steps (mid-episode, so loading replays the
-/// episode so far), and a function that loads bytes into a fresh trainer and saves it back.
-fn checkpoint_and_loader<A: Agent>(c: &Config, new: impl Fn() -> A) -> (Vec<u8>, impl Fn(Vec<u8>) -> Outcome) {
+/// episode so far), and a function that loads bytes into a fresh trainer and saves it back. The
+/// loader builds the agent from the checkpoint's own config, as the runner and `load` do. `tag`
+/// keeps the files of tests running at once apart.
+fn checkpoint_and_loader<A: Agent>(
+    c: &Config,
+    tag: &str,
+    new: impl Fn(&Config) -> A,
+) -> (Vec<u8>, impl Fn(Vec<u8>) -> Outcome) {
     let pendulum = || envs::make("Pendulum-v1").unwrap();
-    let mut t = Trainer::new(new(), pendulum(), pendulum(), c.train.clone()).unwrap();
+    let mut t = Trainer::new(new(c), pendulum(), pendulum(), c.train.clone()).unwrap();
     t.run(450, &mut |_| ControlFlow::Continue(())).unwrap();
     assert!(!t.at_episode_boundary());
-    let dir = std::env::temp_dir().join(format!("gac-fuzz-{}-{}", std::process::id(), t.agent.name()));
+    let dir = std::env::temp_dir().join(format!("gac-fuzz-{}-{tag}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("original.safetensors");
     checkpoint::save(&path, &t, c).unwrap();
@@ -65,7 +71,7 @@ fn checkpoint_and_loader<A: Agent>(c: &Config, new: impl Fn() -> A) -> (Vec<u8>,
             Ok(ckpt) => ckpt,
             Err(e) => return Outcome::Refused(e.to_string()),
         };
-        match ckpt.restore(new(), pendulum(), pendulum()) {
+        match ckpt.restore(new(ckpt.config()), pendulum(), pendulum()) {
             Ok(restored) => {
                 checkpoint::save(&path, &restored, &c).unwrap();
                 Outcome::Restored(std::fs::read(&path).unwrap())
@@ -104,7 +110,7 @@ fn join(header: &Value, data: &[u8]) -> Vec<u8> {
 }
 
 /// A random edit of the header's structure: a tensor's shape, dtype or offsets, or a metadata
-/// value; `None` where the picked edit does not apply.
+/// value (the stored config's among them).
 fn edit_header(original: &[u8], rng: &mut impl Rng) -> Vec<u8> {
     let (mut header, data) = split(original);
     let map = header.as_object_mut().unwrap();
@@ -147,7 +153,7 @@ fn edit_header(original: &[u8], rng: &mut impl Rng) -> Vec<u8> {
         }
         4 => {
             let meta = map["__metadata__"].as_object_mut().unwrap();
-            let keys: Vec<String> = meta.keys().filter(|k| *k != "checksum").cloned().collect();
+            let keys: Vec<String> = meta.keys().filter(|k| *k != gac_nn::io::CHECKSUM_KEY).cloned().collect();
             let key = &keys[rng.random_range(0..keys.len())];
             let values = ["", "0", "1", "-1", "1e400", "NaN", "18446744073709551616", "garbage", "[x]", "true"];
             let value = values[rng.random_range(0..values.len())];
@@ -211,10 +217,10 @@ fn mutate_raw(original: &[u8], rng: &mut impl Rng) -> (Vec<u8>, &'static str) {
     }
 }
 
-fn fuzz<A: Agent>(algorithm: Algorithm, new: impl Fn() -> A) {
+fn fuzz<A: Agent>(algorithm: Algorithm, new: impl Fn(&Config) -> A) {
     gac_nn::kernel::set_threads(1);
     let c = config(algorithm);
-    let (original, load) = checkpoint_and_loader(&c, new);
+    let (original, load) = checkpoint_and_loader(&c, &format!("{algorithm:?}"), new);
     match load(original.clone()) {
         Outcome::Restored(saved) => {
             assert!(same_content(&saved, &original), "{algorithm:?}: an unchanged checkpoint saves back as it was")
@@ -265,27 +271,24 @@ fn fuzz<A: Agent>(algorithm: Algorithm, new: impl Fn() -> A) {
 
 #[test]
 fn damaged_td3_checkpoints_are_refused_without_panics() {
-    let c = config(Algorithm::Td3);
-    fuzz(Algorithm::Td3, || Td3::new(3, 1, &c.td3, c.train.seed));
+    fuzz(Algorithm::Td3, |c| Td3::new(3, 1, &c.td3, c.train.seed));
 }
 
 #[test]
 fn damaged_sac_checkpoints_are_refused_without_panics() {
-    let c = config(Algorithm::Sac);
-    fuzz(Algorithm::Sac, || Sac::new(3, 1, &c.sac, c.train.seed));
+    fuzz(Algorithm::Sac, |c| Sac::new(3, 1, &c.sac, c.train.seed));
 }
 
 #[test]
 fn damaged_gac_checkpoints_are_refused_without_panics() {
-    let c = config(Algorithm::Gac);
-    fuzz(Algorithm::Gac, || Gac::new(3, 1, &c.gac, c.train.seed, 1));
+    fuzz(Algorithm::Gac, |c| Gac::new(3, 1, &c.gac, c.train.seed, c.train.threads));
 }
 
 #[test]
 fn a_flipped_bit_is_reported_as_a_checksum_mismatch_and_old_files_load_unchecked() {
     gac_nn::kernel::set_threads(1);
     let c = config(Algorithm::Td3);
-    let (original, load) = checkpoint_and_loader(&c, || Td3::new(3, 1, &c.td3, c.train.seed));
+    let (original, load) = checkpoint_and_loader(&c, "flipped", |c| Td3::new(3, 1, &c.td3, c.train.seed));
     // A bit in the middle of the data: the replay buffer's or a weight's value changes.
     let mut flipped = original.clone();
     let middle = flipped.len() / 2;
@@ -294,9 +297,15 @@ fn a_flipped_bit_is_reported_as_a_checksum_mismatch_and_old_files_load_unchecked
         Outcome::Refused(e) => assert!(e.contains("checksum mismatch") && e.contains("mutated.safetensors"), "{e}"),
         Outcome::Restored(_) => panic!("a flipped bit in the data loaded"),
     }
-    // The same file without its checksum (as gac wrote them before): loads, and says it was not checked.
+    // Its checksum removed: refused, since the format says it has one.
     let (mut header, data) = split(&original);
-    header["__metadata__"].as_object_mut().unwrap().remove("checksum");
+    header["__metadata__"].as_object_mut().unwrap().remove(gac_nn::io::CHECKSUM_KEY);
+    match load(join(&header, &data)) {
+        Outcome::Refused(e) => assert!(e.contains("without its checksum"), "{e}"),
+        Outcome::Restored(_) => panic!("a v2 checkpoint without its checksum loaded"),
+    }
+    // The file as gac wrote it before checksums (format v1): loads, and says it was not checked.
+    header["__metadata__"]["format"] = Value::from(checkpoint::FORMAT_V1);
     let old = join(&header, &data);
     let ckpt = Checkpoint::from_bytes("old.safetensors", old.clone()).unwrap();
     assert!(!ckpt.has_checksum());

@@ -25,13 +25,17 @@ use crate::param::{prefixed, Module};
 use crate::scalar::Scalar;
 
 /// Writes `bytes` to `path` so that a crash leaves either the old file or the new one: write a
-/// temporary file beside it, fsync it, read it back and compare, rename it over the target, then
-/// fsync the directory. The old file is only replaced by a new one known to be whole.
+/// temporary file beside it, fsync it, read it back and compare (which catches a short or failed
+/// write, not a disk that loses data after it acknowledged it), rename it over the target, then
+/// fsync the directory. The old file is only replaced by a new one that read back whole.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     fs::create_dir_all(dir)?;
     let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".{file_name}.tmp-{}", std::process::id()));
+    // Unique per call, so that two threads writing the same path never share a temporary file.
+    let n = WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = dir.join(format!(".{file_name}.tmp-{}-{n}", std::process::id()));
     let result = (|| {
         let mut file = fs::File::create(&tmp)?;
         file.write_all(bytes)?;
@@ -60,7 +64,7 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 /// The metadata entry holding a file's checksum: `crc32:` and 8 hex digits, the CRC-32 of the
 /// header's content (each tensor's name, dtype, shape and offsets, and every other metadata
 /// entry, in name order) followed by the data. Whitespace in the header does not count.
-pub const CHECKSUM_KEY: &str = "checksum";
+pub const CHECKSUM_KEY: &str = "gac.checksum";
 
 fn checksum(metadata: &Metadata, data: &[u8]) -> String {
     let mut h = crc32fast::Hasher::new();

@@ -5,8 +5,10 @@
 //! arrays (flattened; actions reshaped to the action space's shape). Every Python exception
 //! becomes an [`EnvError::Backend`] carrying the exception's type and message, with the fix
 //! spelled out where there is one (a missing package); a result outside gymnasium's API (not a
-//! tuple, the wrong arity, an observation that is not numeric, a reward that is not a number) is
-//! an [`EnvError::Malformed`] saying what came back. Nothing here panics.
+//! tuple, the wrong arity, an observation that is not numeric, a reward that is not a number: a
+//! TypeError or ValueError while reading it) is an [`EnvError::Malformed`] saying what came back.
+//! Messages of `reset` and `step` name the call but not the env: the trainer's errors add the env's
+//! id, which role it plays, and the step. Nothing here panics.
 //!
 //! The env holds a `Py<PyAny>` and attaches to the interpreter for each call, so it is `Send`:
 //! the trainer may move it to another thread. Wrap it in [`gac_core::env::Checked`] (as
@@ -14,7 +16,7 @@
 
 use gac_core::env::{BoxSpace, Checked, Env, EnvError, Step};
 use numpy::{PyArray1, PyArrayMethods};
-use pyo3::exceptions::PyImportError;
+use pyo3::exceptions::{PyImportError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyTuple};
 
@@ -104,8 +106,10 @@ pub(crate) fn with_python<R>(context: &str, f: impl FnOnce(Python<'_>) -> PyResu
     })
 }
 
-/// `Type: message` of a Python exception, with install instructions for a missing package.
+/// `context: Type: message` of a Python exception (no prefix for an empty context), with install
+/// instructions for a missing package.
 pub(crate) fn python_error(py: Python<'_>, context: &str, err: &PyErr) -> EnvError {
+    let context = if context.is_empty() { String::new() } else { format!("{context}: ") };
     let value = err.value(py);
     let type_name = value.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "Exception".into());
     let message = value.str().map(|s| s.to_string()).unwrap_or_default();
@@ -119,20 +123,20 @@ pub(crate) fn python_error(py: Python<'_>, context: &str, err: &PyErr) -> EnvErr
         let top = module.as_deref().map(|m| m.split('.').next().unwrap_or(m).to_string());
         return EnvError::Backend(match top {
             Some(package) if crate::BRIDGE_PACKAGES.contains(&package.as_str()) => format!(
-                "{context}: the Python package `{package}` is missing for {executable} ({type_name}: {message}). {}",
+                "{context}the Python package `{package}` is missing for {executable} ({type_name}: {message}). {}",
                 crate::install_hint(&executable)
             ),
             Some(package) => format!(
-                "{context}: the Python module `{package}` is missing for {executable} ({type_name}: {message}); \
+                "{context}the Python module `{package}` is missing for {executable} ({type_name}: {message}); \
                  install the package that provides it, e.g. `{executable} -m pip install {package}`"
             ),
-            None => format!("{context}: {type_name}: {message} (Python {executable})"),
+            None => format!("{context}{type_name}: {message} (Python {executable})"),
         });
     }
     if type_name == "DependencyNotInstalled" {
-        return EnvError::Backend(format!("{context}: {type_name}: {message} {}", crate::install_hint(&executable)));
+        return EnvError::Backend(format!("{context}{type_name}: {message} {}", crate::install_hint(&executable)));
     }
-    EnvError::Backend(format!("{context}: {type_name}: {message}"))
+    EnvError::Backend(format!("{context}{type_name}: {message}"))
 }
 
 /// `np.ascontiguousarray(x, dtype=np.float64).ravel()` as a Vec; the fast path reads a 1-D
@@ -247,13 +251,24 @@ impl GymEnv {
 /// It may run while an exception is already set: a model dropped as the last reference to it
 /// goes while its method's exception is on its way to the caller (`gac.TD3(env).learn(n)`).
 /// Calling Python then, or fetching close's own error, would swallow that exception and leave
-/// `SystemError: error return without exception set`, so it is taken aside and put back.
+/// `SystemError: error return without exception set`, so it is set aside and put back. With the
+/// raw calls: PyO3's `PyErr::take` would resume a pending `PanicException` as a panic, here in a
+/// `Drop`.
 fn close(env: &Py<PyAny>) {
     let _ = Python::try_attach(|py| {
-        let pending = PyErr::take(py);
-        let _ = env.bind(py).call_method0("close");
-        if let Some(e) = pending {
-            e.restore(py);
+        // SAFETY: attached to the interpreter; the fetched references are handed back by
+        // `PyErr_Restore`, which takes ownership of them, before this closure returns.
+        unsafe {
+            let (mut kind, mut value, mut traceback) =
+                (std::ptr::null_mut(), std::ptr::null_mut(), std::ptr::null_mut());
+            pyo3::ffi::PyErr_Fetch(&mut kind, &mut value, &mut traceback);
+            if let Err(e) = env.bind(py).call_method0("close") {
+                drop(e);
+            }
+            pyo3::ffi::PyErr_Clear();
+            if !kind.is_null() {
+                pyo3::ffi::PyErr_Restore(kind, value, traceback);
+            }
         }
     });
 }
@@ -264,11 +279,36 @@ impl Drop for GymEnv {
     }
 }
 
-/// Unpacks `(obs, info)` or `(obs, reward, terminated, truncated, info)`; `Err` says what is
-/// wrong with the value, for [`EnvError::Malformed`].
+/// What is wrong with a value an env returned, for [`EnvError::Malformed`]; an exception raised
+/// while reading it (a user's `__array__` or `__float__`, a KeyboardInterrupt) stays a `PyErr`.
+type Read<T> = PyResult<Result<T, String>>;
+
+/// A value's repr cut to a readable length for an error message (only built on the error path:
+/// it costs more than a step, and runs user code).
+fn describe(x: &Bound<'_, PyAny>) -> String {
+    const MAX: usize = 120;
+    let s = x.repr().map(|r| r.to_string()).unwrap_or_else(|_| "?".into());
+    match s.char_indices().nth(MAX) {
+        Some((i, _)) => format!("{}...", &s[..i]),
+        None => s,
+    }
+}
+
+/// A conversion's error as the env's malformed value when it is a TypeError or ValueError (the
+/// value is not what gymnasium's API says), and as the exception itself otherwise.
+fn malformed<T>(py: Python<'_>, result: PyResult<T>, what: impl FnOnce(&PyErr) -> String) -> Read<T> {
+    match result {
+        Ok(v) => Ok(Ok(v)),
+        Err(e) if e.is_instance_of::<PyTypeError>(py) || e.is_instance_of::<PyValueError>(py) => Ok(Err(what(&e))),
+        Err(e) => Err(e),
+    }
+}
+
+/// Unpacks `(obs, info)` or `(obs, reward, terminated, truncated, info)`.
 fn tuple_of<'py>(x: Bound<'py, PyAny>, n: usize, call: &str) -> Result<Bound<'py, PyTuple>, String> {
-    let what = x.repr().map(|r| r.to_string()).unwrap_or_else(|_| "?".into());
-    let t = x.cast_into::<PyTuple>().map_err(|_| format!("{call} returned {}, not a tuple", truncate(&what)))?;
+    let t = x
+        .cast_into::<PyTuple>()
+        .map_err(|e| format!("{call} returned {}, not a tuple", describe(e.into_inner().as_any())))?;
     if t.len() != n {
         let expected = if n == 2 { "(obs, info)" } else { "(obs, reward, terminated, truncated, info)" };
         return Err(format!("{call} returned {} values; gymnasium's API returns {n}: {expected}", t.len()));
@@ -276,40 +316,42 @@ fn tuple_of<'py>(x: Bound<'py, PyAny>, n: usize, call: &str) -> Result<Bound<'py
     Ok(t)
 }
 
-/// A value's repr cut to a readable length for an error message.
-fn truncate(s: &str) -> String {
-    const MAX: usize = 120;
-    match s.char_indices().nth(MAX) {
-        Some((i, _)) => format!("{}...", &s[..i]),
-        None => s.to_string(),
-    }
-}
-
 /// The observation of a `reset` or `step` result as float64 values.
-fn observation_of<'py>(numpy: &Bound<'py, PyModule>, x: &Bound<'py, PyAny>, call: &str) -> Result<Vec<f64>, String> {
-    to_f64_vec(numpy, x).map_err(|e| {
-        let what = x.repr().map(|r| truncate(&r.to_string())).unwrap_or_else(|_| "?".into());
-        format!("{call} returned an observation that is not a numeric array: {what} ({e})")
+fn observation_of<'py>(numpy: &Bound<'py, PyModule>, x: &Bound<'py, PyAny>, call: &str) -> Read<Vec<f64>> {
+    malformed(numpy.py(), to_f64_vec(numpy, x), |e| {
+        format!("{call} returned an observation that is not a numeric array: {} ({e})", describe(x))
     })
 }
 
 /// `(obs, reward, terminated, truncated, info)` as a [`Step`], or what is wrong with it.
-fn step_of<'py>(numpy: &Bound<'py, PyModule>, out: Bound<'py, PyAny>) -> Result<Step, String> {
-    let t = tuple_of(out, 5, "step")?;
-    let item = |i: usize| t.get_item(i).map_err(|e| e.to_string());
-    let reward = item(1)?;
-    let flag = |i: usize, name: &str| {
-        let v = item(i)?;
-        v.is_truthy().map_err(|e| format!("step returned a `{name}` that is not a bool: {v} ({e})"))
+fn step_of<'py>(numpy: &Bound<'py, PyModule>, out: Bound<'py, PyAny>) -> Read<Step> {
+    let py = numpy.py();
+    let t = match tuple_of(out, 5, "step") {
+        Ok(t) => t,
+        Err(m) => return Ok(Err(m)),
     };
-    Ok(Step {
-        obs: observation_of(numpy, &item(0)?, "step")?,
-        reward: reward
-            .extract::<f64>()
-            .map_err(|e| format!("step returned a reward that is not a number: {reward} ({e})"))?,
-        terminated: flag(2, "terminated")?,
-        truncated: flag(3, "truncated")?,
-    })
+    let obs = match observation_of(numpy, &t.get_item(0)?, "step")? {
+        Ok(obs) => obs,
+        Err(m) => return Ok(Err(m)),
+    };
+    let reward = t.get_item(1)?;
+    let reward = match malformed(py, reward.extract::<f64>(), |e| {
+        format!("step returned a reward that is not a number: {} ({e})", describe(&reward))
+    })? {
+        Ok(r) => r,
+        Err(m) => return Ok(Err(m)),
+    };
+    let mut flags = [false; 2];
+    for (flag, (i, name)) in flags.iter_mut().zip([(2, "terminated"), (3, "truncated")]) {
+        let v = t.get_item(i)?;
+        match malformed(py, v.is_truthy(), |e| {
+            format!("step returned a `{name}` that is not a bool: {} ({e})", describe(&v))
+        })? {
+            Ok(b) => *flag = b,
+            Err(m) => return Ok(Err(m)),
+        }
+    }
+    Ok(Ok(Step { obs, reward, terminated: flags[0], truncated: flags[1] }))
 }
 
 impl Env for GymEnv {
@@ -326,20 +368,19 @@ impl Env for GymEnv {
     }
 
     fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
-        let context = format!("{}: reset", self.id);
-        let obs = with_python(&context, |py| {
+        // No env id or call in the messages: the trainer's error names both.
+        let obs = with_python("", |py| {
             let kwargs = PyDict::new(py);
             if let Some(seed) = seed {
                 kwargs.set_item("seed", seed)?;
             }
             let out = self.env.bind(py).call_method(pyo3::intern!(py, "reset"), (), Some(&kwargs))?;
-            let obs = tuple_of(out, 2, "reset").and_then(|t| {
-                let first = t.get_item(0).map_err(|e| e.to_string())?;
-                observation_of(self.numpy.bind(py), &first, "reset")
-            });
-            Ok(obs)
+            match tuple_of(out, 2, "reset") {
+                Ok(t) => observation_of(self.numpy.bind(py), &t.get_item(0)?, "reset"),
+                Err(m) => Ok(Err(m)),
+            }
         })?
-        .map_err(|m| EnvError::Malformed(format!("{}: {m}", self.id)))?;
+        .map_err(EnvError::Malformed)?;
         self.needs_reset = false;
         Ok(obs)
     }
@@ -352,17 +393,16 @@ impl Env for GymEnv {
         if self.needs_reset {
             return Err(EnvError::NotReset);
         }
-        let context = format!("{}: step", self.id);
         let shape = &self.action_shape;
-        let step = with_python(&context, |py| {
+        let step = with_python("", |py| {
             let mut a = PyArray1::from_slice(py, action).into_any();
             if shape.len() != 1 {
                 a = a.call_method1(pyo3::intern!(py, "reshape"), (PyTuple::new(py, shape)?,))?;
             }
             let out = self.env.bind(py).call_method1(pyo3::intern!(py, "step"), (a,))?;
-            Ok(step_of(self.numpy.bind(py), out))
+            step_of(self.numpy.bind(py), out)
         })
-        .and_then(|s| s.map_err(|m| EnvError::Malformed(format!("{}: {m}", self.id))));
+        .and_then(|s| s.map_err(EnvError::Malformed));
         match step {
             Ok(s) => {
                 self.needs_reset = s.terminated || s.truncated;

@@ -4,7 +4,9 @@
 //! - [`GymEnv`]: any gymnasium environment with Box spaces (the MuJoCo v5 family: Hopper,
 //!   Walker2d, HalfCheetah, Ant, Humanoid, Swimmer, InvertedPendulum, ...) behind the `Env`
 //!   trait, with gymnasium's seeding and its `terminated` / `truncated` kept apart. Python
-//!   errors become [`EnvError::Backend`](gac_core::env::EnvError::Backend) with Python's message.
+//!   exceptions become [`EnvError::Backend`](gac_core::env::EnvError::Backend) with Python's
+//!   message, results outside gymnasium's API
+//!   [`EnvError::Malformed`](gac_core::env::EnvError::Malformed).
 //! - [`make_env`]: an env by id, pure-Rust (`Pendulum-v1`, ...) or gymnasium, wrapped in
 //!   [`Checked`](gac_core::env::Checked).
 //!
@@ -32,6 +34,8 @@ pub mod provision;
 mod pymodule;
 #[cfg(feature = "runner")]
 pub mod runner;
+#[cfg(feature = "runner")]
+pub mod tensorboard;
 
 pub use bridge::{make_env, GymEnv};
 /// The PyO3 and numpy versions the bridge is built with, for callers that build Python objects

@@ -99,6 +99,10 @@ pub struct Args {
     /// Evaluation episodes, with seeds distinct from training [default: 10]
     #[arg(long)]
     pub eval_episodes: Option<usize>,
+    /// Write no TensorBoard event files (by default they go to <out>/tensorboard, with CleanRL's
+    /// names: charts/episodic_return, eval/mean_return, losses/critic_loss, ...)
+    #[arg(long)]
+    pub no_tensorboard: bool,
     /// Uniform-random steps before the policy acts and, unless the config's
     /// train.learning_starts says otherwise, learning starts [default: the preset's, 10000]
     #[arg(long)]
@@ -138,6 +142,8 @@ pub const DEFAULT_ENV: &str = "Hopper-v5";
 pub const CHECKPOINT: &str = "checkpoint.safetensors";
 pub const CSV: &str = "progress.csv";
 pub const CURVE: &str = "curve.png";
+/// TensorBoard's folder under `--out`: `tensorboard --logdir <out>/tensorboard`.
+pub const TENSORBOARD: &str = "tensorboard";
 /// What each session of the run really ran with (see the module docs).
 pub const RUNTIME: &str = "runtime.toml";
 /// The log's partial sums of the episode in progress at the last checkpoint, so that a resumed
@@ -232,6 +238,7 @@ struct Plan {
     out: PathBuf,
     until: u64,
     resume: Option<Checkpoint>,
+    no_tensorboard: bool,
 }
 
 fn plan(args: &Args) -> Result<Plan, String> {
@@ -270,9 +277,7 @@ fn plan(args: &Args) -> Result<Plan, String> {
                 path.display()
             );
         }
-        let file = gac_nn::io::TensorFile::open(&path).map_err(|e| e.to_string())?;
-        let saved_env = file.meta("trainer.env_id").unwrap_or(DEFAULT_ENV).to_string();
-        drop(file);
+        let saved_env = ckpt.env_id().map_err(|e| e.to_string())?.to_string();
         let mut config = ckpt.config().clone();
         let mismatch = |flag: &str, given: String, saved: String| {
             Err(format!("{flag} {given}: the checkpoint in {} has {saved}", out.display()))
@@ -296,7 +301,14 @@ fn plan(args: &Args) -> Result<Plan, String> {
             config.train.threads = n;
         }
         let until = args.steps.unwrap_or(config.train.total_steps);
-        return Ok(Plan { env_id: saved_env, config, out, until, resume: Some(ckpt) });
+        return Ok(Plan {
+            env_id: saved_env,
+            config,
+            out,
+            until,
+            resume: Some(ckpt),
+            no_tensorboard: args.no_tensorboard,
+        });
     }
 
     let env_id = args.env.clone().unwrap_or_else(|| DEFAULT_ENV.to_string());
@@ -341,7 +353,7 @@ fn plan(args: &Args) -> Result<Plan, String> {
         ));
     }
     let until = config.train.total_steps;
-    Ok(Plan { env_id, config, out, until, resume: None })
+    Ok(Plan { env_id, config, out, until, resume: None, no_tensorboard: args.no_tensorboard })
 }
 
 /// Runs the whole program from the command line; `Err` is a message for the user.
@@ -508,6 +520,9 @@ fn train<A: Agent>(
     if plan.resume.is_some() {
         log.load_state(&plan.out.join(LOG_STATE), start_step);
     }
+    if !plan.no_tensorboard {
+        log.tensorboard(&plan.out.join(TENSORBOARD), plan.resume.as_ref().map(|_| start_step))?;
+    }
     let title =
         format!("{} on {} (seed {})", algo_name(config.algorithm).to_uppercase(), plan.env_id, config.train.seed);
 
@@ -588,7 +603,7 @@ fn train<A: Agent>(
         });
         if let Err(e) = result {
             bar.abandon();
-            // The error names the step it happened at.
+            // An env's error names the step it happened at.
             let message = format!("training stopped: {e} (the last checkpoint, if any, is in {})", ckpt_path.display());
             return Err(if e.is_bad_value() { RunError::BadEnv(message) } else { RunError::Failed(message) });
         }
@@ -653,6 +668,8 @@ pub fn progress_style() -> ProgressStyle {
 /// The CSV log and the curve's data.
 struct Log {
     writer: csv::Writer<File>,
+    /// The same rows for TensorBoard (`--no-tensorboard`: none).
+    tensorboard: Option<crate::tensorboard::EventWriter>,
     /// Statistic columns, in the file's order.
     stat_names: Vec<String>,
     sums: Vec<(f64, u64)>,
@@ -695,6 +712,7 @@ impl Log {
         writer.write_record(&header).map_err(|e| io(&e))?;
         let mut log = Self {
             writer,
+            tensorboard: None,
             sums: vec![(0.0, 0); names.len()],
             stat_names: names,
             episodes: Vec::new(),
@@ -775,14 +793,45 @@ impl Log {
         self.writer.flush().map_err(|e| format!("writing the progress log: {e}"))
     }
 
+    /// Writes every row to TensorBoard event files in `dir` too, from a new file (a resumed run
+    /// marks where it continues, so TensorBoard drops the redone steps of the earlier file).
+    fn tensorboard(&mut self, dir: &Path, resumed_at: Option<u64>) -> Result<(), String> {
+        let w = crate::tensorboard::EventWriter::create(dir, resumed_at)
+            .map_err(|e| format!("creating a TensorBoard event file in {}: {e}", dir.display()))?;
+        self.tensorboard = Some(w);
+        Ok(())
+    }
+
+    fn log_tensorboard(&mut self, step: u64, values: &[(&str, f64)]) -> Result<(), String> {
+        match &mut self.tensorboard {
+            Some(w) => w.scalars(step, values).map_err(|e| format!("writing {}: {e}", w.path().display())),
+            None => Ok(()),
+        }
+    }
+
     fn episode(&mut self, step: u64, episode: u64, ret: f64, length: u64) -> Result<(), String> {
-        let mut row: Vec<String> = self.timing(step).into();
+        let timing = self.timing(step);
+        let rate: f64 = timing[2].parse().unwrap_or(f64::NAN);
+        let mut row: Vec<String> = timing.into();
         row.extend([episode.to_string(), format!("{ret}"), length.to_string(), String::new()]);
-        for s in &mut self.sums {
-            row.push(if s.1 > 0 { format!("{}", s.0 / s.1 as f64) } else { String::new() });
+        let mut scalars: Vec<(String, f64)> = vec![
+            ("charts/episodic_return".into(), ret),
+            ("charts/episodic_length".into(), length as f64),
+            ("charts/SPS".into(), rate),
+        ];
+        for (name, s) in self.stat_names.iter().zip(&mut self.sums) {
+            if s.1 > 0 {
+                let mean = s.0 / s.1 as f64;
+                row.push(format!("{mean}"));
+                scalars.push((crate::tensorboard::stat_tag(name), mean));
+            } else {
+                row.push(String::new());
+            }
             *s = (0.0, 0);
         }
         self.episodes.push((step, ret));
+        let scalars: Vec<(&str, f64)> = scalars.iter().map(|(t, v)| (t.as_str(), *v)).collect();
+        self.log_tensorboard(step, &scalars)?;
         self.write(row)
     }
 
@@ -792,10 +841,15 @@ impl Log {
         row.extend(std::iter::repeat_n(String::new(), self.stat_names.len()));
         self.evals.push((step, mean_return));
         self.last_eval = Some(mean_return);
+        self.log_tensorboard(step, &[("eval/mean_return", mean_return)])?;
+        self.flush()?;
         self.write(row)
     }
 
     fn flush(&mut self) -> Result<(), String> {
+        if let Some(w) = &mut self.tensorboard {
+            w.flush().map_err(|e| format!("writing {}: {e}", w.path().display()))?;
+        }
         self.writer.flush().map_err(|e| format!("writing the progress log: {e}"))
     }
 

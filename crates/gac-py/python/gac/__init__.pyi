@@ -112,6 +112,7 @@ def run(
     callback: Callable[[EvalReport], Any] | None = None,
     on_interrupt: Literal["raise", "return"] = "raise",
     precision: Literal["f32", "bf16"] | None = None,
+    tensorboard: bool = True,
 ) -> RunReport:
     """Runs exactly the program of `cargo run --release --example hopper`, once.
 
@@ -125,9 +126,16 @@ def run(
     runtime.toml: per start (and resume) the precision the products really ran in, the threads
     and the gac version.
 
-    precision: the products' operands, "bf16" (the config's default: AMX tiles; f32 with a notice
-    where the CPU has none, which runtime.toml records) or "f32"; with resume=True it must match
+    precision: the products' operands, "f32" (the config's default) or "bf16" (AMX tiles; f32 with
+    a notice where the CPU has none, which runtime.toml records); with resume=True it must match
     the checkpoint's.
+
+    tensorboard: also write TensorBoard event files to <out>/tensorboard (on by default, as the
+    example does; `tensorboard --logdir <out>/tensorboard`), with CleanRL's names:
+    charts/episodic_return, charts/episodic_length, charts/SPS, eval/mean_return, and each
+    update statistic averaged over the episode (losses/critic_loss, losses/actor_loss,
+    losses/value_loss, charts/kept_fraction, ...). A resumed run's file starts where it resumed,
+    and TensorBoard drops the earlier file's points past it.
 
     callback is called after every evaluation (and its checkpoint) with an EvalReport; an
     exception from it stops the run, which is saved, and is raised. Ctrl-C: once, stop at the end

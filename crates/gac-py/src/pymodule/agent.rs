@@ -15,7 +15,7 @@ use std::sync::{Mutex, MutexGuard};
 use gac_core::agent::Agent;
 use gac_core::checkpoint::{self, Checkpoint};
 use gac_core::config::{Algorithm, Config};
-use gac_core::env::Env;
+use gac_core::env::{Env, EnvError};
 use gac_core::gac::Gac;
 use gac_core::sac::Sac;
 use gac_core::td3::Td3;
@@ -140,9 +140,7 @@ impl Model {
                 path.display()
             )));
         }
-        let file = gac_nn::io::TensorFile::open(path).map_err(config_error)?;
-        let env_id = file.meta("trainer.env_id").unwrap_or_default().to_string();
-        drop(file);
+        let env_id = ckpt.env_id().map_err(config_error)?.to_string();
         let (env, eval_env) = match env {
             Some(env) => super::envs_for(py, env)?,
             None => (super::env_by_id(py, &env_id)?, super::env_by_id(py, &env_id)?),
@@ -272,11 +270,7 @@ where
         match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(&mut m))) {
             Ok(r) => Ok(r),
             Err(payload) => {
-                let message = payload
-                    .downcast_ref::<&str>()
-                    .map(|s| s.to_string())
-                    .or_else(|| payload.downcast_ref::<String>().cloned())
-                    .unwrap_or_else(|| "a panic without a message".into());
+                let message = super::panic_message(payload.as_ref());
                 let why = format!(
                     "an internal error in gac (a bug: please report it) stopped `{call}` after {} steps: {message}",
                     m.step()
@@ -296,7 +290,7 @@ fn train_error(call: &str, e: &TrainError) -> PyErr {
     let message = format!("{call}: {e}");
     if e.is_bad_value() {
         PyValueError::new_err(message)
-    } else if e.to_string().contains("KeyboardInterrupt") {
+    } else if matches!(e.env_error(), Some(EnvError::Backend(m)) if m.starts_with("KeyboardInterrupt: ")) {
         PyKeyboardInterrupt::new_err(message)
     } else {
         PyRuntimeError::new_err(message)

@@ -78,6 +78,15 @@ pub(crate) fn env_error(context: &str, e: EnvError) -> PyErr {
     }
 }
 
+/// A caught panic's message.
+pub(crate) fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "a panic without a message".into())
+}
+
 /// A Python env object behind the `Env` trait, NaN-checked.
 fn wrap_env(env: Py<PyAny>) -> PyResult<Box<dyn Env>> {
     let env = GymEnv::from_python(env).map_err(|e| env_error("gac", e))?;

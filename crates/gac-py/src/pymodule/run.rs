@@ -93,7 +93,7 @@ impl Frontend for PythonFrontend {
 #[pyo3(signature = (
     env = None, algo = None, preset = None, steps = None, seed = None, threads = None, out = None, resume = false,
     eval_every = None, eval_episodes = None, warmup = None, config = None, progress_bar = false, callback = None,
-    on_interrupt = "raise", precision = None
+    on_interrupt = "raise", precision = None, tensorboard = true
 ))]
 pub(crate) fn run<'py>(
     py: Python<'py>,
@@ -113,6 +113,7 @@ pub(crate) fn run<'py>(
     callback: Option<Py<PyAny>>,
     on_interrupt: &str,
     precision: Option<&str>,
+    tensorboard: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let precision = precision.map(str::parse).transpose().map_err(PyValueError::new_err)?;
     let return_on_interrupt = match on_interrupt {
@@ -163,12 +164,26 @@ pub(crate) fn run<'py>(
         warmup,
         overrides,
         precision,
+        no_tensorboard: !tensorboard,
     };
 
     let guard = SigintGuard::install(py)?;
     let mut frontend =
         PythonFrontend { poller: guard.poller(), callback, progress_bar, out: None, evaluations: Vec::new() };
-    let result = py.detach(|| runner::run_with(&args, &mut frontend));
+    // A panic (a gac bug) becomes a RuntimeError rather than crossing into Python; the run's
+    // files are as the last checkpoint left them.
+    let result = py.detach(|| {
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| runner::run_with(&args, &mut frontend))).map_err(
+            |payload| {
+                format!(
+                    "an internal error in gac (a bug: please report it) stopped the run: {}; --resume continues from \
+                     its last checkpoint",
+                    super::panic_message(payload.as_ref())
+                )
+            },
+        )
+    });
+    let result = result.map_err(PyRuntimeError::new_err)?;
     let presses = guard.presses();
     drop(guard);
     if let Some(e) = frontend.poller.pending.take() {

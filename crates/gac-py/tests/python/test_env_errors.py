@@ -4,6 +4,7 @@ and shapes that break the env's contract, RuntimeError for failures inside the e
 names the env, the step and the cause. Never SystemError, never a panic across the boundary. Also
 damaged checkpoints and a Rust panic inside a call."""
 
+import json
 import warnings
 
 import gymnasium as gym
@@ -73,7 +74,7 @@ STEP_FAILURES = [
     ("observation inf", ValueError, r"non-finite observation at index 0: -inf"),
     ("reward NaN", ValueError, r"non-finite reward.*NaN"),
     ("reward inf", ValueError, r"non-finite reward.*inf"),
-    ("observation shape", ValueError, r"observation of length 4 but its observation space has 3"),
+    ("observation shape", ValueError, r"the observation has length 4 but the observation space has 3 dimensions"),
     ("observation dtype", ValueError, r"observation that is not a numeric array"),
     ("reward not a number", ValueError, r"reward that is not a number"),
     ("four values", ValueError, r"step returned 4 values; gymnasium's API returns 5"),
@@ -212,3 +213,35 @@ def test_a_checkpoint_with_a_flipped_bit_is_refused_with_its_path(algo, tmp):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         algo.load(path)  # a good file loads without a notice
+
+
+def rewrite_header(data: bytes, edit) -> bytes:
+    """A safetensors file with its JSON header changed by `edit` (the data left as it is)."""
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + n])
+    edit(header)
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 8)
+    return len(text).to_bytes(8, "little") + text + data[8 + n:]
+
+
+@pytest.mark.parametrize("algo", ALGOS, ids=lambda a: a.__name__)
+def test_a_checkpoint_from_before_checksums_loads_with_a_notice(algo, tmp):
+    model = algo("Pendulum-v1", seed=0, **SMALL)
+    model.learn(120)
+    model.save(tmp / "new.safetensors")
+    new = (tmp / "new.safetensors").read_bytes()
+
+    def as_v1(header):  # what gac wrote before checksums
+        del header["__metadata__"]["gac.checksum"]
+        header["__metadata__"]["format"] = "gac-checkpoint-v1"
+
+    (tmp / "old.safetensors").write_bytes(rewrite_header(new, as_v1))
+    with pytest.warns(UserWarning, match=r"old\.safetensors has no checksum.*loaded unchecked"):
+        old = algo.load(tmp / "old.safetensors")
+    np.testing.assert_array_equal(old.predict(np.ones(3)), model.predict(np.ones(3)))
+    # A current file whose checksum was removed is damage, not an old file.
+    (tmp / "stripped.safetensors").write_bytes(
+        rewrite_header(new, lambda h: h["__metadata__"].pop("gac.checksum")))
+    with pytest.raises(ValueError, match="without its checksum"):
+        algo.load(tmp / "stripped.safetensors")

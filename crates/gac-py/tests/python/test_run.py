@@ -122,3 +122,39 @@ def test_checkpoints_cross_between_the_example_binary_and_gac_run(tmp_path):
     gac.run(steps=230, out=tmp_path / "b", **flags)
     subprocess.run([str(binary), "--resume", "--steps=500", f"--out={tmp_path / 'b'}"], check=True)
     same_state(tmp_path / "straight", tmp_path / "b", 3)
+
+
+def test_tensorboard_event_files_hold_the_progress_logs_values(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = dict(env="Pendulum-v1", algo="td3", seed=1, warmup=100, eval_every=200, eval_episodes=1, threads=1)
+    out = tmp_path / "tb"
+    gac.run(steps=400, out=out, **run)
+    gac.run(steps=800, out=out, resume=True, threads=1)  # a second event file, from step 400
+    assert len(list((out / "tensorboard").glob("events.out.tfevents.*"))) == 2
+    acc = EventAccumulator(str(out / "tensorboard"), size_guidance={"scalars": 0})
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"charts/episodic_return", "charts/episodic_length", "charts/SPS", "eval/mean_return",
+            "losses/critic_loss", "losses/actor_loss"} <= tags, tags
+
+    with open(out / "progress.csv") as f:
+        log = list(csv.DictReader(f))
+    evals = [(int(r["step"]), float(r["eval_return"])) for r in log if r["eval_return"]]
+    episodes = [(int(r["step"]), float(r["episode_return"]), int(r["episode_length"])) for r in log if r["episode"]]
+    critic = [(int(r["step"]), float(r["critic_loss"])) for r in log if r["episode"] and r["critic_loss"]]
+
+    def scalars(tag):
+        return [(e.step, e.value) for e in acc.Scalars(tag)]
+
+    assert [s for s, _ in scalars("eval/mean_return")] == [s for s, _ in evals] == [200, 400, 600, 800]
+    np.testing.assert_allclose([v for _, v in scalars("eval/mean_return")], [v for _, v in evals], rtol=1e-6)
+    assert [s for s, _ in scalars("charts/episodic_return")] == [s for s, _, _ in episodes]
+    np.testing.assert_allclose([v for _, v in scalars("charts/episodic_return")], [r for _, r, _ in episodes], rtol=1e-6)
+    assert [v for _, v in scalars("charts/episodic_length")] == [n for _, _, n in episodes]
+    assert [s for s, _ in scalars("losses/critic_loss")] == [s for s, _ in critic] and critic
+    np.testing.assert_allclose([v for _, v in scalars("losses/critic_loss")], [v for _, v in critic], rtol=1e-6)
+
+    # Off when asked.
+    gac.run(steps=200, out=tmp_path / "off", tensorboard=False, **run)
+    assert not (tmp_path / "off" / "tensorboard").exists()
