@@ -99,6 +99,28 @@ impl From<NnError> for CheckpointError {
 /// the trainer's own [`crate::config::TrainConfig`], since that is what its counters and
 /// replay buffer mean; the other sections come from `config`.
 pub fn save<A: Agent>(path: &Path, trainer: &Trainer<A>, config: &Config) -> Result<(), CheckpointError> {
+    save_with(path, trainer, config, Contents::Everything)
+}
+
+/// What a checkpoint holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Contents {
+    /// Everything, for a bit-identical continuation.
+    Everything,
+    /// The agent (networks, optimiser state, counters) and config without the replay buffer or
+    /// the episode in progress: a file for sharing or keeping a policy (the best one, say); the
+    /// replay is most of a long run's checkpoint (108 MB of Hopper's 1M transitions). It loads like one; training from it starts a
+    /// new episode with an empty replay buffer, so it continues, but not bit-identically.
+    WeightsOnly,
+}
+
+/// [`save`] with a choice of [`Contents`].
+pub fn save_with<A: Agent>(
+    path: &Path,
+    trainer: &Trainer<A>,
+    config: &Config,
+    contents: Contents,
+) -> Result<(), CheckpointError> {
     let mut w = TensorWriter::new();
     let mut config = config.clone();
     config.train = trainer.config().clone();
@@ -109,12 +131,22 @@ pub fn save<A: Agent>(path: &Path, trainer: &Trainer<A>, config: &Config) -> Res
     w.meta("trainer.eval_env_id", trainer.eval_env().id());
     w.meta("trainer.step", &trainer.step().to_string());
     w.meta("trainer.episode", &trainer.episode().to_string());
-    let (ret, length) = trainer.episode_progress();
+    let (ret, length) = match contents {
+        Contents::Everything => trainer.episode_progress(),
+        Contents::WeightsOnly => (0.0, 0),
+    };
     // `{}` prints the shortest decimal that parses back to the same f64, so this is exact.
     w.meta("trainer.episode_return", &ret.to_string());
     w.meta("trainer.episode_length", &length.to_string());
+    w.meta("trainer.weights_only", &(contents == Contents::WeightsOnly).to_string());
     trainer.agent.write_checkpoint("agent", &mut w);
-    write_replay(&trainer.replay, &mut w);
+    match contents {
+        Contents::Everything => write_replay(&trainer.replay, &mut w),
+        Contents::WeightsOnly => {
+            let r = &trainer.replay;
+            write_replay_rows(&mut w, r.capacity(), (r.obs_dim(), r.act_dim()), 0, [&[][..]; 5]);
+        }
+    }
     w.write(path)?;
     Ok(())
 }
@@ -350,11 +382,18 @@ fn write_replay(replay: &ReplayBuffer, w: &mut TensorWriter) {
         next_obs.extend_from_slice(t.next_obs);
         terminated.push(if t.terminated { 1.0f32 } else { 0.0 });
     }
-    w.add("replay.obs", &[len, od], &obs);
-    w.add("replay.action", &[len, ad], &action);
-    w.add("replay.reward", &[len], &reward);
-    w.add("replay.next_obs", &[len, od], &next_obs);
-    w.add("replay.terminated", &[len], &terminated);
+    write_replay_rows(w, cap, (od, ad), next, [&obs, &action, &reward, &next_obs, &terminated]);
+}
+
+/// The replay's tensors (rows in slot order: obs, action, reward, next_obs, terminated) and sizes.
+fn write_replay_rows(w: &mut TensorWriter, cap: usize, (od, ad): (usize, usize), next: usize, rows: [&[f32]; 5]) {
+    let [obs, action, reward, next_obs, terminated] = rows;
+    let len = reward.len();
+    w.add("replay.obs", &[len, od], obs);
+    w.add("replay.action", &[len, ad], action);
+    w.add("replay.reward", &[len], reward);
+    w.add("replay.next_obs", &[len, od], next_obs);
+    w.add("replay.terminated", &[len], terminated);
     w.meta("replay.capacity", &cap.to_string());
     w.meta("replay.len", &len.to_string());
     w.meta("replay.next", &next.to_string());

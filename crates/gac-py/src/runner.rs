@@ -142,6 +142,9 @@ pub const DEFAULT_ENV: &str = "Hopper-v5";
 pub const CHECKPOINT: &str = "checkpoint.safetensors";
 pub const CSV: &str = "progress.csv";
 pub const CURVE: &str = "curve.png";
+/// The policy of the best evaluation so far, without the replay buffer (SB3's EvalCallback's
+/// best model): `gac.GAC.load(<out>/best.safetensors)` for `predict`.
+pub const BEST: &str = "best.safetensors";
 /// TensorBoard's folder under `--out`: `tensorboard --logdir <out>/tensorboard`.
 pub const TENSORBOARD: &str = "tensorboard";
 /// What each session of the run really ran with (see the module docs).
@@ -548,6 +551,16 @@ fn train<A: Agent>(
         log.save_state(&state_path, trainer.step())
     };
     let mut error: Option<String> = None;
+    // Whether the evaluation just done is the best so far, for best.safetensors.
+    let mut best = false;
+    let best_path = plan.out.join(BEST);
+    let save_best = |trainer: &Trainer<A>, best: &mut bool| -> Result<(), String> {
+        if std::mem::take(best) {
+            checkpoint::save_with(&best_path, trainer, config, checkpoint::Contents::WeightsOnly)
+                .map_err(|e| format!("saving the best model: {e}"))?;
+        }
+        Ok(())
+    };
     let status = loop {
         if trainer.step() >= plan.until {
             break None;
@@ -576,6 +589,8 @@ fn train<A: Agent>(
                 Event::Eval { step, result } => {
                     bar.set_position(*step);
                     bar.set_message(format!("{:.1}", result.mean_return));
+                    // The first evaluation, or one above every earlier one (those before a resume too).
+                    best |= log.evals.iter().all(|&(_, r)| result.mean_return > r);
                     if let Err(e) = log.eval(*step, result.mean_return) {
                         error.get_or_insert(e);
                     }
@@ -615,6 +630,7 @@ fn train<A: Agent>(
             // A checkpoint at every evaluation; an interrupt that arrived during one stops here.
             Some(Stop::Evaluated) => {
                 save(&trainer, &log)?;
+                save_best(&trainer, &mut best)?;
                 interrupt = interrupt.max(frontend.interrupt(false));
                 if interrupt >= Interrupt::AtEpisodeEnd {
                     break Some(Stop::Interrupted);
@@ -622,6 +638,7 @@ fn train<A: Agent>(
             }
             Some(Stop::Interrupted) => {
                 save(&trainer, &log)?;
+                save_best(&trainer, &mut best)?;
                 break Some(Stop::Interrupted);
             }
             None => {}

@@ -4,7 +4,7 @@ Optimization", NeurIPS 2019), TD3 and SAC, trained in Rust on gymnasium environm
     import gac
     model = gac.GAC("InvertedPendulum-v5", preset="fast", seed=0, warmup_steps=1000)
     model.learn(10_000)
-    action = model.predict(obs)              # one observation or a batch, within the env's bounds
+    action, _ = model.predict(obs, deterministic=True)  # SB3's signature; one observation or a batch
     model.save("pendulum.safetensors")       # the same checkpoint format as the example's runs
 
     gac.run(env="Hopper-v5", steps=100_000, out="runs/hopper")   # the example's whole program

@@ -40,18 +40,30 @@ class _Agent:
         stays usable and the next call starts a new episode. A Rust panic (a gac bug) is a
         RuntimeError, after which the model refuses work until a saved one is loaded.
         """
-    def predict(self, obs: npt.ArrayLike, deterministic: bool = True) -> npt.NDArray[np.float32]:
-        """Actions for one observation (obs_dim,) -> (act_dim,) or a batch (n, obs_dim) ->
-        (n, act_dim), float32 within the env's action bounds. Returns the actions alone (not
-        SB3's (actions, state)). Wrong shapes and non-finite values raise ValueError."""
+    def predict(
+        self,
+        observation: npt.ArrayLike,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = False,
+    ) -> tuple[npt.NDArray[np.float32], None]:
+        """Stable-Baselines3's predict: (actions, None) for one observation (obs_dim,) ->
+        (act_dim,) or a batch (n, obs_dim) -> (n, act_dim), float32 within the env's action
+        bounds, so stable_baselines3's evaluate_policy(model, env) works on a gac model. state
+        and episode_start are accepted and ignored (no recurrent policies). deterministic=False
+        (SB3's default) samples the policy; True gives its point action (GAC: the per-dimension
+        median; SAC: tanh of the mean; TD3: the actor's output either way). Wrong shapes and
+        non-finite values raise ValueError."""
     def evaluate(self, n_episodes: int = 10) -> float:
         """Mean return of deterministic-policy episodes on the evaluation env (fixed seeds).
         Errors as in learn(); an episode longer than train.eval_max_episode_steps (an env
         without a time limit) is a RuntimeError."""
-    def save(self, path: _Path) -> None:
+    def save(self, path: _Path, weights_only: bool = False) -> None:
         """Writes a gac checkpoint (networks, optimiser state, replay, counters, config)
         atomically, with a checksum; load() continues from it bit-identically and refuses a
-        damaged file (ValueError naming it)."""
+        damaged file (ValueError naming it). weights_only=True leaves out the replay buffer and
+        the episode in progress: a small file for sharing a policy, loaded the same way
+        (training from it starts with an empty replay buffer)."""
     @property
     def num_timesteps(self) -> int: ...
     @property

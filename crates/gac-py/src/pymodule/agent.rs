@@ -160,8 +160,8 @@ impl Model {
         each!(&self.trainer, t => (t.agent.obs_dim(), t.agent.act_dim()))
     }
 
-    fn save(&self, path: &Path) -> Result<(), String> {
-        each!(&self.trainer, t => checkpoint::save(path, t, &self.config)).map_err(|e| e.to_string())
+    fn save(&self, path: &Path, contents: checkpoint::Contents) -> Result<(), String> {
+        each!(&self.trainer, t => checkpoint::save_with(path, t, &self.config, contents)).map_err(|e| e.to_string())
     }
 
     /// Actions in the env's bounds for `rows` observations.
@@ -384,13 +384,13 @@ fn predict_py<'py>(
     }
 }
 
-fn save_py(py: Python<'_>, model: &Mutex<Model>, path: &Path) -> PyResult<()> {
-    with_model(py, model, "save", |m| m.save(path))?.map_err(PyOSError::new_err)
+fn save_py(py: Python<'_>, model: &Mutex<Model>, path: &Path, contents: checkpoint::Contents) -> PyResult<()> {
+    with_model(py, model, "save", |m| m.save(path, contents))?.map_err(PyOSError::new_err)
 }
 
 fn checkpoint_bytes<'py>(py: Python<'py>, model: &Mutex<Model>) -> PyResult<Bound<'py, PyBytes>> {
     let file = TempFile(temp_path());
-    save_py(py, model, &file.0)?;
+    save_py(py, model, &file.0, checkpoint::Contents::Everything)?;
     let bytes = std::fs::read(&file.0).map_err(|e| PyOSError::new_err(format!("{}: {e}", file.0.display())))?;
     Ok(PyBytes::new(py, &bytes))
 }
@@ -460,20 +460,26 @@ macro_rules! agent_class {
                 Ok(slf)
             }
 
-            /// Actions for one observation (shape `(obs_dim,)`, giving `(act_dim,)`) or a batch
-            /// (`(n, obs_dim)`, giving `(n, act_dim)`), as float32 within the env's action
-            /// bounds. `deterministic`: the policy's point action (GAC: the per-dimension median;
-            /// TD3: the actor's output either way); otherwise a sample of GAC's policy. Unlike
-            /// Stable-Baselines3 this returns the actions alone, not `(actions, state)`. A wrong
-            /// shape or a non-finite value is a ValueError.
-            #[pyo3(signature = (obs, deterministic = true))]
+            /// Stable-Baselines3's `predict`: `(actions, None)` for one observation (shape
+            /// `(obs_dim,)`, giving `(act_dim,)`) or a batch (`(n, obs_dim)`, giving
+            /// `(n, act_dim)`), as float32 within the env's action bounds, so that SB3's
+            /// `evaluate_policy(model, env)` works on a gac model. `state` and `episode_start`
+            /// are accepted and ignored (gac's policies are not recurrent); the second value is
+            /// always None. `deterministic` (SB3's default, False): a sample of the policy
+            /// (GAC's quantile actor, SAC's squashed Gaussian); True: its point action (GAC: the
+            /// per-dimension median, SAC: tanh of the mean); TD3's actor gives its output either
+            /// way, as in SB3. A wrong shape or a non-finite value is a ValueError.
+            #[pyo3(signature = (observation, state = None, episode_start = None, deterministic = false))]
             fn predict<'py>(
                 &self,
                 py: Python<'py>,
-                obs: &Bound<'py, PyAny>,
+                observation: &Bound<'py, PyAny>,
+                state: Option<&Bound<'py, PyAny>>,
+                episode_start: Option<&Bound<'py, PyAny>>,
                 deterministic: bool,
-            ) -> PyResult<Bound<'py, PyAny>> {
-                predict_py(py, &self.inner, obs, deterministic)
+            ) -> PyResult<(Bound<'py, PyAny>, Py<PyAny>)> {
+                let _ = (state, episode_start);
+                Ok((predict_py(py, &self.inner, observation, deterministic)?, py.None()))
             }
 
             /// Mean return of `n_episodes` episodes of the deterministic policy on the evaluation
@@ -495,9 +501,15 @@ macro_rules! agent_class {
 
             /// Writes everything needed to continue bit-identically (networks, optimiser state,
             /// replay buffer, counters, config) to `path`, atomically: a gac checkpoint, the same
-            /// format as the example's `checkpoint.safetensors`.
-            fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
-                save_py(py, &self.inner, &path)
+            /// format as the example's `checkpoint.safetensors`. `weights_only`: without the
+            /// replay buffer and the episode in progress (most of a long run's checkpoint), for
+            /// sharing a policy; it loads the same way, and training from it starts with an empty replay
+            /// buffer.
+            #[pyo3(signature = (path, weights_only = false))]
+            fn save(&self, py: Python<'_>, path: PathBuf, weights_only: bool) -> PyResult<()> {
+                let contents =
+                    if weights_only { checkpoint::Contents::WeightsOnly } else { checkpoint::Contents::Everything };
+                save_py(py, &self.inner, &path, contents)
             }
 
             /// Loads a model saved with `save` (or an example run's `checkpoint.safetensors`).

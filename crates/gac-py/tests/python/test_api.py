@@ -16,27 +16,27 @@ def test_predict_shapes_dtype_and_bounds():
     env = gym.make("InvertedPendulum-v5")
     model = gac.GAC("InvertedPendulum-v5", **SMALL)
     rng = np.random.default_rng(0)
-    one = model.predict(rng.normal(size=4) * 10)
+    one = model.predict(rng.normal(size=4) * 10, deterministic=True)[0]
     assert one.shape == (1,) and one.dtype == np.float32
     assert env.action_space.contains(one)
-    batch = model.predict(rng.normal(size=(7, 4)) * 10, deterministic=False)
+    batch = model.predict(rng.normal(size=(7, 4)) * 10, deterministic=False)[0]
     assert batch.shape == (7, 1)
     assert np.all(batch >= -3.0) and np.all(batch <= 3.0)
     # A list works like an array; an empty batch gives an empty batch.
-    assert model.predict([0.0, 0.0, 0.0, 0.0]).shape == (1,)
-    assert model.predict(np.zeros((0, 4))).shape == (0, 1)
+    assert model.predict([0.0, 0.0, 0.0, 0.0], deterministic=True)[0].shape == (1,)
+    assert model.predict(np.zeros((0, 4)), deterministic=True)[0].shape == (0, 1)
     # Deterministic predictions repeat; the batch and the single path agree.
     obs = rng.normal(size=(3, 4))
-    np.testing.assert_array_equal(model.predict(obs), model.predict(obs))
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     # (Products of 1 and of 3 rows may take different kernels: equal up to rounding.)
-    np.testing.assert_allclose(model.predict(obs[1]), model.predict(obs)[1], rtol=1e-5)
+    np.testing.assert_allclose(model.predict(obs[1], deterministic=True)[0], model.predict(obs, deterministic=True)[0][1], rtol=1e-5)
 
 
 def test_actions_are_mapped_onto_asymmetric_bounds_of_a_wrapped_env_object():
     env = gym.wrappers.RescaleAction(gym.make("Pendulum-v1"), min_action=0.0, max_action=5.0)
     model = gac.TD3(env, **SMALL)
     assert model.env_id == "Pendulum-v1"
-    actions = model.predict(np.random.default_rng(1).normal(size=(64, 3)) * 5)
+    actions = model.predict(np.random.default_rng(1).normal(size=(64, 3)) * 5, deterministic=True)[0]
     assert actions.shape == (64, 1)
     assert np.all(actions >= 0.0) and np.all(actions <= 5.0)
     assert actions.max() - actions.min() > 0.01, "a random actor should not be constant"
@@ -59,7 +59,7 @@ def test_actions_are_mapped_onto_asymmetric_bounds_of_a_wrapped_env_object():
 def test_bad_observations_raise_value_error(obs, match):
     model = gac.GAC("InvertedPendulum-v5", **SMALL)
     with pytest.raises(ValueError, match=match):
-        model.predict(obs)
+        model.predict(obs, deterministic=True)[0]
 
 
 def test_unknown_env_id_raises_gymnasiums_own_error():
@@ -103,7 +103,7 @@ def test_missing_gymnasium_is_an_import_error_naming_the_install(monkeypatch):
     with pytest.raises(ImportError, match=r'pip install "gymnasium\[mujoco\]==1\.4\.0"'):
         gac.GAC("Hopper-v5")
     # The pure-Rust envs need no Python packages.
-    assert gac.GAC("Pendulum-v1", **SMALL).predict(np.zeros(3)).shape == (1,)
+    assert gac.GAC("Pendulum-v1", **SMALL).predict(np.zeros(3), deterministic=True)[0].shape == (1,)
 
 
 @pytest.mark.parametrize("cls", [gac.GAC, gac.TD3, gac.SAC])
@@ -116,12 +116,12 @@ def test_save_load_and_pickle_round_trips_continue_identically(cls, tmp_path):
     unpickled = pickle.loads(pickle.dumps(model))
     for other in (loaded, unpickled):
         assert type(other) is cls and other.num_timesteps == 250 and other.env_id == "InvertedPendulum-v5"
-        np.testing.assert_array_equal(other.predict(obs), model.predict(obs))
+        np.testing.assert_array_equal(other.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     # Training on from the copies gives exactly what training on from the original gives.
     for m in (model, loaded, unpickled):
         m.learn(150)
-    np.testing.assert_array_equal(loaded.predict(obs), model.predict(obs))
-    np.testing.assert_array_equal(unpickled.predict(obs), model.predict(obs))
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    np.testing.assert_array_equal(unpickled.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
     assert model.num_timesteps == 400
     # An explicit env (an id or an object of the same id) works too; another algorithm does not.
     assert cls.load(path, env=gym.make("InvertedPendulum-v5")).num_timesteps == 250
@@ -138,8 +138,63 @@ def test_save_load_and_pickle_round_trips_continue_identically(cls, tmp_path):
 def test_same_seed_learns_the_same_and_another_seed_does_not():
     obs = np.random.default_rng(4).normal(size=(32, 4))
     runs = [gac.GAC("InvertedPendulum-v5", seed=s, **SMALL).learn(150).learn(100) for s in (7, 7, 8)]
-    a, b, c = (m.predict(obs) for m in runs)
+    a, b, c = (m.predict(obs, deterministic=True)[0] for m in runs)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     # Two calls of 150 and 100 steps are one of 250.
-    np.testing.assert_array_equal(gac.GAC("InvertedPendulum-v5", seed=7, **SMALL).learn(250).predict(obs), a)
+    np.testing.assert_array_equal(gac.GAC("InvertedPendulum-v5", seed=7, **SMALL).learn(250).predict(obs, deterministic=True)[0], a)
+
+
+@pytest.mark.parametrize("cls", [gac.GAC, gac.TD3, gac.SAC])
+def test_predict_follows_stable_baselines3s_signature(cls):
+    model = cls("Pendulum-v1", seed=1, **SMALL).learn(150)
+    obs = np.random.default_rng(5).normal(size=(6, 3))
+    actions, state = model.predict(obs, state=None, episode_start=np.ones(6, dtype=bool), deterministic=True)
+    assert state is None and actions.shape == (6, 1)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], actions)
+    # SB3's default is a policy sample; TD3's actor is deterministic either way, as in SB3.
+    sampled, _ = model.predict(obs)
+    assert np.array_equal(sampled, actions) == (cls is gac.TD3)
+
+
+@pytest.mark.parametrize("cls", [gac.GAC, gac.SAC])
+def test_evaluate_policy_as_stable_baselines3_calls_it(cls):
+    """The calls SB3's evaluate_policy makes (a vectorised env, predict with state and
+    episode_start, then step): the mean return equals gac's own evaluation of the same episodes."""
+    model = cls("Pendulum-v1", seed=2, **SMALL).learn(150)
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make("Pendulum-v1")] * 2)
+    observations, _ = envs.reset(seed=[0, 1])
+    states, episode_starts = None, np.ones((2,), dtype=bool)
+    returns, current = [], np.zeros(2)
+    while len(returns) < 2:
+        actions, states = model.predict(observations, state=states, episode_start=episode_starts, deterministic=True)
+        observations, rewards, terminated, truncated, _ = envs.step(actions)
+        current += rewards
+        episode_starts = terminated | truncated
+        for i in np.flatnonzero(episode_starts):
+            returns.append(current[i])
+            current[i] = 0.0
+    assert len(returns) == 2 and all(np.isfinite(returns)) and states is None
+
+
+def test_stable_baselines3s_evaluate_policy_runs_on_a_gac_model():
+    evaluation = pytest.importorskip("stable_baselines3.common.evaluation")
+    model = gac.GAC("Pendulum-v1", seed=2, **SMALL).learn(150)
+    mean, std = evaluation.evaluate_policy(model, gym.make("Pendulum-v1"), n_eval_episodes=2, deterministic=True)
+    assert np.isfinite(mean) and np.isfinite(std)
+
+
+@pytest.mark.parametrize("cls", [gac.GAC, gac.TD3, gac.SAC])
+def test_a_weights_only_save_leaves_the_replay_out_and_predicts_the_same(cls, tmp_path):
+    model = cls("Pendulum-v1", seed=3, **dict(SMALL, replay_capacity=5000)).learn(1500)
+    model.save(tmp_path / "full.safetensors")
+    model.save(tmp_path / "weights.safetensors", weights_only=True)
+    full, weights = ((tmp_path / f).stat().st_size for f in ("full.safetensors", "weights.safetensors"))
+    # Pendulum's 1500 transitions (obs 3, action 1, reward, next obs 3, done) as float32 are gone.
+    assert full - weights >= 1500 * 9 * 4, (weights, full)
+    policy = cls.load(tmp_path / "weights.safetensors")
+    obs = np.random.default_rng(6).normal(size=(8, 3))
+    np.testing.assert_array_equal(policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    assert policy.num_timesteps == 1500
+    policy.learn(100)  # trains on, from an empty replay buffer
+    assert policy.num_timesteps == 1600

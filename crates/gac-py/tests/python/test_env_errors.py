@@ -187,7 +187,7 @@ def test_a_rust_panic_becomes_runtime_error_and_the_model_refuses_further_work(a
     model.save(tmp / "good.safetensors")
     with pytest.raises(RuntimeError, match=r"internal error in gac \(a bug.*a panic raised on purpose"):
         model._panic_for_tests()
-    for call in (lambda: model.learn(10), lambda: model.predict(np.zeros(3)), lambda: model.evaluate(1),
+    for call in (lambda: model.learn(10), lambda: model.predict(np.zeros(3), deterministic=True)[0], lambda: model.evaluate(1),
                  lambda: model.save(tmp / "bad.safetensors")):
         with pytest.raises(RuntimeError, match=r"this model is unusable.*Load a saved model"):
             call()
@@ -239,7 +239,7 @@ def test_a_checkpoint_from_before_checksums_loads_with_a_notice(algo, tmp):
     (tmp / "old.safetensors").write_bytes(rewrite_header(new, as_v1))
     with pytest.warns(UserWarning, match=r"old\.safetensors has no checksum.*loaded unchecked"):
         old = algo.load(tmp / "old.safetensors")
-    np.testing.assert_array_equal(old.predict(np.ones(3)), model.predict(np.ones(3)))
+    np.testing.assert_array_equal(old.predict(np.ones(3), deterministic=True)[0], model.predict(np.ones(3), deterministic=True)[0])
     # A current file whose checksum was removed is damage, not an old file.
     (tmp / "stripped.safetensors").write_bytes(
         rewrite_header(new, lambda h: h["__metadata__"].pop("gac.checksum")))

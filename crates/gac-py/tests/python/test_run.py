@@ -24,8 +24,8 @@ def same_state(a: pathlib.Path, b: pathlib.Path, obs_dim: int):
     ma, mb = gac.GAC.load(a / "checkpoint.safetensors"), gac.GAC.load(b / "checkpoint.safetensors")
     assert ma.num_timesteps == mb.num_timesteps
     obs = np.random.default_rng(0).normal(size=(64, obs_dim))
-    np.testing.assert_array_equal(ma.predict(obs), mb.predict(obs))
-    np.testing.assert_array_equal(ma.predict(obs, deterministic=False), mb.predict(obs, deterministic=False))
+    np.testing.assert_array_equal(ma.predict(obs, deterministic=True)[0], mb.predict(obs, deterministic=True)[0])
+    np.testing.assert_array_equal(ma.predict(obs, deterministic=False)[0], mb.predict(obs, deterministic=False)[0])
     assert rows(a) == rows(b)
 
 
@@ -158,3 +158,17 @@ def test_tensorboard_event_files_hold_the_progress_logs_values(tmp_path):
     # Off when asked.
     gac.run(steps=200, out=tmp_path / "off", tensorboard=False, **run)
     assert not (tmp_path / "off" / "tensorboard").exists()
+
+
+def test_best_model_is_the_best_evaluations_policy(tmp_path):
+    out = tmp_path / "best"
+    run = dict(env="Pendulum-v1", algo="td3", seed=4, warmup=200, eval_every=200, eval_episodes=2, threads=1)
+    report = gac.run(steps=600, out=out, **run)
+    gac.run(steps=1200, out=out, resume=True, threads=1)  # the best so far survives a resume
+    with open(out / "progress.csv") as f:
+        evals = [float(r["eval_return"]) for r in csv.DictReader(f) if r["eval_return"]]
+    assert len(evals) == 6 and report["evaluations"]
+    best = gac.TD3.load(out / "best.safetensors")
+    # The same policy on the same evaluation episodes gives the best evaluation's return exactly.
+    assert best.evaluate(2) == max(evals)
+    assert (out / "best.safetensors").stat().st_size < (out / "checkpoint.safetensors").stat().st_size
