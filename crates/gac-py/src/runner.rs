@@ -298,8 +298,8 @@ fn plan(args: &Args) -> Result<Plan, String> {
         if let Some(p) = args.precision.filter(|&p| p != config.train.precision) {
             return mismatch("--precision", p.to_string(), format!("precision {}", config.train.precision));
         }
-        // Threads change how fast, not what: products split into fixed blocks. (A different
-        // count may still change float rounding of threaded products; keep it for exactness.)
+        // Threads change how fast, not what: products and the sampler split into fixed blocks,
+        // so the numbers do not depend on the count (the tests check 1 against 2 threads).
         if let Some(n) = args.threads {
             config.train.threads = n;
         }
