@@ -1,0 +1,2 @@
+commit=59a39756a5
+binary=/work/grid/runs/bin/hopper-59a39756a5
