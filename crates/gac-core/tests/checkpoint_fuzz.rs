@@ -82,8 +82,8 @@ fn checkpoint_and_loader<A: Agent>(
     (original, load)
 }
 
-/// Two checkpoints hold the same content: the same tensors, bytes and metadata (a header's key
-/// order varies between saves of one state, since safetensors writes metadata from a hash map).
+/// Two checkpoints hold the same content: the same tensors, bytes and metadata, whatever the
+/// header's layout (a mutation may change its whitespace or key order without changing it).
 fn same_content(a: &[u8], b: &[u8]) -> bool {
     split(a) == split(b)
 }

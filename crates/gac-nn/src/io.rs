@@ -85,9 +85,10 @@ fn checksum(metadata: &Metadata, data: &[u8]) -> String {
     format!("crc32:{:08x}", h.finalize())
 }
 
-/// A safetensors file's bytes with its checksum recomputed, for a file edited on purpose (by
-/// hand or by a tool that keeps the metadata but not the checksum); anything else about the file
-/// is left as it is. Bytes that are not a readable safetensors file are an error.
+/// A safetensors file's bytes with its checksum recomputed: how [`TensorWriter::to_bytes`] signs
+/// what it serialised, and the way to accept a file edited on purpose (by hand or by a tool that
+/// keeps the metadata but not the checksum). The header is written again with sorted keys; the
+/// tensors and the data are left as they are. Bytes that are not a readable safetensors file are an error.
 pub fn reseal(bytes: &[u8]) -> Result<Vec<u8>, NnError> {
     let invalid = |e: String| NnError::Invalid(format!("resealing: {e}"));
     let (header_len, parsed) = SafeTensors::read_metadata(bytes).map_err(|e| invalid(e.to_string()))?;
@@ -171,30 +172,22 @@ impl TensorWriter {
 
     /// The file's bytes, with its checksum ([`CHECKSUM_KEY`]) in the metadata.
     pub fn to_bytes(&self) -> Result<Vec<u8>, NnError> {
-        let views = || {
-            self.tensors
-                .iter()
-                .map(|(name, (dtype, shape, bytes))| {
-                    TensorView::new(*dtype, shape.clone(), bytes)
-                        .map(|v| (name.clone(), v))
-                        .map_err(|e| NnError::Invalid(format!("tensor {name}: {e}")))
-                })
-                .collect::<Result<Vec<_>, _>>()
-        };
-        let serialize = |meta: HashMap<String, String>| {
-            safetensors::serialize(views()?, Some(meta))
-                .map_err(|e| NnError::Invalid(format!("serialising tensors: {e}")))
-        };
+        let views = self
+            .tensors
+            .iter()
+            .map(|(name, (dtype, shape, bytes))| {
+                TensorView::new(*dtype, shape.clone(), bytes)
+                    .map(|v| (name.clone(), v))
+                    .map_err(|e| NnError::Invalid(format!("tensor {name}: {e}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         let mut meta = self.metadata.clone();
         meta.remove(CHECKSUM_KEY);
-        // The data's layout does not depend on the metadata, so the checksum of a first
-        // serialisation is the checksum of the final one.
-        let unsigned = serialize(meta.clone())?;
-        let (header_len, parsed) = SafeTensors::read_metadata(&unsigned)
-            .map_err(|e| NnError::Invalid(format!("reading back the serialised header: {e}")))?;
-        meta.insert(CHECKSUM_KEY.to_string(), checksum(&parsed, &unsigned[8 + header_len..]));
-        drop(unsigned);
-        serialize(meta)
+        let unsigned = safetensors::serialize(views, Some(meta))
+            .map_err(|e| NnError::Invalid(format!("serialising tensors: {e}")))?;
+        // The checksum goes into the header of what was just serialised; the data is not
+        // serialised a second time.
+        reseal(&unsigned)
     }
 
     /// Writes the file atomically (see [`atomic_write`]).
