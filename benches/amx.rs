@@ -166,7 +166,7 @@ fn main() {
     let rounds = env_f64("GAC_AMX_ROUNDS", 9.0) as usize;
     let min_time = env_f64("GAC_AMX_MIN_TIME", 0.1);
     let which = std::env::var("GAC_AMX_SHAPES").unwrap_or_else(|_| "all".into());
-    let status = gac::nn::amx::status();
+    let status = gac::nn::kernel::amx::status();
     println!("AMX: {status:?}; {rounds} rounds, {min_time} s per round and case; parallel threshold 0\n");
     assert!(status.is_ok(), "this bench needs AMX");
     kernel::set_parallel_threshold(0);
@@ -211,13 +211,13 @@ fn main() {
         let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
         let av = if sh.ta { MatRef::row_major(&a, k, m).t() } else { MatRef::row_major(&a, m, k) };
         let bv = if sh.tb { MatRef::row_major(&b, n, k).t() } else { MatRef::row_major(&b, k, n) };
-        let mut pre = gac::nn::amx::Prepacked::new(av, bv);
+        let mut pre = gac::nn::kernel::amx::Prepacked::new(av, bv);
         let c = std::cell::RefCell::new(vec![0.0f32; m * n]);
         let f32_case = |backend: Backend, threads: usize| {
             let c = &c;
             Box::new(move || {
                 kernel::set_backend(backend);
-                kernel::with_threads(threads, || {
+                gac_nn::par::with_threads(threads, || {
                     kernel::matmul(MatMut::row_major(&mut c.borrow_mut(), m, n), av, bv, false)
                 });
                 black_box(&c);
@@ -226,7 +226,7 @@ fn main() {
         let bf16_case = |threads: usize| {
             let c = &c;
             Box::new(move || {
-                kernel::with_threads(threads, || {
+                gac_nn::par::with_threads(threads, || {
                     assert!(kernel::matmul_bf16(MatMut::row_major(&mut c.borrow_mut(), m, n), av, bv, false))
                 });
                 black_box(&c);
@@ -259,8 +259,10 @@ fn main() {
         // `GAC_AMX_KC=a,b,...`: the tile loop alone with those chunk sizes, interleaved.
         if let Ok(list) = std::env::var("GAC_AMX_KC") {
             let kcs: Vec<usize> = list.split(',').map(|x| x.trim().parse().expect("GAC_AMX_KC: numbers")).collect();
-            let cells: Vec<_> =
-                kcs.iter().map(|&kc| std::cell::RefCell::new(gac::nn::amx::Prepacked::with_kc(av, bv, kc))).collect();
+            let cells: Vec<_> = kcs
+                .iter()
+                .map(|&kc| std::cell::RefCell::new(gac::nn::kernel::amx::Prepacked::with_kc(av, bv, kc)))
+                .collect();
             for threads in [1, 2] {
                 let mut fs: Vec<Box<dyn FnMut() + '_>> = cells
                     .iter()
@@ -330,9 +332,9 @@ fn main() {
 /// The case with 2-part products split by rayon's fork-join instead of the AMX helper thread.
 fn on_rayon<'a>(mut f: Box<dyn FnMut() + 'a>) -> Box<dyn FnMut() + 'a> {
     Box::new(move || {
-        gac::nn::amx::USE_HELPER.store(false, std::sync::atomic::Ordering::Relaxed);
+        gac::nn::par::USE_HELPER.store(false, std::sync::atomic::Ordering::Relaxed);
         f();
-        gac::nn::amx::USE_HELPER.store(true, std::sync::atomic::Ordering::Relaxed);
+        gac::nn::par::USE_HELPER.store(true, std::sync::atomic::Ordering::Relaxed);
     })
 }
 
@@ -347,10 +349,11 @@ fn probe_peak(rounds: usize) {
         [(0, false, false), (16384, false, true), (262144, false, false), (262144, false, true), (262144, true, true)];
     for round in 0..rounds {
         for (bytes, store, random) in cases {
-            let one = gac::nn::amx::amx_peak(iters, bytes, store, random);
+            let one = gac::nn::kernel::amx::amx_peak(iters, bytes, store, random);
             let two: Vec<f64> = std::thread::scope(|sc| {
-                let hs: Vec<_> =
-                    (0..2).map(|_| sc.spawn(move || gac::nn::amx::amx_peak(iters, bytes, store, random))).collect();
+                let hs: Vec<_> = (0..2)
+                    .map(|_| sc.spawn(move || gac::nn::kernel::amx::amx_peak(iters, bytes, store, random)))
+                    .collect();
                 hs.into_iter().map(|h| h.join().expect("probe thread")).collect()
             });
             println!(
@@ -365,12 +368,12 @@ fn probe_peak(rounds: usize) {
 }
 
 #[cfg(target_arch = "x86_64")]
-fn prepacked(shape: &str, rng: &mut StdRng) -> (gac::nn::amx::Prepacked, f64) {
+fn prepacked(shape: &str, rng: &mut StdRng) -> (gac::nn::kernel::amx::Prepacked, f64) {
     let v: Vec<usize> = shape.split('x').map(|x| x.parse().expect("MxNxK")).collect();
     let (m, n, k) = (v[0], v[1], v[2]);
     let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
     let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let pre = gac::nn::amx::Prepacked::new(MatRef::row_major(&a, m, k), MatRef::row_major(&b, k, n));
+    let pre = gac::nn::kernel::amx::Prepacked::new(MatRef::row_major(&a, m, k), MatRef::row_major(&b, k, n));
     (pre, 2.0 * (m * n * k) as f64)
 }
 

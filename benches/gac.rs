@@ -69,7 +69,7 @@ fn bench_agent(preset: &str, threads: usize, replay: &ReplayBuffer) -> Gac {
 
 fn iterations(c: &mut Criterion) {
     let t = threads();
-    gac::nn::kernel::set_threads(t);
+    gac::nn::par::set_threads(t);
     set_precision();
     set_backend();
     let replay = replay();
@@ -92,7 +92,7 @@ fn iterations(c: &mut Criterion) {
 
 fn sampling(c: &mut Criterion) {
     let t = threads();
-    gac::nn::kernel::set_threads(t);
+    gac::nn::par::set_threads(t);
     set_precision();
     set_backend();
     let mut group = c.benchmark_group("sampling");
@@ -120,7 +120,7 @@ fn sampling(c: &mut Criterion) {
                         |(i, (sc, out))| {
                             let s = &states[i * block * OBS..(i + 1) * block * OBS];
                             let tau = &taus[i * block * k * ACT..(i + 1) * block * k * ACT];
-                            gac::nn::kernel::with_threads(1, || frozen.run(|| actor.sample(sc, s, block, k, tau, out)));
+                            gac::nn::par::with_threads(1, || frozen.run(|| actor.sample(sc, s, block, k, tau, out)));
                         },
                     )
                 })
@@ -143,7 +143,7 @@ fn backends_interleaved(list: &str) {
     let preset = std::env::var("GAC_BENCH_PRESET").unwrap_or_else(|_| "paper".into());
     let rounds: usize = std::env::var("GAC_BENCH_ROUNDS").ok().and_then(|v| v.parse().ok()).unwrap_or(16);
     let t = threads();
-    gac::nn::kernel::set_threads(t);
+    gac::nn::par::set_threads(t);
     set_precision();
     set_backend();
     let replay = replay();

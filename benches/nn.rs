@@ -19,7 +19,7 @@
 //!   dx and dh0; 3x the forward products.
 //!
 //! Environment:
-//! - `GAC_THREADS` (default 2): applied with `kernel::set_threads`;
+//! - `GAC_THREADS` (default 2): applied with `gac_nn::par::set_threads`;
 //! - `GAC_BACKEND` (`auto`, the default, `faer` or `gemm`): `kernel::set_backend`;
 //! - `GAC_BENCH_SWEEP=1`: instead of the criterion benches, run the measurements behind the
 //!   kernel defaults (faer against gemm per shape at 1 and 2 threads, the critic step at 1 and 2
@@ -366,7 +366,7 @@ impl Knobs {
     }
     fn apply(&self) {
         kernel::set_backend(self.backend);
-        kernel::set_threads(self.threads);
+        gac_nn::par::set_threads(self.threads);
         kernel::set_parallel_threshold(self.parallel_threshold);
         kernel::set_gemm_threshold(self.gemm_threshold);
     }
@@ -930,7 +930,7 @@ fn sweep() {
 
 fn main() {
     let threads = env_threads();
-    kernel::set_threads(threads);
+    gac_nn::par::set_threads(threads);
     kernel::set_backend(env_backend());
     if let Ok(case) = std::env::var("GAC_PROFILE") {
         profile(&case);

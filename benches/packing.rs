@@ -1,8 +1,9 @@
 //! The AMX packing of the weight-gradient operands, step by step with prefetch (the default)
-//! against strip by strip and panel by panel (`gac_nn::amx::STEPWISE_PACKING = false`), in one
+//! against strip by strip and panel by panel (`gac_nn::kernel::amx::STEPWISE_PACKING = false`), in one
 //! process: the two settings alternate call by call, 20 calls each, medians. Needs AMX.
 //!
-//! `cargo bench --bench packing`; results in BENCHMARKS.md ("session 4").
+//! `cargo bench --bench packing`; results in BENCHMARKS.md, tuning constants: `STEPWISE_PACKING`
+//! (the sitting: docs/perf-log.md, session 4).
 
 use std::sync::atomic::Ordering;
 
@@ -10,7 +11,7 @@ use gac::nn::kernel::{self, MatMut, MatRef, Precision};
 
 fn main() {
     if !kernel::bf16_available() {
-        eprintln!("packing bench: no AMX here ({:?}); nothing to measure", gac::nn::amx::status());
+        eprintln!("packing bench: no AMX here ({:?}); nothing to measure", gac::nn::kernel::amx::status());
         return;
     }
     kernel::set_precision(Precision::Bf16);
@@ -27,16 +28,16 @@ fn main() {
             let am = if ta { MatRef::row_major(&a, k, m).t() } else { MatRef::row_major(&a, m, k) };
             let bm = MatRef::row_major(&b, k, n);
             let mut times = [Vec::new(), Vec::new()];
-            kernel::with_threads(threads, || {
+            gac_nn::par::with_threads(threads, || {
                 for call in 0..40 {
                     let stepwise = call % 2 == 0;
-                    gac::nn::amx::STEPWISE_PACKING.store(stepwise, Ordering::Relaxed);
+                    gac::nn::kernel::amx::STEPWISE_PACKING.store(stepwise, Ordering::Relaxed);
                     let t0 = std::time::Instant::now();
                     kernel::matmul(MatMut::row_major(&mut c, m, n), am, bm, false);
                     times[stepwise as usize].push(t0.elapsed().as_secs_f64());
                 }
             });
-            gac::nn::amx::STEPWISE_PACKING.store(true, Ordering::Relaxed);
+            gac::nn::kernel::amx::STEPWISE_PACKING.store(true, Ordering::Relaxed);
             let median = |v: &mut Vec<f64>| {
                 v.sort_by(f64::total_cmp);
                 v[v.len() / 2]

@@ -650,7 +650,7 @@ fn run(args: &Args) -> Result<(), String> {
                 let i = next.fetch_add(1, Ordering::Relaxed);
                 let Some(&job) = jobs.get(i) else { break };
                 // One thread per run: the runs are tiny and spread over the cores instead.
-                let r = gac::nn::kernel::with_threads(1, || match job.algo {
+                let r = gac::nn::par::with_threads(1, || match job.algo {
                     Algo::Gac => run_gac(job, ActorKind::Aiqn, args.gac_warmup, args.gac_iters, &sched),
                     Algo::GacIqn => run_gac(job, ActorKind::Iqn, args.gac_warmup, args.gac_iters, &sched),
                     Algo::Td3 => run_td3(job, args.td3_steps, &sched),

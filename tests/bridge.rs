@@ -381,7 +381,7 @@ fn runner_resume_is_bit_identical_through_the_bridge() {
 #[test]
 fn gac_learns_inverted_pendulum_through_the_bridge() {
     python();
-    gac_nn::kernel::set_threads(0);
+    gac_nn::par::set_threads(0);
     let mut config = Config::fast();
     let t = &mut config.train;
     t.seed = 1;

@@ -517,13 +517,13 @@ impl Config {
     }
 
     /// The paper's settings for `task` at a fraction of the cost, so that an iteration at Hopper
-    /// sizes costs about five TD3 updates (BENCHMARKS.md). It keeps the task's target
-    /// distribution, clipping and learning rates, and drops: the actor's width (H 128 against
-    /// 400, 32 cosine features against 64), the critics' and value's (256-256 against 400-300),
-    /// the samples (K = U = 8 on every task against 32, or 128 on Walker2d and HalfCheetah), and
-    /// half the minibatch (64 against 128). The actor's learning rate is 3e-4 where the paper's
-    /// is 1e-4 (the smaller actor learned faster with it on Hopper). f32, as `paper`, until bf16
-    /// is shown to learn as well (results/RESULTS.md, "bf16 against f32").
+    /// sizes costs about five TD3 updates (BENCHMARKS.md, tuning constants: `Config::fast`). It
+    /// keeps the task's target distribution, clipping and learning rates, and drops: the actor's
+    /// width (H 128 against 400, 32 cosine features against 64), the critics' and value's (256-256
+    /// against 400-300), the samples (K = U = 8 on every task against 32, or 128 on Walker2d and
+    /// HalfCheetah), and half the minibatch (64 against 128). The actor's learning rate is 3e-4
+    /// where the paper's is 1e-4 (the smaller actor learned faster with it on Hopper). f32, as
+    /// `paper`, until bf16 is shown to learn as well (results/RESULTS.md, "bf16 against f32").
     pub fn fast_for(task: Task) -> Self {
         let mut c = Self::paper_for(task);
         let g = &mut c.gac;

@@ -4,8 +4,7 @@
 use gac_nn::io::{TensorFile, TensorWriter};
 use gac_nn::param::Module;
 use gac_nn::{
-    clip_grad_norm, clip_grad_norm_joint, hard_copy, kernel, polyak_update, Activation, Adam, AdamConfig, Mlp, Mode,
-    NnError,
+    clip_grad_norm, clip_grad_norm_joint, hard_copy, polyak_update, Activation, Adam, AdamConfig, Mlp, Mode, NnError,
 };
 use rand::RngExt;
 
@@ -213,7 +212,7 @@ impl Gac {
             let (weights, dpred) = (&ab.weights, &mut ab.dpred);
             let threads = self.pool.current_num_threads();
             actor_loss = self.pool.install(|| {
-                kernel::with_threads(threads, || {
+                gac_nn::par::with_threads(threads, || {
                     actor.zero_grad();
                     let pred = actor.train_forward(states, n, rows, targets, taus);
                     let loss =
@@ -390,12 +389,20 @@ impl Agent for Gac {
             rayon::join(
                 || {
                     rayon::join(
-                        || kernel::with_threads(1, || Self::regress(q1, q1_opt, x, y_q, clip, !joint, &mut Vec::new())),
-                        || kernel::with_threads(1, || Self::regress(q2, q2_opt, x, y_q, clip, !joint, &mut Vec::new())),
+                        || {
+                            gac_nn::par::with_threads(1, || {
+                                Self::regress(q1, q1_opt, x, y_q, clip, !joint, &mut Vec::new())
+                            })
+                        },
+                        || {
+                            gac_nn::par::with_threads(1, || {
+                                Self::regress(q2, q2_opt, x, y_q, clip, !joint, &mut Vec::new())
+                            })
+                        },
                     )
                 },
                 || {
-                    kernel::with_threads(1, || {
+                    gac_nn::par::with_threads(1, || {
                         Self::regress(value, value_opt, s, y_v, cfg.value_grad_clip, true, &mut Vec::new())
                     })
                 },

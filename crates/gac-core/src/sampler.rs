@@ -125,14 +125,14 @@ impl Sampler {
         // from one block to the next (each pool thread packs each weight once per call).
         let frozen = kernel::FrozenWeights::new();
         // One thread, as inside the blocks: the same bits as computing them there.
-        kernel::with_threads(1, || nets.actor.sample_constants(&mut self.constants));
+        gac_nn::par::with_threads(1, || nets.actor.sample_constants(&mut self.constants));
         let constants = &self.constants;
         let run = |(b, ((((scratch, value_target), state_value), candidates), candidate_q)): BlockTask<'_>| {
             let first = b * block;
             let m = value_target.len();
             let s = &states[first * obs..(first + m) * obs];
             let vs = &value_states[first * obs..(first + m) * obs];
-            kernel::with_threads(1, || {
+            gac_nn::par::with_threads(1, || {
                 frozen.run(|| {
                     evaluate_block(
                         scratch,

@@ -178,7 +178,7 @@ fn training_pass_does_not_depend_on_the_thread_count() {
     // state gradients, the gates, the bias sums): every prediction and gradient must equal the
     // 1-thread pass bit for bit. Candidates come state by state, as the GAC update keeps them.
     let (obs, dims, hidden, n_cos, n_states, rows) = (5, 3, 48, 16, 60, 2400);
-    assert!(gac_nn::kernel::with_threads(2, || gac_nn::par::parts(rows, 2 * hidden)) >= 2, "must split");
+    assert!(gac_nn::par::with_threads(2, || gac_nn::par::parts(rows, 2 * hidden)) >= 2, "must split");
     let f = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
     let states = f(test_values(n_states * obs, 1, -1.0, 1.0));
     let row_state: Vec<usize> = (0..rows).map(|r| r * n_states / rows).collect();
@@ -187,7 +187,7 @@ fn training_pass_does_not_depend_on_the_thread_count() {
     let w = f(test_values(rows * dims, 4, -1.0, 1.0));
     let run = |threads: usize| {
         let mut actor = AiqnActor::<f32>::new(obs, dims, hidden, n_cos, &mut rng(2));
-        gac_nn::kernel::with_threads(threads, || {
+        gac_nn::par::with_threads(threads, || {
             let pred = actor.train_forward(&states, n_states, &row_state, &targets, &taus).to_vec();
             actor.train_backward(&w);
             (
@@ -223,7 +223,7 @@ fn bf16_operands_change_only_the_bias_sums_and_do_not_depend_on_the_thread_count
         let mut actor = AiqnActor::<f32>::new(obs, dims, hidden, n_cos, &mut rng(3));
         kernel::with_precision(Precision::Bf16, || {
             kernel::with_bf16_operands(a16, || {
-                kernel::with_threads(threads, || {
+                gac_nn::par::with_threads(threads, || {
                     actor.train_forward(&states, n_states, &row_state, &targets, &taus);
                     actor.train_backward(&w);
                 })

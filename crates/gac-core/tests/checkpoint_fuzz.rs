@@ -218,7 +218,7 @@ fn mutate_raw(original: &[u8], rng: &mut impl Rng) -> (Vec<u8>, &'static str) {
 }
 
 fn fuzz<A: Agent>(algorithm: Algorithm, new: impl Fn(&Config) -> A) {
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let c = config(algorithm);
     let (original, load) = checkpoint_and_loader(&c, &format!("{algorithm:?}"), new);
     match load(original.clone()) {
@@ -286,7 +286,7 @@ fn damaged_gac_checkpoints_are_refused_without_panics() {
 
 #[test]
 fn a_flipped_bit_is_reported_as_a_checksum_mismatch_and_old_files_load_unchecked() {
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let c = config(Algorithm::Td3);
     let (original, load) = checkpoint_and_loader(&c, "flipped", |c| Td3::new(3, 1, &c.td3, c.train.seed));
     // A bit in the middle of the data: the replay buffer's or a weight's value changes.

@@ -69,7 +69,7 @@ fn one_and_two_threads_give_identical_numbers() {
     let replay = random_replay(5, 3, 1);
     let mut results = Vec::new();
     for threads in [1, 2] {
-        gac_nn::kernel::set_threads(threads);
+        gac_nn::par::set_threads(threads);
         let mut agent = Gac::new(5, 3, &small_config(), 7, threads);
         // A low delayed value keeps every candidate at first, so the actor step runs.
         agent.value_target.layers.last_mut().unwrap().bias.value[0] = -3.0;
@@ -82,7 +82,7 @@ fn one_and_two_threads_give_identical_numbers() {
         results.push((all_values(&agent), losses));
     }
     gac_nn::kernel::set_parallel_threshold(gac_nn::kernel::DEFAULT_PARALLEL_THRESHOLD);
-    gac_nn::kernel::set_threads(0);
+    gac_nn::par::set_threads(0);
     assert_eq!(results[0].1, results[1].1, "losses");
     assert!(results[0].0 == results[1].0, "parameters differ between 1 and 2 threads");
 }

@@ -111,7 +111,7 @@ fn pendulum_sac(seed: u64, cfg: &SacConfig) -> Trainer<Sac> {
 /// The TD3 test's networks, learning rate and budget: -300 within 20k steps.
 #[test]
 fn sac_learns_pendulum() {
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let cfg = SacConfig {
         actor_hidden: vec![64, 64],
         critic_hidden: vec![64, 64],
@@ -170,13 +170,13 @@ fn resume_is_bit_identical_and_threads_change_nothing() {
         SacConfig { actor_hidden: vec![32, 32], critic_hidden: vec![32, 32], batch_size: 64, ..SacConfig::default() };
     let replay = random_replay(4, 2, 1);
     let run = |threads: usize, steps: usize| {
-        gac_nn::kernel::set_threads(threads);
+        gac_nn::par::set_threads(threads);
         let mut sac = Sac::new(4, 2, &cfg, 3);
         let mut stats = Vec::new();
         for _ in 0..steps {
             stats.push(sac.update(&replay));
         }
-        gac_nn::kernel::set_threads(1);
+        gac_nn::par::set_threads(1);
         (sac, stats)
     };
     let (straight, stats) = run(1, 6);

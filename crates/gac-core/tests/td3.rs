@@ -39,7 +39,7 @@ fn pendulum_td3(seed: u64) -> Trainer<Td3> {
 /// Evaluation every 2000 steps stops the run at the first mean of -300 or better.
 #[test]
 fn td3_learns_pendulum() {
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let budget = 20_000;
     for seed in [1, 2] {
         let mut trainer = pendulum_td3(seed);
@@ -106,7 +106,7 @@ fn deterministic_action(t: &mut Trainer<Td3>) -> f32 {
 
 #[test]
 fn td3_stays_at_the_bandit_local_mode() {
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let bandit = Bandit::new(BanditConfig::default()).unwrap();
     let (lo, hi) = bandit.local_interval();
     let (glo, ghi) = bandit.global_interval();
@@ -128,7 +128,7 @@ fn td3_stays_at_the_bandit_local_mode() {
 /// over the valley.
 #[test]
 fn td3_climbs_to_the_local_peak_not_over_the_valley() {
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let start = 0.12f32;
     for seed in 0..2 {
         let mut t = bandit_td3(start, seed);

@@ -109,7 +109,7 @@ fn assert_same_checkpoint(a: &Trainer<Td3>, b: &Trainer<Td3>, c: &Config, tag: &
 
 /// Straight to 1000 steps, against: to `split`, save, load into a fresh trainer, on to 1000.
 fn check_resume(split_at_boundary: bool, tag: &str) {
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let c = config(300);
     let total = c.train.total_steps;
 
@@ -172,7 +172,7 @@ fn resume_mid_episode_is_bit_identical() {
 
 #[test]
 fn bad_checkpoints_are_clear_errors() {
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let c = config(0);
     let mut t = trainer(&c);
     run(&mut t, 250);
@@ -225,7 +225,7 @@ fn bad_checkpoints_are_clear_errors() {
 
 #[test]
 fn evaluation_repeats_its_episodes_and_leaves_training_alone() {
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let mut t = trainer(&config(0));
     run(&mut t, 400);
     let a = t.evaluate(3).unwrap();
@@ -284,7 +284,7 @@ impl gac_core::env::Env for Drifting {
 
 #[test]
 fn mid_episode_resume_of_a_non_deterministic_env_is_refused() {
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let c = config(0);
     let drifting = || -> Box<dyn gac_core::env::Env> { Box::new(Drifting { inner: Default::default(), resets: 0 }) };
     let make = || Trainer::new(Td3::new(3, 1, &c.td3, 0), drifting(), drifting(), c.train.clone()).unwrap();

@@ -108,7 +108,7 @@ const ADAM_ELEMENT_WORK: usize = 8;
 /// vectorises), the chunks on the product threads and their sums added in order. So the order
 /// of every addition is the same whatever the thread count. One running sum over the whole
 /// tensor, on one thread, waited on every addition's latency: about 2 ms a paper-preset
-/// iteration for the actor's gradients (BENCHMARKS.md, session 8).
+/// iteration for the actor's gradients (BENCHMARKS.md, tuning constants: `NORM_CHUNKS`).
 fn sum_of_squares<T: Scalar>(g: &[T]) -> f64 {
     let chunk = g.len().div_ceil(NORM_CHUNKS).next_multiple_of(8).max(8);
     let n = g.len().div_ceil(chunk);
@@ -219,8 +219,8 @@ mod tests {
         for len in [0, 1, 7, 8, 9, 100, 4097, 1_000_003] {
             let g: Vec<f32> = crate::gradcheck::test_values(len, 3, -2.0, 2.0).into_iter().map(|x| x as f32).collect();
             let want: f64 = g.iter().map(|&x| x as f64 * x as f64).sum();
-            let one = crate::kernel::with_threads(1, || sum_of_squares(&g));
-            let two = crate::kernel::with_threads(2, || sum_of_squares(&g));
+            let one = crate::par::with_threads(1, || sum_of_squares(&g));
+            let two = crate::par::with_threads(2, || sum_of_squares(&g));
             assert_eq!(one.to_bits(), two.to_bits(), "len {len}: 1 and 2 threads differ");
             assert!((one - want).abs() <= 1e-12 * want.max(1.0), "len {len}: {one} vs {want}");
         }

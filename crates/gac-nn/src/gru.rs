@@ -388,7 +388,8 @@ impl<T: Scalar> Gru<T> {
     /// groups' sequences start from the same state, so `h W_hh^T` is one row per group, and a
     /// [`Projection::Product`] then runs band by band into the gates); nothing is cached. The
     /// autoregressive sampler's steps: the shared part is the state's projection, which a
-    /// gather into every row would write and read once more (measured in BENCHMARKS.md).
+    /// gather into every row would write and read once more (BENCHMARKS.md, tuning constants:
+    /// `step_shared_infer`).
     #[allow(clippy::too_many_arguments)]
     pub fn step_shared_infer(
         &self,
@@ -850,8 +851,9 @@ impl<T: Scalar> Projection<'_, T> {
 }
 
 /// Rows per chunk of [`Gru::step_shared_infer`]'s own projection: 600 KB of gi in f32 at the
-/// paper preset. Sampler phase probe (BENCHMARKS.md, session 8), the GRU steps a thread: 21.8-23.9
-/// ms unchunked (512 rows), 20.5-21.2 at 128, 21.1-21.5 at 256, 21.4-22.5 at 64.
+/// paper preset. Sampler phase probe (BENCHMARKS.md, tuning constants: `STEP_CHUNK_ROWS`), the
+/// GRU steps a thread: 21.8-23.9 ms unchunked (512 rows), 20.5-21.2 at 128, 21.1-21.5 at 256,
+/// 21.4-22.5 at 64.
 const STEP_CHUNK_ROWS: usize = 128;
 
 /// The scratch of [`Gru::step_shared_infer`]: gh, and gi where it is computed. Buffers only grow.

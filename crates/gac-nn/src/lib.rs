@@ -11,7 +11,7 @@
 
 pub mod activation;
 pub mod adam;
-pub mod amx;
+pub mod bf16;
 pub mod cosine;
 pub mod error;
 pub mod gradcheck;
@@ -19,6 +19,7 @@ pub mod gru;
 pub mod io;
 pub mod kernel;
 pub mod linear;
+pub mod mat;
 pub mod math;
 pub mod mlp;
 pub mod par;
@@ -31,6 +32,7 @@ pub use cosine::CosineEmbedding;
 pub use error::NnError;
 pub use gru::{Gru, GruCache, Projection, StepScratch};
 pub use linear::Linear;
+pub use mat::{MatMut, MatRef};
 pub use mlp::{Mlp, MlpScratch};
 pub use param::{Module, Param};
 pub use scalar::Scalar;

@@ -1,28 +1,225 @@
-//! Element-wise loops over rows, split over the product threads.
+//! The thread knob ([`set_threads`], [`with_threads`]), the fork every parallel part of gac-nn
+//! goes through ([`fork`]: 2 parts on one spinning helper thread, more on rayon), and element-wise
+//! loops over rows split over those threads. It imports nothing from the kernels: the products
+//! and the loops between them both call into it.
 //!
-//! Measured in the paper-preset iteration (BENCHMARKS.md, "The paper iteration in bf16"): once
+//! Measured in the paper-preset iteration (BENCHMARKS.md, tuning constants: `par::parts`): once
 //! the products ran on both cores, the GRU gates, their backward, the cosine embeddings and the
 //! actor's gathers still ran on one and took about a fifth of the time. The rows of such a loop
 //! do not depend on one another, so a part computes exactly the bits the whole loop would: the
 //! results are the same for every thread count (tested here and in tests/parallel.rs).
 //!
-//! Two parts go to the AMX helper thread when it is free (as the products' two parts do), so the
-//! one thread that spins between products also takes the loops between them and stays warm.
+//! Two parts go to the helper thread when it is free (as the products' two parts do), so the one
+//! thread that spins between products also takes the loops between them and stays warm.
 
 use std::ops::Range;
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Mutex, OnceLock};
 
-use crate::kernel;
+use rayon::prelude::*;
+
+static THREADS: AtomicUsize = AtomicUsize::new(0);
+
+/// Sets the number of threads products may use (0: rayon's global pool size).
+pub fn set_threads(n: usize) {
+    THREADS.store(n, Ordering::Relaxed);
+}
+
+thread_local! {
+    static THREAD_OVERRIDE: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+/// Runs `f` with products on this thread limited to `n` threads (1: single-threaded), whatever
+/// the global setting; for tasks that are themselves spread over a thread pool.
+pub fn with_threads<R>(n: usize, f: impl FnOnce() -> R) -> R {
+    let previous = THREAD_OVERRIDE.with(|c| c.replace(n));
+    let result = f();
+    THREAD_OVERRIDE.with(|c| c.set(previous));
+    result
+}
+
+/// The thread count products use now.
+pub fn threads() -> usize {
+    let local = THREAD_OVERRIDE.with(|c| c.get());
+    if local > 0 {
+        return local;
+    }
+    match THREADS.load(Ordering::Relaxed) {
+        0 => rayon::current_num_threads().max(1),
+        n => n,
+    }
+}
+
+/// Whether 2-part AMX products may use the helper thread (else rayon); benches and tests compare
+/// both. `GAC_AMX_FORK=rayon` in the environment also switches it off.
+#[doc(hidden)]
+pub static USE_HELPER: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// How many 2-part splits ran their second part on the helper thread (tests check it moves).
+#[doc(hidden)]
+pub static HELPER_CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// How long the helper thread spin-waits for the next job before it parks.
+const HELPER_SPIN: std::time::Duration = std::time::Duration::from_micros(500);
+
+/// `USE_HELPER`, unless `GAC_AMX_FORK=rayon` was set when the first product split.
+fn use_helper() -> bool {
+    static FROM_ENV: OnceLock<bool> = OnceLock::new();
+    *FROM_ENV.get_or_init(|| std::env::var("GAC_AMX_FORK").map_or(true, |v| v != "rayon"))
+        && USE_HELPER.load(Ordering::Relaxed)
+}
+
+/// One helper thread for the 2-part splits. Measured (BENCHMARKS.md, tuning constants:
+/// `helper thread for 2-part splits`): with rayon's workers, which sleep between and at the end
+/// of calls, both halves of a product ran at about half speed on this VM (the 2-thread tile
+/// loop no faster than one thread), while a helper that spin-waits between calls, as OpenMP's
+/// workers do, ran them at full speed (1.7-1.9x one thread).
+struct Helper {
+    /// Taken by the one caller that uses the helper at a time (others fall back to rayon);
+    /// an atomic flag rather than a mutex, so that a panicking part cannot poison it.
+    busy: AtomicBool,
+    /// Call number of the job posted, and of the job finished.
+    go: AtomicUsize,
+    done: AtomicUsize,
+    /// The payload of a panic in the helper's part, handed to the caller.
+    panic: Mutex<Option<Box<dyn std::any::Any + Send>>>,
+    /// The job: the address of the caller's `Job` (a local of `fork`); valid while the caller
+    /// waits for `done` (it does, also when unwinding).
+    job: std::sync::atomic::AtomicPtr<()>,
+    thread: std::thread::Thread,
+    /// The process that started the thread: a child made by fork(2) has no helper thread.
+    pid: u32,
+}
+
+/// The helper, started on first use; None if the thread could not be started.
+fn helper() -> Option<&'static Helper> {
+    static HELPER: OnceLock<Option<&'static Helper>> = OnceLock::new();
+    *HELPER.get_or_init(|| {
+        let (tx, rx) = std::sync::mpsc::channel::<&'static Helper>();
+        let handle = std::thread::Builder::new()
+            .name("gac-amx-helper".into())
+            .spawn(move || {
+                if let Ok(h) = rx.recv() {
+                    helper_loop(h)
+                }
+            })
+            .ok()?;
+        let h: &'static Helper = Box::leak(Box::new(Helper {
+            busy: AtomicBool::new(false),
+            go: AtomicUsize::new(0),
+            done: AtomicUsize::new(0),
+            panic: Mutex::new(None),
+            job: std::sync::atomic::AtomicPtr::new(std::ptr::null_mut()),
+            thread: handle.thread().clone(),
+            pid: std::process::id(),
+        }));
+        tx.send(h).ok()?;
+        Some(h)
+    })
+}
+
+type Job<'a> = &'a (dyn Fn(usize) + Sync);
+
+fn helper_loop(h: &'static Helper) {
+    let mut last = 0;
+    loop {
+        let start = std::time::Instant::now();
+        let mut spins = 0u32;
+        let call = loop {
+            let c = h.go.load(Ordering::Acquire);
+            if c != last {
+                break c;
+            }
+            spins = spins.wrapping_add(1);
+            if spins.is_multiple_of(256) && start.elapsed() > HELPER_SPIN {
+                std::thread::park_timeout(std::time::Duration::from_millis(100));
+            } else {
+                std::hint::spin_loop();
+            }
+        };
+        last = call;
+        // SAFETY: the caller stored the address of a live `Job` before `go` (Release, read
+        // above with Acquire) and keeps it alive until `done` says `call`.
+        let job: Job<'_> = unsafe { *h.job.load(Ordering::Relaxed).cast::<Job<'_>>() };
+        if let Err(payload) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(1))) {
+            *h.panic.lock().unwrap_or_else(|e| e.into_inner()) = Some(payload);
+        }
+        h.done.store(call, Ordering::Release);
+    }
+}
+
+/// How long a caller spins for the helper's part before it yields between checks.
+const CALLER_SPIN: std::time::Duration = std::time::Duration::from_micros(100);
+
+/// Waits (spinning, then yielding) until the helper finished call `call`, then frees it.
+struct WaitHelper(&'static Helper, usize);
+
+impl Drop for WaitHelper {
+    fn drop(&mut self) {
+        let start = std::time::Instant::now();
+        let mut spins = 0u32;
+        while self.0.done.load(Ordering::Acquire) != self.1 {
+            spins = spins.wrapping_add(1);
+            if spins.is_multiple_of(64) && start.elapsed() > CALLER_SPIN {
+                std::thread::yield_now();
+            } else {
+                std::hint::spin_loop();
+            }
+        }
+        self.0.busy.store(false, Ordering::Release);
+    }
+}
+
+/// Runs `f(0)`, ..., `f(t - 1)` in parallel: with t = 2 part 1 on the helper thread (when no
+/// other product holds it) and part 0 here, else on rayon. The partition is the caller's, so
+/// the results do not depend on which thread runs a part.
+pub fn fork(t: usize, f: Job<'_>) {
+    if t <= 1 {
+        f(0);
+        return;
+    }
+    if t == 2 && use_helper() {
+        if let Some(h) = helper() {
+            if h.pid != std::process::id() {
+                // A child of fork(2): neither the helper nor rayon's workers exist here.
+                f(0);
+                f(1);
+                return;
+            }
+            if h.busy.compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed).is_ok() {
+                let call = h.go.load(Ordering::Relaxed) + 1;
+                // A payload left by a call whose own part panicked too is not this call's.
+                h.panic.lock().unwrap_or_else(|e| e.into_inner()).take();
+                // The helper reads `f` through this address only until `WaitHelper` below
+                // has seen `done == call`, before `f` and this local go out of scope.
+                let job: Job<'_> = f;
+                h.job.store((&job as *const Job<'_>).cast_mut().cast(), Ordering::Relaxed);
+                h.go.store(call, Ordering::Release);
+                h.thread.unpark();
+                HELPER_CALLS.fetch_add(1, Ordering::Relaxed);
+                {
+                    let _wait = WaitHelper(h, call);
+                    f(0);
+                }
+                if let Some(payload) = h.panic.lock().unwrap_or_else(|e| e.into_inner()).take() {
+                    std::panic::resume_unwind(payload);
+                }
+                return;
+            }
+        }
+    }
+    (0..t).into_par_iter().for_each(f);
+}
 
 /// Elements (rows x row work) below which a loop stays on the calling thread: handing a part to
 /// another thread costs some microseconds, about what 20-30k simple element updates take.
 pub const MIN_PART_WORK: usize = 32 * 1024;
 
 /// How many parts to cut `rows` rows of about `row_work` element updates each into: one below
-/// 2 x [`MIN_PART_WORK`], else up to [`kernel::threads`].
+/// 2 x [`MIN_PART_WORK`], else up to [`threads`].
 pub fn parts(rows: usize, row_work: usize) -> usize {
     let work = rows.saturating_mul(row_work);
-    let t = kernel::threads();
+    let t = threads();
     if t <= 1 || work < 2 * MIN_PART_WORK {
         return 1;
     }
@@ -52,7 +249,7 @@ pub fn split_rows<T>(buf: &mut [T], row_len: usize, rows: usize, parts: usize) -
 /// [`part_rows`] and [`split_rows`]. Up to [`INLINE_PARTS`] states need no allocation.
 ///
 /// A part may run on another thread, which does not see this thread's settings
-/// ([`kernel::with_threads`], [`kernel::with_precision`], frozen scopes): parts are element-wise
+/// ([`with_threads`], [`crate::kernel::with_precision`], frozen scopes): parts are element-wise
 /// loops and must not call products or `par` themselves.
 pub fn run<S: Send>(states: impl IntoIterator<Item = S>, f: impl Fn(S) + Sync) {
     let mut states = states.into_iter();
@@ -68,7 +265,7 @@ pub fn run<S: Send>(states: impl IntoIterator<Item = S>, f: impl Fn(S) + Sync) {
         }
         n += 1;
     }
-    crate::amx::run_parts(n, &|i| {
+    fork(n, &|i| {
         let cell = inline.get(i).unwrap_or_else(|| &overflow[i - INLINE_PARTS]);
         let state = cell.lock().unwrap_or_else(|e| e.into_inner()).take();
         f(state.expect("par::run: every part runs once"))
@@ -180,19 +377,19 @@ mod tests {
 
     #[test]
     fn small_loops_stay_on_one_thread_and_large_ones_split() {
-        kernel::with_threads(2, || {
+        with_threads(2, || {
             assert_eq!(parts(10, 10), 1);
             assert_eq!(parts(1, 1 << 20), 1, "one row cannot be split");
             assert_eq!(parts(8192, 400), 2);
         });
-        kernel::with_threads(1, || assert_eq!(parts(8192, 400), 1));
+        with_threads(1, || assert_eq!(parts(8192, 400), 1));
     }
 
     #[test]
     fn every_part_writes_its_own_rows() {
         let (rows, w) = (1001, 97);
         let mut out = vec![0.0f64; rows * w + 5];
-        kernel::with_threads(3, || {
+        with_threads(3, || {
             for_rows(&mut out, w, rows, 1 << 10, |range, o| {
                 for (r, row) in range.zip(o.chunks_exact_mut(w)) {
                     for (j, v) in row.iter_mut().enumerate() {
@@ -210,7 +407,7 @@ mod tests {
     #[test]
     fn a_panic_in_a_part_reaches_the_caller() {
         let result = std::panic::catch_unwind(|| {
-            kernel::with_threads(2, || {
+            with_threads(2, || {
                 run(vec![0usize, 1], |i| {
                     if i == 1 {
                         panic!("part 1 failed");
@@ -221,7 +418,7 @@ mod tests {
         assert!(result.is_err());
         // The helper is free again afterwards.
         let mut out = vec![0u8; 2 * MIN_PART_WORK];
-        kernel::with_threads(2, || for_rows(&mut out, 1, 2 * MIN_PART_WORK, 1, |_, o| o.fill(1)));
+        with_threads(2, || for_rows(&mut out, 1, 2 * MIN_PART_WORK, 1, |_, o| o.fill(1)));
         assert!(out.iter().all(|&v| v == 1));
     }
 
@@ -231,7 +428,7 @@ mod tests {
         let m: Vec<f32> = (0..rows * width).map(|i| ((i * 7919) % 2001) as f32 * 1e-3 - 1.0).collect();
         let sums = |threads| {
             let mut acc: Vec<f32> = (0..width).map(|j| j as f32 * 0.5).collect();
-            kernel::with_threads(threads, || add_column_sums(&mut acc, &m));
+            with_threads(threads, || add_column_sums(&mut acc, &m));
             acc
         };
         let one = sums(1);

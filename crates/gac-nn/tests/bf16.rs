@@ -74,7 +74,7 @@ fn expect_amx_uncached() -> bool {
 fn bf16_product(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
     let amx = kernel::matmul_bf16(c, a, b, accumulate);
     if expect_amx() {
-        assert!(amx, "this machine has AMX but the bf16 product fell back to f32: {:?}", gac_nn::amx::status());
+        assert!(amx, "this machine has AMX but the bf16 product fell back to f32: {:?}", gac_nn::kernel::amx::status());
     }
 }
 
@@ -462,7 +462,9 @@ fn results_are_deterministic_and_independent_of_the_thread_count() {
         let case = Case::new(m, n, k, ta, !ta, 0, 9, false);
         let run = |threads: usize| {
             let mut c = vec![0.0f32; m * n];
-            kernel::with_threads(threads, || bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false));
+            gac_nn::par::with_threads(threads, || {
+                bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false)
+            });
             c
         };
         let one = run(1);
@@ -492,7 +494,7 @@ fn bias_seeded_products_equal_the_product_accumulated_onto_bias_rows() {
         for threads in [1, 2] {
             let mut seeded = vec![f32::NAN; m * n];
             let mut by_rows: Vec<f32> = bias.iter().copied().cycle().take(m * n).collect();
-            kernel::with_threads(threads, || {
+            gac_nn::par::with_threads(threads, || {
                 kernel::with_precision(Precision::Bf16, || {
                     kernel::matmul_bias(MatMut::row_major(&mut seeded, m, n), case.a(), case.b(), &bias)
                 });
@@ -575,7 +577,7 @@ fn band_products_hand_over_every_row_once_with_the_bits_of_the_stored_product() 
                     let mut stored = vec![f32::NAN; m * n];
                     let calls_before = kernel::bf16_calls();
                     kernel::with_precision(precision, || {
-                        kernel::with_threads(threads, || {
+                        gac_nn::par::with_threads(threads, || {
                             let mut scratch = Vec::new();
                             let bias = with_bias.then_some(&bias[..]);
                             kernel::matmul_bands(&mut scratch, case.a(), case.b(), bias, n, &|range, band| {
@@ -621,25 +623,25 @@ fn split_products_agree_on_the_helper_thread_on_rayon_and_when_called_at_once() 
     let case = Case::new(m, n, k, false, true, 0, 11, false);
     let run = |threads: usize| {
         let mut c = vec![0.0f32; m * n];
-        kernel::with_threads(threads, || bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false));
+        gac_nn::par::with_threads(threads, || bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false));
         c.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
     };
     let one = run(1);
-    let calls = gac_nn::amx::HELPER_CALLS.load(Ordering::SeqCst);
+    let calls = gac_nn::par::HELPER_CALLS.load(Ordering::SeqCst);
     let helper = run(2);
     if kernel::bf16_available() && std::env::var("GAC_AMX_FORK").map_or(true, |v| v != "rayon") {
         // Another test's product may hold the helper at that moment: then try again.
         for _ in 0..50 {
-            if gac_nn::amx::HELPER_CALLS.load(Ordering::SeqCst) > calls {
+            if gac_nn::par::HELPER_CALLS.load(Ordering::SeqCst) > calls {
                 break;
             }
             assert_eq!(run(2), helper);
         }
-        assert!(gac_nn::amx::HELPER_CALLS.load(Ordering::SeqCst) > calls, "no split ran on the helper thread");
+        assert!(gac_nn::par::HELPER_CALLS.load(Ordering::SeqCst) > calls, "no split ran on the helper thread");
     }
-    gac_nn::amx::USE_HELPER.store(false, Ordering::SeqCst);
+    gac_nn::par::USE_HELPER.store(false, Ordering::SeqCst);
     let rayon = run(2);
-    gac_nn::amx::USE_HELPER.store(true, Ordering::SeqCst);
+    gac_nn::par::USE_HELPER.store(true, Ordering::SeqCst);
     assert_eq!(one, helper, "1 thread against the helper split");
     assert_eq!(one, rayon, "1 thread against the rayon split");
     // Four callers at once: at most one holds the helper, the others split on rayon.
@@ -655,7 +657,7 @@ fn warm_bf16_products_do_not_allocate() {
     let case = Case::new(300, 301, 417, true, false, 1, 4, false);
     let mut c = vec![0.0f32; 300 * 301];
     for threads in [1, 2] {
-        kernel::with_threads(threads, || {
+        gac_nn::par::with_threads(threads, || {
             let mut run = || bf16_product(MatMut::row_major(&mut c, 300, 301), case.a(), case.b(), true);
             run();
             run();
@@ -827,7 +829,7 @@ fn frozen_weights_are_packed_once_per_scope_and_never_reused_after_it() {
     let plain = product(&w, None);
     {
         let scope = kernel::FrozenWeights::new();
-        let hits = || gac_nn::amx::FROZEN_HITS.load(Ordering::Relaxed);
+        let hits = || gac_nn::kernel::amx::FROZEN_HITS.load(Ordering::Relaxed);
         let before = hits();
         assert_eq!(product(&w, Some(&scope)), plain);
         assert_eq!(product(&w, Some(&scope)), plain);
@@ -851,10 +853,10 @@ fn stepwise_and_panel_packing_give_the_same_bits() {
     for (m, n, k, ta) in [(300, 401, 2100, true), (70, 301, 2100, false), (33, 45, 700, true)] {
         let case = Case::new(m, n, k, ta, false, 1, 21, false);
         let run = |stepwise: bool| {
-            gac_nn::amx::STEPWISE_PACKING.store(stepwise, Ordering::Relaxed);
+            gac_nn::kernel::amx::STEPWISE_PACKING.store(stepwise, Ordering::Relaxed);
             let mut c = vec![0.0f32; m * n];
-            kernel::with_threads(2, || bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false));
-            gac_nn::amx::STEPWISE_PACKING.store(true, Ordering::Relaxed);
+            gac_nn::par::with_threads(2, || bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false));
+            gac_nn::kernel::amx::STEPWISE_PACKING.store(true, Ordering::Relaxed);
             c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
         };
         assert_eq!(run(true), run(false), "{m}x{n}x{k} a transposed: {ta}");
@@ -884,10 +886,10 @@ fn hardware_and_integer_conversion_give_the_same_bits() {
         ties(&mut case.a_store);
         ties(&mut case.b_store);
         let run = |hw: bool| {
-            gac_nn::amx::HW_CONVERSION.store(hw, Ordering::Relaxed);
+            gac_nn::kernel::amx::HW_CONVERSION.store(hw, Ordering::Relaxed);
             let mut c = vec![0.0f32; m * n];
-            kernel::with_threads(2, || bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false));
-            gac_nn::amx::HW_CONVERSION.store(true, Ordering::Relaxed);
+            gac_nn::par::with_threads(2, || bf16_product(MatMut::row_major(&mut c, m, n), case.a(), case.b(), false));
+            gac_nn::kernel::amx::HW_CONVERSION.store(true, Ordering::Relaxed);
             c.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
         };
         assert_eq!(run(true), run(false), "{m}x{n}x{k} ta={ta} tb={tb}");
@@ -910,9 +912,9 @@ fn weight_gradient_with_bias_sums_gives_the_bits_of_product_then_sums() {
             for threads in [1, 2] {
                 for stepwise in [true, false] {
                     let what = format!("{rows}x{m}x{n} {precision:?} {threads}t stepwise {stepwise}");
-                    gac_nn::amx::STEPWISE_PACKING.store(stepwise, Ordering::Relaxed);
+                    gac_nn::kernel::amx::STEPWISE_PACKING.store(stepwise, Ordering::Relaxed);
                     let (fused_c, fused_sums, plain_c, plain_sums) = kernel::with_precision(precision, || {
-                        kernel::with_threads(threads, || {
+                        gac_nn::par::with_threads(threads, || {
                             let (mut c, mut sums) = (start_c.clone(), start_sums.clone());
                             kernel::matmul_tn_column_sums(
                                 MatMut::row_major(&mut c, m, n),
@@ -933,7 +935,7 @@ fn weight_gradient_with_bias_sums_gives_the_bits_of_product_then_sums() {
                             (c, sums, c2, sums2)
                         })
                     });
-                    gac_nn::amx::STEPWISE_PACKING.store(true, Ordering::Relaxed);
+                    gac_nn::kernel::amx::STEPWISE_PACKING.store(true, Ordering::Relaxed);
                     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                     assert_eq!(bits(&fused_c), bits(&plain_c), "{what}: product");
                     assert_eq!(bits(&fused_sums), bits(&plain_sums), "{what}: sums");
@@ -963,7 +965,7 @@ fn grouped_gru_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one(
         let run = |a16: bool| {
             kernel::with_precision(Precision::Bf16, || {
                 kernel::with_bf16_operands(a16, || {
-                    kernel::with_threads(threads, || {
+                    gac_nn::par::with_threads(threads, || {
                         let mut gru =
                             Gru::<f32>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(35));
                         let mut cache = GruCache::new();
@@ -1050,7 +1052,7 @@ fn bf16_operands_give_the_bits_of_the_product_of_the_values_they_were_rounded_fr
         for threads in [1, 2] {
             let start = values(m * n, 52);
             let (mut want, mut got) = (start.clone(), start);
-            kernel::with_threads(threads, || {
+            gac_nn::par::with_threads(threads, || {
                 if expect_amx() {
                     bf16_product(MatMut::row_major(&mut want, m, n), case.a(), case.b(), true);
                 } else {
@@ -1091,7 +1093,7 @@ fn both_operands_in_bf16_give_the_bits_of_the_product_of_the_values_they_were_ro
         for threads in [1, 2] {
             let start = values(m * n, 72);
             let (mut want, mut got) = (start.clone(), start);
-            kernel::with_threads(threads, || {
+            gac_nn::par::with_threads(threads, || {
                 if expect_amx() {
                     bf16_product(MatMut::row_major(&mut want, m, n), case.a(), case.b(), true);
                 } else {
@@ -1127,7 +1129,7 @@ fn scalar_head_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one(
         let run = |a16: bool, input16: bool| {
             kernel::with_precision(Precision::Bf16, || {
                 kernel::with_bf16_operands(a16, || {
-                    kernel::with_threads(threads, || {
+                    gac_nn::par::with_threads(threads, || {
                         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(63);
                         let mut head = Mlp::<f32>::new(
                             "head",

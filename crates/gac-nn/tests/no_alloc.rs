@@ -50,7 +50,7 @@ static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 fn warm_forward_backward_does_not_allocate() {
     let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // One thread: the product kernels keep per-thread packing buffers, allocated once.
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let (rows, steps, hidden) = (64, 3, 32);
     let mut critic = Mlp::<f32>::new("q", &[14, 64, 48, 1], Activation::LEAKY, Activation::Identity, &mut rng);
@@ -90,7 +90,7 @@ fn warm_split_loops_do_not_allocate() {
     let mut grad = vec![0.5f32; rows * width];
     let mut sums = vec![0.0f32; width];
     let mut copy = vec![0.0f32; rows * width];
-    gac_nn::kernel::with_threads(2, || {
+    gac_nn::par::with_threads(2, || {
         assert!(gac_nn::par::parts(rows * width, 1) >= 2, "the loops must split");
         let mut run = || {
             Activation::LEAKY.apply(&mut y);

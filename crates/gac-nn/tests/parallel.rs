@@ -22,7 +22,7 @@ fn gru_run(threads: usize, rows: usize, given_h0: bool) -> Vec<Vec<u32>> {
     let h0: Vec<f32> = test_values(rows * hidden, 2, -0.8, 0.8).into_iter().map(|v| v as f32).collect();
     let w: Vec<f32> = test_values(steps * rows * hidden, 3, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
     let mut gru = Gru::<f32>::new("gru", input, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(4));
-    kernel::with_threads(threads, || {
+    gac_nn::par::with_threads(threads, || {
         let out = gru.forward(&x, steps, rows, given_h0.then_some(h0.as_slice()), Mode::Train).to_vec();
         let mut dx = vec![0.0; x.len()];
         let mut dh0 = vec![0.0; rows * hidden];
@@ -36,9 +36,9 @@ fn gru_run(threads: usize, rows: usize, given_h0: bool) -> Vec<Vec<u32>> {
 #[test]
 fn gru_forward_and_backward_do_not_depend_on_the_thread_count() {
     // 600 rows of 40 hidden units: about 290k gate updates a step, which 2 threads split.
-    assert!(kernel::with_threads(2, || gac_nn::par::parts(600, 12 * 40)) >= 2, "the test must split");
+    assert!(gac_nn::par::with_threads(2, || gac_nn::par::parts(600, 12 * 40)) >= 2, "the test must split");
     #[cfg(target_arch = "x86_64")]
-    let helper_before = gac_nn::amx::HELPER_CALLS.load(std::sync::atomic::Ordering::Relaxed);
+    let helper_before = gac_nn::par::HELPER_CALLS.load(std::sync::atomic::Ordering::Relaxed);
     for given_h0 in [false, true] {
         let one = gru_run(1, 600, given_h0);
         let two = gru_run(2, 600, given_h0);
@@ -51,7 +51,7 @@ fn gru_forward_and_backward_do_not_depend_on_the_thread_count() {
     // other tests of this binary split too, so this shows the helper ran, not which test used it).
     #[cfg(target_arch = "x86_64")]
     if std::env::var("GAC_AMX_FORK").map_or(true, |v| v != "rayon") {
-        assert!(gac_nn::amx::HELPER_CALLS.load(std::sync::atomic::Ordering::Relaxed) > helper_before);
+        assert!(gac_nn::par::HELPER_CALLS.load(std::sync::atomic::Ordering::Relaxed) > helper_before);
     }
 }
 
@@ -62,7 +62,7 @@ fn cosine_embedding_does_not_depend_on_the_thread_count() {
     let dy: Vec<f32> = test_values(rows * 64, 6, -1.0, 1.0).into_iter().map(|v| v as f32).collect();
     let cos = CosineEmbedding::<f32>::new(64);
     let run = |threads| {
-        kernel::with_threads(threads, || {
+        gac_nn::par::with_threads(threads, || {
             let mut out = vec![0.0; rows * 64];
             cos.forward_into(&x, &mut out);
             let mut dx = vec![0.0; rows];
@@ -89,7 +89,7 @@ fn mlp_forward_and_backward_do_not_depend_on_the_thread_count() {
             Activation::Tanh,
             &mut rand_chacha::ChaCha8Rng::seed_from_u64(9),
         );
-        kernel::with_threads(threads, || {
+        gac_nn::par::with_threads(threads, || {
             let out = bits(mlp.forward(&x, rows, Mode::Train));
             let mut dx = vec![0.0; x.len()];
             mlp.backward(&dy, Some(&mut dx));
@@ -123,7 +123,7 @@ fn mlp_with_a_borrowed_input_and_banded_dx_gives_the_bits_of_the_plain_passes() 
     for precision in [kernel::Precision::F32, kernel::Precision::Bf16] {
         for threads in [1, 2] {
             kernel::with_precision(precision, || {
-                kernel::with_threads(threads, || {
+                gac_nn::par::with_threads(threads, || {
                     let mut plain = fresh();
                     let out = bits(plain.forward(&x, rows, Mode::Train));
                     let mut dx = vec![0.0; x.len()];
@@ -194,7 +194,7 @@ fn mlp_scalar_head_is_the_same_in_training_and_inference_and_right() {
                 &mut rand_chacha::ChaCha8Rng::seed_from_u64(29),
             );
             let (train, infer) = kernel::with_precision(precision, || {
-                kernel::with_threads(threads, || {
+                gac_nn::par::with_threads(threads, || {
                     let train = mlp.forward(&x, rows, Mode::Train).to_vec();
                     let infer = mlp.infer(&x, rows, &mut MlpScratch::default()).to_vec();
                     (train, infer)
@@ -230,7 +230,7 @@ fn gru_inference_gives_the_training_outputs() {
     let h0: Vec<f32> = test_values(rows * hidden, 12, -0.8, 0.8).into_iter().map(|v| v as f32).collect();
     let mut gru = Gru::<f32>::new("gru", input, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(13));
     for threads in [1, 2] {
-        kernel::with_threads(threads, || {
+        gac_nn::par::with_threads(threads, || {
             let train = bits(gru.forward(&x, steps, rows, Some(&h0), Mode::Train));
             let infer = bits(gru.forward(&x, steps, rows, Some(&h0), Mode::Infer));
             assert_eq!(train, infer, "{threads} threads");
@@ -290,7 +290,7 @@ fn shared_projection_step_equals_the_gathered_step() {
     );
     for (h0, grouped) in [(f(&h_rows), false), (f(&h_groups), true)] {
         let run = |threads: usize, product: bool| {
-            kernel::with_threads(threads, || {
+            gac_nn::par::with_threads(threads, || {
                 let projection = if product {
                     Projection::Product(MatRef::row_major(&x32, rows, input), MatRef::row_major(&w32, input, g))
                 } else {
@@ -413,7 +413,7 @@ fn grouped_training_run_equals_the_gathered_run() {
         false,
     );
     let threads = |n: usize, product: bool| {
-        kernel::with_threads(n, || {
+        gac_nn::par::with_threads(n, || {
             let mut gru32 = Gru::<f32>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(35));
             let mut cache = gac_nn::GruCache::new();
             cache.projection_mut(steps, rows, hidden).copy_from_slice(&own32);
@@ -436,7 +436,7 @@ fn grouped_training_run_equals_the_gathered_run() {
             all
         })
     };
-    assert!(kernel::with_threads(2, || gac_nn::par::parts(rows, 16 * hidden)) >= 2, "must split");
+    assert!(gac_nn::par::with_threads(2, || gac_nn::par::parts(rows, 16 * hidden)) >= 2, "must split");
     let one = threads(1, false);
     for (n, product) in [(2, false), (1, true), (2, true)] {
         assert_eq!(one, threads(n, product), "{n} threads, product {product}");

@@ -49,7 +49,7 @@ fn main() {
 
     gac_py::embed::reexec_if_wrong_libpython().unwrap_or_else(|e| panic!("{e}"));
     gac_py::setup().unwrap_or_else(|e| panic!("{e}"));
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let env = gac_py::make_env(&env_id).unwrap_or_else(|e| panic!("{e}"));
     let eval_env = gac_py::make_env(&env_id).unwrap_or_else(|e| panic!("{e}"));
     let (od, ad) = (env.observation_space().dim(), env.action_space().dim());

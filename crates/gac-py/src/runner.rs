@@ -403,7 +403,7 @@ fn record_session(path: &Path, config: &Config, start_step: u64) -> Result<(), S
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => toml::Table::new(),
         Err(e) => return Err(format!("reading {}: {e}", path.display())),
     };
-    let amx = match gac_nn::amx::status() {
+    let amx = match gac_nn::kernel::amx::status() {
         Ok(()) => "available".to_string(),
         Err(why) => format!("unavailable: {why}"),
     };
@@ -414,7 +414,7 @@ fn record_session(path: &Path, config: &Config, start_step: u64) -> Result<(), S
     session.insert("precision_requested".into(), config.train.precision.to_string().into());
     session.insert("precision_effective".into(), gac_nn::kernel::effective_precision().to_string().into());
     session.insert("amx".into(), amx.into());
-    session.insert("threads".into(), (gac_nn::kernel::threads() as i64).into());
+    session.insert("threads".into(), (gac_nn::par::threads() as i64).into());
     session.insert("gac_version".into(), env!("CARGO_PKG_VERSION").into());
     match file.entry("session").or_insert_with(|| toml::Value::Array(Vec::new())) {
         toml::Value::Array(sessions) => sessions.push(session.into()),
@@ -443,7 +443,7 @@ pub fn run_with(args: &Args, frontend: &mut dyn Frontend) -> Result<Outcome, Run
     let (env, eval_env) = (make("training")?, make("evaluation")?);
     let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
     let c = &plan.config;
-    gac_nn::kernel::set_threads(c.train.threads);
+    gac_nn::par::set_threads(c.train.threads);
     match c.algorithm {
         Algorithm::Gac => {
             let new = || Gac::new(od, ad, &c.gac, c.train.seed, c.train.threads);

@@ -172,7 +172,7 @@ fn pendulum_config() -> GacConfig {
 /// GAC reaches -300 on Pendulum-v1 within 20k steps, seeds 1 and 2, with the products at
 /// `precision` (which the trainer applies).
 pub fn gac_learns_pendulum(precision: Precision) {
-    gac_nn::kernel::set_threads(1);
+    gac_nn::par::set_threads(1);
     let budget = 20_000;
     for seed in [1, 2] {
         let train = TrainConfig {

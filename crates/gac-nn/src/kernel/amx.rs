@@ -26,69 +26,62 @@
 //! which [`available`] makes once, after checking CPUID and XCR0; where any of it fails the kernel
 //! layer falls back to f32 and says so once on stderr.
 
-use std::fmt;
-use std::str::FromStr;
+use std::sync::atomic::Ordering;
 
-/// The operand precision of the products. Master weights, gradients and optimiser state stay f32
-/// either way; `Bf16` only rounds the two operands of each (large enough) product to bf16.
-/// `Default` and the kernel's process-wide setting until someone sets it are `F32`: this crate
-/// multiplies exactly as asked. The training configuration of gac-core chooses its own default
-/// (`TrainConfig::precision`) and applies it.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-#[repr(u8)]
-pub enum Precision {
-    #[default]
-    F32 = 0,
-    Bf16 = 1,
+use crate::bf16::f32_to_bf16;
+
+static FROZEN_SCOPES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+thread_local! {
+    static FROZEN_SCOPE: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
 }
 
-impl fmt::Display for Precision {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Precision::F32 => "f32",
-            Precision::Bf16 => "bf16",
-        })
+/// A scope in which AMX products keep the packed form of their weights, the right-hand operands
+/// given as transposed views `W^T` of row-major matrices (as in `x W^T`), from one product to the
+/// next; several threads may run under one scope ([`FrozenWeights::run`] on each), each keeping
+/// its own copies. Measured (BENCHMARKS.md, tuning constants: `FrozenWeights`): the sampler packed
+/// every target-network weight once per block of 16 states, about 5% of the paper iteration.
+/// Products with other operand layouts, and in f32, are unaffected.
+///
+/// Packed copies are found again by the operand's address and shape, so the scope is only for
+/// weights that stay borrowed, unchanged, for its whole life: make one per pass over networks
+/// held by shared reference (the sampler makes one per call), never keep one across an update,
+/// and keep any `W^T` operand that is not such a weight out of it (a buffer freed and allocated
+/// again at the same address inside the scope would be multiplied in its old form). Neither
+/// `Clone` nor `Copy`, so that it cannot outlive such a pass by accident; every scope is new.
+#[derive(Debug)]
+pub struct FrozenWeights {
+    id: u64,
+}
+
+impl FrozenWeights {
+    pub fn new() -> Self {
+        Self { id: FROZEN_SCOPES.fetch_add(1, Ordering::Relaxed) + 1 }
     }
-}
 
-impl FromStr for Precision {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "f32" => Ok(Precision::F32),
-            "bf16" => Ok(Precision::Bf16),
-            other => Err(format!("unknown precision {other:?}: expected \"f32\" or \"bf16\"")),
+    /// Runs `f` on this thread under the scope. Jobs that `f` hands to other threads (rayon,
+    /// [`crate::par`]) do not inherit it.
+    pub fn run<R>(&self, f: impl FnOnce() -> R) -> R {
+        struct Restore(u64);
+        impl Drop for Restore {
+            fn drop(&mut self) {
+                FROZEN_SCOPE.with(|c| c.set(self.0));
+            }
         }
+        let _restore = Restore(FROZEN_SCOPE.with(|c| c.replace(self.id)));
+        f()
     }
 }
 
-/// f32 to bf16 bits, rounding to nearest even; NaN stays NaN (quieted, sign kept), infinities
-/// stay infinite and finite values beyond bf16's range round to infinity as IEEE rounding says.
-/// Subnormals are rounded like any other value here; the tile multiply then treats subnormal bf16
-/// inputs as zero (Intel SDM on TDPBF16PS), a range (below 1.2e-38) no network value comes near.
-#[inline(always)]
-pub fn f32_to_bf16(x: f32) -> u16 {
-    let b = x.to_bits();
-    if b & 0x7fff_ffff > 0x7f80_0000 {
-        // Truncating a NaN could clear every mantissa bit left and make it an infinity.
-        ((b >> 16) | 0x0040) as u16
-    } else {
-        // No overflow: the largest non-NaN pattern, 0xff80_0000, plus 0x8000 fits in 32 bits.
-        ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
+impl Default for FrozenWeights {
+    fn default() -> Self {
+        Self::new()
     }
 }
 
-/// The f32 a bf16 stands for (exact).
-#[inline(always)]
-pub fn bf16_to_f32(h: u16) -> f32 {
-    f32::from_bits((h as u32) << 16)
-}
-
-/// `x` rounded to the nearest bf16, as an f32.
-#[inline(always)]
-pub fn round_to_bf16(x: f32) -> f32 {
-    bf16_to_f32(f32_to_bf16(x))
+/// The frozen scope this thread is in, if any.
+pub(crate) fn frozen_scope() -> Option<u64> {
+    Some(FROZEN_SCOPE.with(|c| c.get())).filter(|&s| s != 0)
 }
 
 /// Inner-dimension chunk (a multiple of 32) for long inner dimensions: see the module notes on
@@ -96,17 +89,18 @@ pub fn round_to_bf16(x: f32) -> f32 {
 pub const KC: usize = 256;
 
 /// Inner dimensions up to this run as one chunk: measured in one interleaved sitting
-/// (BENCHMARKS.md, "bf16 on AMX"), the tile loop on 8192 x 320 x 416 ran at 765-789 GFLOP/s
-/// unchunked against 489 in chunks of 256, and on 8192 x 1200 x 800 at 687 against 337; only
-/// the 8192-long inner dimension of the weight gradients gained from chunks of 256 (838 against
-/// 647 on 1200 x 800 x 8192).
+/// (BENCHMARKS.md, tuning constants: `KC_SINGLE`), the tile loop on 8192 x 320 x 416 ran at
+/// 765-789 GFLOP/s unchunked against 489 in chunks of 256, and on 8192 x 1200 x 800 at 687 against
+/// 337; only the 8192-long inner dimension of the weight gradients gained from chunks of 256 (838
+/// against 647 on 1200 x 800 x 8192).
 pub const KC_SINGLE: usize = 1024;
 
 /// With a row-major A (the forward products and `dy W`), inner dimensions up to this run as one
-/// chunk: measured in one process, interleaved (BENCHMARKS.md, session 4), 8192 x 800 x 1200 ran
-/// at 727-767 GFLOP/s on one thread unchunked against 474-515 in chunks of 256, 8192 x 400 x 1600
-/// at 715-747 against 392-419; the weight gradients (A transposed, k the batch) still gain from
-/// chunks (1200 x 800 x 8192: 749 against 493 unchunked).
+/// chunk: measured in one process, interleaved (BENCHMARKS.md, tuning constants:
+/// `KC_SINGLE_ROW_MAJOR_A`), 8192 x 800 x 1200 ran at 727-767 GFLOP/s on one thread unchunked
+/// against 474-515 in chunks of 256, 8192 x 400 x 1600 at 715-747 against 392-419; the weight
+/// gradients (A transposed, k the batch) still gain from chunks (1200 x 800 x 8192: 749 against 493
+/// unchunked).
 pub const KC_SINGLE_ROW_MAJOR_A: usize = 2048;
 
 /// The chunk of k in steps of 32: a function of k and of whether A is row-major alone, so
@@ -165,11 +159,6 @@ pub(crate) type BandFn<'a> = &'a (dyn Fn(std::ops::Range<usize>, &[f32]) + Sync)
 #[doc(hidden)]
 pub use imp::{amx_peak, Prepacked};
 
-/// Whether 2-part AMX products may use the helper thread (else rayon); benches and tests compare
-/// both. `GAC_AMX_FORK=rayon` in the environment also switches it off.
-#[doc(hidden)]
-pub static USE_HELPER: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
-
 /// Whether the weight-gradient operands (k down the rows of a row-major matrix) are packed step
 /// by step across strips and row blocks (else strip by strip, panel by panel, as before); benches
 /// compare both in one process.
@@ -187,34 +176,17 @@ pub static HW_CONVERSION: std::sync::atomic::AtomicBool = std::sync::atomic::Ato
 #[doc(hidden)]
 pub static FROZEN_HITS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 
-/// How many 2-part splits ran their second part on the helper thread (tests check it moves).
-#[doc(hidden)]
-pub static HELPER_CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-
-/// Runs `f(0)`, ..., `f(parts - 1)` in parallel: 2 parts on the helper thread where it is free
-/// (x86_64), otherwise on rayon. For [`crate::par`]: the products and the element-wise loops
-/// between them then share one spinning thread, which stays warm instead of parking.
-pub(crate) fn run_parts(parts: usize, f: &(dyn Fn(usize) + Sync)) {
-    #[cfg(target_arch = "x86_64")]
-    imp::fork(parts, f);
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        use rayon::prelude::*;
-        (0..parts).into_par_iter().for_each(f);
-    }
-}
-
 #[cfg(target_arch = "x86_64")]
 mod imp {
     use std::arch::asm;
     use std::cell::Cell;
-    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-    use std::sync::{Mutex, OnceLock};
+    use std::sync::atomic::{AtomicUsize, Ordering};
 
     use rayon::prelude::*;
 
-    use super::{f32_to_bf16, L2_BUDGET};
-    use crate::kernel::{MatMut, MatRef};
+    use super::L2_BUDGET;
+    use crate::bf16::f32_to_bf16;
+    use crate::mat::{MatMut, MatRef};
 
     const ARCH_GET_XCOMP_PERM: usize = 0x1022;
     const ARCH_REQ_XCOMP_PERM: usize = 0x1023;
@@ -571,7 +543,7 @@ mod imp {
         // packed copy, taken out of the cache for the call (a nested product on this thread
         // misses and packs its own) and put back after.
         let frozen = match b {
-            BSrc::F32(b) => crate::kernel::frozen_scope()
+            BSrc::F32(b) => super::frozen_scope()
                 .filter(|_| b.row_stride() == 1 && b.col_stride() != 1)
                 .map(|scope| (scope, (b.data().as_ptr() as usize, k, n, b.col_stride()))),
             BSrc::Bf16(_) => None,
@@ -616,7 +588,7 @@ mod imp {
             if threads > 1 && n16 >= 2 {
                 let t = threads.min(n16);
                 let out = OutPtr(buf.as_mut_ptr().cast());
-                fork(t, &|i| {
+                crate::par::fork(t, &|i| {
                     let js = i * n16 / t..(i + 1) * n16 / t;
                     // SAFETY: blocks js of the buffer (n16 blocks of `per_block`); the parts take
                     // disjoint ranges of j.
@@ -719,17 +691,17 @@ mod imp {
             worker(plan, 0..m32, 0..n32);
         } else if plan.bands.is_some() || m32 >= 2 * threads || m32 >= n32 {
             // The parts claim runs of row blocks from a counter until none is left, rather than
-            // a fixed half each: measured (BENCHMARKS.md), the caller otherwise waited 5-7% of
-            // the paper iteration for a helper that had been descheduled or was still waking.
-            // Which thread computes a block does not change its bits (see the module docs).
-            // A claim is at least one group of row blocks (a weight gradient with k = 8192 streams
-            // its 6 MB of packed B once per group: claims of 3 blocks re-read it from memory 13
-            // times) where that leaves two claims a thread, and else an eighth of a thread's
-            // share (8 claims a thread).
+            // a fixed half each: measured (BENCHMARKS.md, tuning constants:
+            // `row claims from a counter`), the caller otherwise waited 5-7% of the paper iteration
+            // for a helper that had been descheduled or was still waking. Which thread computes a
+            // block does not change its bits (see the module docs). A claim is at least one group
+            // of row blocks (a weight gradient with k = 8192 streams its 6 MB of packed B once per
+            // group: claims of 3 blocks re-read it from memory 13 times) where that leaves two
+            // claims a thread, and else an eighth of a thread's share (8 claims a thread).
             let t = threads.min(m32);
             let run = m32.div_ceil(8 * t).max(group_blocks(plan).min(m32.div_ceil(2 * t))).max(1);
             let next = AtomicUsize::new(0);
-            fork(t, &|_| loop {
+            crate::par::fork(t, &|_| loop {
                 let start = next.fetch_add(run, Ordering::Relaxed);
                 if start >= m32 {
                     break;
@@ -738,160 +710,8 @@ mod imp {
             });
         } else {
             let t = threads.min(n32);
-            fork(t, &|i| worker(plan, 0..m32, i * n32 / t..(i + 1) * n32 / t));
+            crate::par::fork(t, &|i| worker(plan, 0..m32, i * n32 / t..(i + 1) * n32 / t));
         }
-    }
-
-    /// How long the helper thread spin-waits for the next job before it parks.
-    const HELPER_SPIN: std::time::Duration = std::time::Duration::from_micros(500);
-
-    /// `USE_HELPER`, unless `GAC_AMX_FORK=rayon` was set when the first product split.
-    fn use_helper() -> bool {
-        static FROM_ENV: OnceLock<bool> = OnceLock::new();
-        *FROM_ENV.get_or_init(|| std::env::var("GAC_AMX_FORK").map_or(true, |v| v != "rayon"))
-            && super::USE_HELPER.load(Ordering::Relaxed)
-    }
-
-    /// One helper thread for the 2-part splits. Measured (BENCHMARKS.md, "bf16 on AMX, 2
-    /// threads"): with rayon's workers, which sleep between and at the end of calls, both halves
-    /// of a product ran at about half speed on this VM (the 2-thread tile loop no faster than one
-    /// thread), while a helper that spin-waits between calls, as OpenMP's workers do, ran them at
-    /// full speed (1.7-1.9x one thread).
-    struct Helper {
-        /// Taken by the one caller that uses the helper at a time (others fall back to rayon);
-        /// an atomic flag rather than a mutex, so that a panicking part cannot poison it.
-        busy: AtomicBool,
-        /// Call number of the job posted, and of the job finished.
-        go: AtomicUsize,
-        done: AtomicUsize,
-        /// The payload of a panic in the helper's part, handed to the caller.
-        panic: Mutex<Option<Box<dyn std::any::Any + Send>>>,
-        /// The job: the address of the caller's `Job` (a local of `fork`); valid while the caller
-        /// waits for `done` (it does, also when unwinding).
-        job: std::sync::atomic::AtomicPtr<()>,
-        thread: std::thread::Thread,
-        /// The process that started the thread: a child made by fork(2) has no helper thread.
-        pid: u32,
-    }
-
-    /// The helper, started on first use; None if the thread could not be started.
-    fn helper() -> Option<&'static Helper> {
-        static HELPER: OnceLock<Option<&'static Helper>> = OnceLock::new();
-        *HELPER.get_or_init(|| {
-            let (tx, rx) = std::sync::mpsc::channel::<&'static Helper>();
-            let handle = std::thread::Builder::new()
-                .name("gac-amx-helper".into())
-                .spawn(move || {
-                    if let Ok(h) = rx.recv() {
-                        helper_loop(h)
-                    }
-                })
-                .ok()?;
-            let h: &'static Helper = Box::leak(Box::new(Helper {
-                busy: AtomicBool::new(false),
-                go: AtomicUsize::new(0),
-                done: AtomicUsize::new(0),
-                panic: Mutex::new(None),
-                job: std::sync::atomic::AtomicPtr::new(std::ptr::null_mut()),
-                thread: handle.thread().clone(),
-                pid: std::process::id(),
-            }));
-            tx.send(h).ok()?;
-            Some(h)
-        })
-    }
-
-    type Job<'a> = &'a (dyn Fn(usize) + Sync);
-
-    fn helper_loop(h: &'static Helper) {
-        let mut last = 0;
-        loop {
-            let start = std::time::Instant::now();
-            let mut spins = 0u32;
-            let call = loop {
-                let c = h.go.load(Ordering::Acquire);
-                if c != last {
-                    break c;
-                }
-                spins = spins.wrapping_add(1);
-                if spins.is_multiple_of(256) && start.elapsed() > HELPER_SPIN {
-                    std::thread::park_timeout(std::time::Duration::from_millis(100));
-                } else {
-                    std::hint::spin_loop();
-                }
-            };
-            last = call;
-            // SAFETY: the caller stored the address of a live `Job` before `go` (Release, read
-            // above with Acquire) and keeps it alive until `done` says `call`.
-            let job: Job<'_> = unsafe { *h.job.load(Ordering::Relaxed).cast::<Job<'_>>() };
-            if let Err(payload) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job(1))) {
-                *h.panic.lock().unwrap_or_else(|e| e.into_inner()) = Some(payload);
-            }
-            h.done.store(call, Ordering::Release);
-        }
-    }
-
-    /// How long a caller spins for the helper's part before it yields between checks.
-    const CALLER_SPIN: std::time::Duration = std::time::Duration::from_micros(100);
-
-    /// Waits (spinning, then yielding) until the helper finished call `call`, then frees it.
-    struct WaitHelper(&'static Helper, usize);
-
-    impl Drop for WaitHelper {
-        fn drop(&mut self) {
-            let start = std::time::Instant::now();
-            let mut spins = 0u32;
-            while self.0.done.load(Ordering::Acquire) != self.1 {
-                spins = spins.wrapping_add(1);
-                if spins.is_multiple_of(64) && start.elapsed() > CALLER_SPIN {
-                    std::thread::yield_now();
-                } else {
-                    std::hint::spin_loop();
-                }
-            }
-            self.0.busy.store(false, Ordering::Release);
-        }
-    }
-
-    /// Runs `f(0)`, ..., `f(t - 1)` in parallel: with t = 2 part 1 on the helper thread (when no
-    /// other product holds it) and part 0 here, else on rayon. The partition is the caller's, so
-    /// the results do not depend on which thread runs a part.
-    pub(super) fn fork(t: usize, f: Job<'_>) {
-        if t <= 1 {
-            f(0);
-            return;
-        }
-        if t == 2 && use_helper() {
-            if let Some(h) = helper() {
-                if h.pid != std::process::id() {
-                    // A child of fork(2): neither the helper nor rayon's workers exist here.
-                    f(0);
-                    f(1);
-                    return;
-                }
-                if h.busy.compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed).is_ok() {
-                    let call = h.go.load(Ordering::Relaxed) + 1;
-                    // A payload left by a call whose own part panicked too is not this call's.
-                    h.panic.lock().unwrap_or_else(|e| e.into_inner()).take();
-                    // The helper reads `f` through this address only until `WaitHelper` below
-                    // has seen `done == call`, before `f` and this local go out of scope.
-                    let job: Job<'_> = f;
-                    h.job.store((&job as *const Job<'_>).cast_mut().cast(), Ordering::Relaxed);
-                    h.go.store(call, Ordering::Release);
-                    h.thread.unpark();
-                    super::HELPER_CALLS.fetch_add(1, Ordering::Relaxed);
-                    {
-                        let _wait = WaitHelper(h, call);
-                        f(0);
-                    }
-                    if let Some(payload) = h.panic.lock().unwrap_or_else(|e| e.into_inner()).take() {
-                        std::panic::resume_unwind(payload);
-                    }
-                    return;
-                }
-            }
-        }
-        (0..t).into_par_iter().for_each(f);
     }
 
     /// A product with both operands packed once, up front: the tile loops alone, for the benches'
@@ -1165,7 +985,8 @@ mod imp {
         // a = d^T with d row-major (the weight gradients d^T x): k runs down d's columns, so one
         // panel reads 64 bytes from each of 32 rows far apart. Packing the group's panels step
         // by step instead reads those rows across all the group's columns, a few lines each,
-        // with the next step prefetched (BENCHMARKS.md, session 4: 1.15-1.5x on those products).
+        // with the next step prefetched (BENCHMARKS.md, tuning constants: `STEPWISE_PACKING`:
+        // 1.15-1.5x on those products).
         let by_steps = plan.a_pre.is_none()
             && plan.a.row_stride() == 1
             && plan.a.col_stride() != 1
@@ -1358,7 +1179,8 @@ mod imp {
         // are not known to the compiler, which never uses them in this crate's code. B's tiles
         // load with the T1 hint (kept in L2, not L1): each B strip is read once per row block,
         // and in L1 it would evict the A panel, which every column block reads again (at k = 416
-        // the two are 2 x 26 KB against a 48 KB L1; BENCHMARKS.md, session 7).
+        // the two are 2 x 26 KB against a 48 KB L1; BENCHMARKS.md, tuning constants:
+        // `B tiles with the T1 hint`).
         // SAFETY: as documented on the function.
         unsafe {
             let s16 = src.cast::<u8>().add(16 * src_stride);
@@ -1460,7 +1282,7 @@ mod imp {
 
     /// f32 lanes rounded to bf16 in their upper 16 bits (the lower 16 are garbage): round to
     /// nearest even, NaN quieted (truncating a NaN whose payload is only in the low bits would
-    /// make it infinite). The same rule as [`super::f32_to_bf16`].
+    /// make it infinite). The same rule as [`crate::bf16::f32_to_bf16`].
     #[inline(always)]
     unsafe fn round_lanes(x: __m512i) -> __m512i {
         let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(x), _mm512_set1_epi32(1));
@@ -1946,9 +1768,9 @@ mod imp {
 /// Never reached off x86_64 ([`available`] says no there); keeps the dispatch code target-free.
 #[cfg(not(target_arch = "x86_64"))]
 pub(crate) fn matmul(
-    _c: crate::kernel::MatMut<'_, f32>,
-    _a: crate::kernel::MatRef<'_, f32>,
-    _b: crate::kernel::MatRef<'_, f32>,
+    _c: crate::mat::MatMut<'_, f32>,
+    _a: crate::mat::MatRef<'_, f32>,
+    _b: crate::mat::MatRef<'_, f32>,
     _accumulate: bool,
     _bias: Option<&[f32]>,
     _a_sums: Option<&mut [f32]>,
@@ -1960,8 +1782,8 @@ pub(crate) fn matmul(
 /// Never reached off x86_64, as [`matmul`].
 #[cfg(not(target_arch = "x86_64"))]
 pub(crate) fn matmul_bands_a16(
-    _a: crate::kernel::MatRef<'_, u16>,
-    _b: crate::kernel::MatRef<'_, f32>,
+    _a: crate::mat::MatRef<'_, u16>,
+    _b: crate::mat::MatRef<'_, f32>,
     _bias: Option<&[f32]>,
     _f: BandFn<'_>,
     _threads: usize,
@@ -1972,9 +1794,9 @@ pub(crate) fn matmul_bands_a16(
 /// Never reached off x86_64, as [`matmul`].
 #[cfg(not(target_arch = "x86_64"))]
 pub(crate) fn matmul_ab16(
-    _c: crate::kernel::MatMut<'_, f32>,
-    _a: crate::kernel::MatRef<'_, u16>,
-    _b: crate::kernel::MatRef<'_, u16>,
+    _c: crate::mat::MatMut<'_, f32>,
+    _a: crate::mat::MatRef<'_, u16>,
+    _b: crate::mat::MatRef<'_, u16>,
     _accumulate: bool,
     _threads: usize,
 ) {
@@ -1984,9 +1806,9 @@ pub(crate) fn matmul_ab16(
 /// Never reached off x86_64, as [`matmul`].
 #[cfg(not(target_arch = "x86_64"))]
 pub(crate) fn matmul_a16(
-    _c: crate::kernel::MatMut<'_, f32>,
-    _a: crate::kernel::MatRef<'_, u16>,
-    _b: crate::kernel::MatRef<'_, f32>,
+    _c: crate::mat::MatMut<'_, f32>,
+    _a: crate::mat::MatRef<'_, u16>,
+    _b: crate::mat::MatRef<'_, f32>,
     _accumulate: bool,
     _threads: usize,
 ) {
@@ -1996,8 +1818,8 @@ pub(crate) fn matmul_a16(
 /// Never reached off x86_64, as [`matmul`].
 #[cfg(not(target_arch = "x86_64"))]
 pub(crate) fn matmul_bands(
-    _a: crate::kernel::MatRef<'_, f32>,
-    _b: crate::kernel::MatRef<'_, f32>,
+    _a: crate::mat::MatRef<'_, f32>,
+    _b: crate::mat::MatRef<'_, f32>,
     _bias: Option<&[f32]>,
     _f: BandFn<'_>,
     _threads: usize,
