@@ -13,9 +13,9 @@
 //! depends on the state alone) are computed once per state and broadcast to that state's rows,
 //! instead of once per sample. `tests/actor_savings.rs` shows equality with the plain computation.
 
+use gac_nn::bf16::Operand;
 use gac_nn::kernel::{
-    bf16_operands, bf16_to_f32, matmul, matmul_a16, matmul_ab16, matmul_bands_a16, matmul_bias, matmul_tn_column_sums,
-    store_bf16, MatMut, MatRef,
+    bf16_operands, bf16_to_f32, matmul, matmul_bands, matmul_bias, matmul_tn_column_sums, store_bf16, MatMut, MatRef,
 };
 use gac_nn::par::{self, add_column_sums};
 use gac_nn::param::{Module, Param};
@@ -465,7 +465,7 @@ impl<T: Scalar> AiqnActor<T> {
             });
             // gi = state's projection (per state, not gathered into the rows) + p W_prev^T; on
             // the first step (h per state) the product runs band by band into the gates.
-            let gi = Projection::Product(MatRef::row_major(&sc.p[..rows * h], rows, h), self.w_prev().t());
+            let gi = Projection::Product(MatRef::row_major(&sc.p[..rows * h], rows, h).into(), self.w_prev().t());
             let h_next = buf(&mut sc.h_next, rows * h);
             let hs = if d == 0 { &sc.gru_first.outputs()[..n_states * h] } else { &sc.h[..rows * h] };
             self.gru.step_shared_infer(gi, &sc.state_proj, per_state, rows, hs, d == 0, &mut sc.step, h_next);
@@ -560,15 +560,15 @@ impl<T: Scalar> AiqnActor<T> {
             if later > 0 {
                 let gi = MatMut::row_major(&mut gi[rows * g..], later, g);
                 if p16_on {
-                    matmul_a16(gi, MatRef::row_major(&tr.p16[rows * h..n * h], later, h), self.w_prev().t(), false);
+                    matmul(gi, MatRef::row_major(&tr.p16[rows * h..n * h], later, h), self.w_prev().t(), false);
                 } else {
                     matmul(gi, MatRef::row_major(&tr.p[rows * h..n * h], later, h), self.w_prev().t(), false);
                 }
             }
             let first = if p16_on {
-                Projection::Product16(MatRef::row_major(&tr.p16[..rows * h], rows, h), self.w_prev().t())
+                Projection::Product(MatRef::row_major(&tr.p16[..rows * h], rows, h).into(), self.w_prev().t())
             } else {
-                Projection::Product(MatRef::row_major(&tr.p[..rows * h], rows, h), self.w_prev().t())
+                Projection::Product(MatRef::row_major(&tr.p[..rows * h], rows, h).into(), self.w_prev().t())
             };
             self.gru.forward_projected_shared_with(
                 &mut tr.gru_rest,
@@ -623,7 +623,7 @@ impl<T: Scalar> AiqnActor<T> {
         // The head caches its own activations (it is the one sub-network run in Train mode);
         // its input u stays here, in `tr.u` (or `tr.u16`), for the backward.
         let a = if u16_on {
-            self.head.forward_train_borrowed_bf16(&tr.u16[..m * h], m)
+            self.head.forward_train_borrowed(&tr.u16[..m * h], m)
         } else {
             self.head.forward_train_borrowed(&tr.u[..m * h], m)
         };
@@ -698,14 +698,14 @@ impl<T: Scalar> AiqnActor<T> {
             }
         };
         if tr.u16_on {
-            self.head.backward_with_bf16_input_bands(&tr.u16[..m * h], da, &du_bands);
+            self.head.backward_with_input_bands(&tr.u16[..m * h], da, &du_bands);
         } else {
             self.head.backward_with_input_bands(&tr.u[..m * h], da, &du_bands);
         }
         let dg = &tr.dg[..m * h];
         if dt16_on {
             let (dt16, sums) = (&tr.dt16[..m * h], &tr.dt_sums[..sum_len]);
-            self.tau_emb.backward_weights_a16(&tr.cos_tau[..m * nc], dt16, sums, m);
+            self.tau_emb.backward_weights(&tr.cos_tau[..m * nc], Operand::Bf16 { bits: dt16, block_sums: sums }, m);
         } else {
             self.tau_emb.backward_from(&tr.cos_tau[..m * nc], &tr.dt[..m * h], m, None, false);
         }
@@ -726,7 +726,8 @@ impl<T: Scalar> AiqnActor<T> {
             // Previous-action block of W_ih, b_ih, and the previous-action embedding.
             let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);
             let n = rest * rows;
-            let dp16_on = tr.gru_rest.projection_grad_bf16().is_some() && bf16_operands::<T>(&[(h, nc, n)]);
+            let dgi_in_bf16 = matches!(tr.gru_rest.projection_grad(), Operand::Bf16 { .. });
+            let dp16_on = dgi_in_bf16 && bf16_operands::<T>(&[(h, nc, n)]);
             if tr.p16_on && !dp16_on {
                 // A path that reads p as values: widened from its bf16 bits.
                 let p = buf(&mut tr.p, n * h);
@@ -737,14 +738,14 @@ impl<T: Scalar> AiqnActor<T> {
             let p = || MatRef::row_major(&tr.p[..n * h], n, h);
             let w_prev = MatRef::row_major(&self.gru.weight_ih.value, g, 2 * h).cols_range(h, h);
             let cos_prev = &tr.cos_prev[..n * nc];
-            if let Some(dgi) = tr.gru_rest.projection_grad_bf16() {
+            if let Operand::Bf16 { bits: dgi, .. } = tr.gru_rest.projection_grad() {
                 // dgi in bf16 (only bf16 products read it); its column sums, b_ih's share, are
                 // those of the shared projection's gradient, summed per state from f32 rows.
                 let dgi = MatRef::row_major(dgi, n, g);
                 if tr.p16_on {
-                    matmul_ab16(w_prev_grad, dgi.t(), MatRef::row_major(&tr.p16[..n * h], n, h), true);
+                    matmul(w_prev_grad, dgi.t(), MatRef::row_major(&tr.p16[..n * h], n, h), true);
                 } else {
-                    matmul_a16(w_prev_grad, dgi.t(), p(), true);
+                    matmul(w_prev_grad, dgi.t(), p(), true);
                 }
                 add_column_sums(&mut self.gru.bias_ih.grad, tr.gru_rest.shared_grad());
                 if dp16_on {
@@ -755,7 +756,7 @@ impl<T: Scalar> AiqnActor<T> {
                     // p's values, or for its sign (all that LeakyReLU's backward reads) its bits.
                     let (pv, pv16) = if tr.p16_on { (&[][..], &tr.p16[..n * h]) } else { (&tr.p[..n * h], &[][..]) };
                     let p16_on = tr.p16_on;
-                    matmul_bands_a16(&mut tr.dp, dgi, w_prev, None, 4 * h, &|range, band| {
+                    matmul_bands(&mut tr.dp, dgi, w_prev, None, 4 * h, &|range, band| {
                         let blocks = block_range(&range, n);
                         // SAFETY: every band comes with rows of its own, and so (checked by
                         // block_range) with blocks of its own.
@@ -781,15 +782,16 @@ impl<T: Scalar> AiqnActor<T> {
                         }
                     });
                     let (dp16, sums) = (&tr.dp16[..n * h], &tr.dp_sums[..n.div_ceil(BLOCK_SUM_ROWS) * h]);
-                    self.prev_emb.backward_weights_a16(cos_prev, dp16, sums, n);
+                    self.prev_emb.backward_weights(cos_prev, Operand::Bf16 { bits: dp16, block_sums: sums }, n);
                 } else {
                     let dp = buf(&mut tr.dp, n * h);
-                    matmul_a16(MatMut::row_major(dp, n, h), dgi, w_prev, false);
+                    matmul(MatMut::row_major(dp, n, h), dgi, w_prev, false);
                     LEAKY.backward_in_place(&tr.p[..n * h], dp);
                     self.prev_emb.backward_from(cos_prev, dp, n, None, false);
                 }
             } else {
-                let dgi = tr.gru_rest.projection_grad();
+                let dgi = tr.gru_rest.projection_grad().values();
+                let dgi = &dgi[..];
                 matmul_tn_column_sums(w_prev_grad, dgi, n, p(), true, &mut self.gru.bias_ih.grad);
                 let dp = buf(&mut tr.dp, n * h);
                 matmul(MatMut::row_major(dp, n, h), MatRef::row_major(dgi, n, g), w_prev, false);
@@ -798,7 +800,7 @@ impl<T: Scalar> AiqnActor<T> {
             }
         }
         self.gru.backward_projected_with(&mut tr.gru_first, dh1, None);
-        let dgi0 = tr.gru_first.projection_grad();
+        let dgi0 = tr.gru_first.projection_grad().values();
         for (acc, row) in dstate_proj.chunks_exact_mut(g).zip(dgi0.chunks_exact(g)) {
             for (a, &v) in acc.iter_mut().zip(row) {
                 *a += v;
@@ -807,7 +809,7 @@ impl<T: Scalar> AiqnActor<T> {
         // Step 0's constant previous-action term c0 = p0 W_prev^T: its gradient is the sum of dgi0.
         let dgi0_sum = buf(&mut tr.dgi0_sum, g);
         dgi0_sum.fill(T::zero());
-        add_column_sums(dgi0_sum, dgi0);
+        add_column_sums(dgi0_sum, &dgi0);
         // b_ih's share of step 0 is the same sum.
         self.gru.bias_ih.grad.iter_mut().zip(dgi0_sum.iter()).for_each(|(b, &s)| *b += s);
         {

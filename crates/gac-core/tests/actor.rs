@@ -219,37 +219,51 @@ fn bf16_operands_change_only_the_bias_sums_and_do_not_depend_on_the_thread_count
     let targets = f(test_values(rows * dims, 12, -0.9, 0.9));
     let taus = f(test_values(rows * dims, 13, 0.0, 1.0));
     let w = f(test_values(rows * dims, 14, -1.0, 1.0));
-    let run = |threads: usize, a16: bool| {
-        let mut actor = AiqnActor::<f32>::new(obs, dims, hidden, n_cos, &mut rng(3));
-        kernel::with_precision(Precision::Bf16, || {
-            kernel::with_bf16_operands(a16, || {
-                gac_nn::par::with_threads(threads, || {
-                    actor.train_forward(&states, n_states, &row_state, &targets, &taus);
-                    actor.train_backward(&w);
+    // Also under the emulated tile kernel, which runs the bf16 storage paths on a CPU without
+    // AMX too (on AMX it changes nothing).
+    for emulate in [false, true] {
+        let run = |threads: usize, a16: bool| {
+            let mut actor = AiqnActor::<f32>::new(obs, dims, hidden, n_cos, &mut rng(3));
+            let mut train = || {
+                kernel::with_precision(Precision::Bf16, || {
+                    kernel::with_bf16_operands(a16, || {
+                        gac_nn::par::with_threads(threads, || {
+                            actor.train_forward(&states, n_states, &row_state, &targets, &taus);
+                            actor.train_backward(&w);
+                        })
+                    })
                 })
-            })
-        });
-        let mut grads = Vec::new();
-        actor.visit_params(&mut |p| grads.push((p.name.clone(), p.grad.clone())));
-        grads
-    };
-    let (f32_stored, two, one) = (run(2, false), run(2, true), run(1, true));
-    let bits = |g: &[(String, Vec<f32>)]| {
-        g.iter().map(|(_, v)| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()).collect::<Vec<_>>()
-    };
-    assert!(bits(&one) == bits(&two), "1 and 2 threads");
-    let mut differing_biases = 0;
-    for ((name, a), (_, b)) in two.iter().zip(&f32_stored) {
-        let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-        assert!(scale > 0.0, "{name}: the gradient flowed");
-        if name.contains("bias") || name == "head.2.weight" {
-            assert!(a.iter().zip(b).all(|(u, v)| (u - v).abs() <= 1e-5 * scale), "{name}: within f32 rounding");
-            differing_biases += a.iter().zip(b).any(|(u, v)| u.to_bits() != v.to_bits()) as usize;
-        } else {
-            assert!(a.iter().zip(b).all(|(u, v)| u.to_bits() == v.to_bits()), "{name}: the same bits");
+            };
+            if emulate {
+                kernel::with_emulated_amx(train);
+            } else {
+                train();
+            }
+            let mut grads = Vec::new();
+            actor.visit_params(&mut |p| grads.push((p.name.clone(), p.grad.clone())));
+            grads
+        };
+        let (f32_stored, two, one) = (run(2, false), run(2, true), run(1, true));
+        let bits = |g: &[(String, Vec<f32>)]| {
+            g.iter().map(|(_, v)| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()).collect::<Vec<_>>()
+        };
+        assert!(bits(&one) == bits(&two), "1 and 2 threads");
+        let mut differing_biases = 0;
+        for ((name, a), (_, b)) in two.iter().zip(&f32_stored) {
+            let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            assert!(scale > 0.0, "{name}: the gradient flowed");
+            if name.contains("bias") || name == "head.2.weight" {
+                assert!(a.iter().zip(b).all(|(u, v)| (u - v).abs() <= 1e-5 * scale), "{name}: within f32 rounding");
+                differing_biases += a.iter().zip(b).any(|(u, v)| u.to_bits() != v.to_bits()) as usize;
+            } else {
+                assert!(
+                    a.iter().zip(b).all(|(u, v)| u.to_bits() == v.to_bits()),
+                    "{name}: the same bits (emulated: {emulate})"
+                );
+            }
         }
-    }
-    if kernel::bf16_available() {
-        assert!(differing_biases > 0, "with AMX the bf16 operands must have been used");
+        if kernel::bf16_available() || emulate {
+            assert!(differing_biases > 0, "with AMX or its emulation the bf16 operands must have been used");
+        }
     }
 }

@@ -15,9 +15,9 @@
 
 use rand::Rng;
 
-use crate::kernel::{
-    matmul, matmul_a16, matmul_bands, matmul_bands_a16, matmul_bias, matmul_tn_column_sums, store_bf16, MatMut, MatRef,
-};
+use crate::bf16::Operand;
+use crate::kernel::{matmul, matmul_bands, matmul_bias, matmul_tn_column_sums, store_bf16, MatMut, MatRef};
+use crate::mat::MatOperand;
 use crate::par;
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
@@ -101,18 +101,22 @@ impl<T: Scalar> GruCache<T> {
         &self.h[bh..bh * (self.steps + 1)]
     }
 
-    /// `d loss / d gi` of the last backward pass, `[steps, rows, 3H]`; after a backward that
-    /// stored it in bf16 ([`GruCache::projection_grad_bf16`]) there is none in f32 (panics).
-    pub fn projection_grad(&self) -> &[T] {
-        assert!(!self.a16, "GRU: this backward stored d loss / d gi in bf16 (projection_grad_bf16)");
-        &self.dgi[..self.steps * self.rows * 3 * self.hidden]
+    /// `d loss / d gi` of the last backward pass, `[steps, rows, 3H]`: values, or bf16 bits where
+    /// that backward stored it so (a grouped run whose products run in bf16; the sum of its rows
+    /// is then that of [`GruCache::shared_grad`]'s, and the operand carries no sums of its own).
+    pub fn projection_grad(&self) -> Operand<'_, T> {
+        let len = self.steps * self.rows * 3 * self.hidden;
+        if self.a16 {
+            Operand::Bf16 { bits: &self.dgi16[..len], block_sums: &[] }
+        } else {
+            Operand::Values(&self.dgi[..len])
+        }
     }
 
-    /// `d loss / d gi` of the last backward pass as bf16 bits, `[steps, rows, 3H]`, where that
-    /// backward stored it so (a grouped run whose products run on AMX; the sum of its rows is
-    /// that of [`GruCache::shared_grad`]'s); else `None` and [`GruCache::projection_grad`] has it.
-    pub fn projection_grad_bf16(&self) -> Option<&[u16]> {
-        self.a16.then(|| &self.dgi16[..self.steps * self.rows * 3 * self.hidden])
+    /// [`GruCache::projection_grad`] of a run that stores it as values (every ungrouped one).
+    fn projection_grad_values(&self) -> &[T] {
+        assert!(!self.a16, "GRU: this backward stored d loss / d gi as bf16 bits");
+        &self.dgi[..self.steps * self.rows * 3 * self.hidden]
     }
 
     /// `dh += dgh_t W_hh` for step `t` of the backward, from dgh's bf16 bits where it stored them.
@@ -121,7 +125,7 @@ impl<T: Scalar> GruCache<T> {
         let rg = t * rows * 3 * hd..(t + 1) * rows * 3 * hd;
         let dh = MatMut::row_major(&mut self.dh[..rows * hd], rows, hd);
         if self.a16 {
-            matmul_a16(dh, MatRef::row_major(&self.dgh16[rg], rows, 3 * hd), w_hh, true);
+            matmul(dh, MatRef::row_major(&self.dgh16[rg], rows, 3 * hd), w_hh, true);
         } else {
             matmul(dh, MatRef::row_major(&self.dgh[rg], rows, 3 * hd), w_hh, true);
         }
@@ -512,12 +516,12 @@ impl<T: Scalar> Gru<T> {
         let mut cache = std::mem::take(&mut self.cache);
         self.backward_projected_with(&mut cache, dout, dh0);
         self.cache = cache;
-        self.cache.projection_grad()
+        self.cache.projection_grad_values()
     }
 
     /// `d loss / d gi` of the last backward pass on the GRU's own cache, `[steps, rows, 3H]`.
     pub fn projection_grad(&self) -> &[T] {
-        self.cache.projection_grad()
+        self.cache.projection_grad_values()
     }
 
     /// The recurrent part of the backward pass of the run in `cache`: accumulates the gradients
@@ -692,7 +696,7 @@ impl<T: Scalar> Gru<T> {
         if steps > first && a16 {
             // b_hh's share of every step but a grouped h0's, from the per-group sums.
             let n_rows = (steps - first) * rows;
-            matmul_a16(
+            matmul(
                 MatMut::row_major(&mut self.weight_hh.grad, g, hd),
                 MatRef::row_major(&c.dgh16[first * rows * g..steps * rows * g], n_rows, g).t(),
                 MatRef::row_major(&c.h[first * bh..steps * bh], n_rows, hd),
@@ -813,10 +817,9 @@ fn gate_grad_rows_impl<T: Scalar, const CARRY: bool>(
 #[derive(Clone, Copy)]
 pub enum Projection<'a, T> {
     Rows(&'a [T]),
-    Product(MatRef<'a, T>, MatRef<'a, T>),
-    /// The product with the input given as bf16 bits (its producer stored it so: only bf16
-    /// products read it); the bits of `Product` on the values they were rounded from.
-    Product16(MatRef<'a, u16>, MatRef<'a, T>),
+    /// The product; the input as values or as bf16 bits (its producer stored it so: only bf16
+    /// products read it; the bits of the values' product they were rounded from).
+    Product(MatOperand<'a, T>, MatRef<'a, T>),
 }
 
 impl<T: Scalar> Projection<'_, T> {
@@ -825,7 +828,6 @@ impl<T: Scalar> Projection<'_, T> {
         match self {
             Projection::Rows(_) => None,
             Projection::Product(x, w) => Some((x.rows(), w.cols())),
-            Projection::Product16(x, w) => Some((x.rows(), w.cols())),
         }
     }
 
@@ -834,9 +836,6 @@ impl<T: Scalar> Projection<'_, T> {
         match *self {
             Projection::Rows(_) => unreachable!("Projection::Rows is no product"),
             Projection::Product(x, w) => matmul(MatMut::row_major(out, n, w.cols()), x.rows_range(r0, n), w, false),
-            Projection::Product16(x, w) => {
-                matmul_a16(MatMut::row_major(out, n, w.cols()), x.rows_range(r0, n), w, false)
-            }
         }
     }
 
@@ -845,7 +844,6 @@ impl<T: Scalar> Projection<'_, T> {
         match *self {
             Projection::Rows(_) => unreachable!("Projection::Rows is no product"),
             Projection::Product(x, w) => matmul_bands(scratch, x, w, None, row_work, f),
-            Projection::Product16(x, w) => matmul_bands_a16(scratch, x, w, None, row_work, f),
         }
     }
 }

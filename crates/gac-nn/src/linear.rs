@@ -2,10 +2,8 @@
 
 use rand::Rng;
 
-use crate::kernel::{
-    matmul, matmul_a16, matmul_ab16, matmul_bands, matmul_bands_a16, matmul_bias, matmul_tn_column_sums, BandFn,
-    MatMut, MatRef,
-};
+use crate::bf16::Operand;
+use crate::kernel::{matmul, matmul_bands, matmul_bias, matmul_tn_column_sums, BandFn, MatMut, MatRef};
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
 use crate::{ensure_len, Mode};
@@ -97,28 +95,14 @@ impl<T: Scalar> Linear<T> {
 
     /// `y = x W^T + b` handed to `f` band by band ([`matmul_bands`], `scratch` its fallback
     /// buffer) instead of stored: for a caller that turns each band into something else at once
-    /// (an activation, a product with another row) while it is in cache.
+    /// (an activation, a product with another row) while it is in cache. `x` as values or as
+    /// bf16 bits ([`Operand`]).
     #[track_caller]
-    pub fn forward_bands(&self, x: &[T], rows: usize, scratch: &mut Vec<T>, f: BandFn<'_, T>) {
-        let (i, o) = (self.in_features, self.out_features);
-        assert!(x.len() >= rows * i, "Linear {}: input holds {} values, need {rows}x{i}", self.weight.name, x.len());
-        matmul_bands(
-            scratch,
-            MatRef::row_major(&x[..rows * i], rows, i),
-            MatRef::row_major(&self.weight.value, o, i).t(),
-            Some(&self.bias.value),
-            4 * o,
-            f,
-        );
-    }
-
-    /// [`Linear::forward_bands`] on an input given as bf16 bits ([`matmul_bands_a16`]).
-    #[track_caller]
-    pub fn forward_bands_a16(&self, x: &[u16], rows: usize, scratch: &mut Vec<T>, f: BandFn<'_, T>) {
-        let (i, o) = (self.in_features, self.out_features);
+    pub fn forward_bands<'x>(&self, x: impl Into<Operand<'x, T>>, rows: usize, scratch: &mut Vec<T>, f: BandFn<'_, T>) {
+        let (x, i, o) = (x.into(), self.in_features, self.out_features);
         assert!(x.len() >= rows * i, "Linear {}: input holds {} values, need {rows}x{i}", self.weight.name, x.len());
         let w_t = MatRef::row_major(&self.weight.value, o, i).t();
-        matmul_bands_a16(scratch, MatRef::row_major(&x[..rows * i], rows, i), w_t, Some(&self.bias.value), 4 * o, f);
+        matmul_bands(scratch, x.mat(rows, i), w_t, Some(&self.bias.value), 4 * o, f);
     }
 
     /// Backward given the input the forward saw: `dW += dy^T x`, `db += sum_rows dy`, and
@@ -151,74 +135,61 @@ impl<T: Scalar> Linear<T> {
     /// [`Linear::backward_from`] with `d loss / d x` handed to `f` band by band
     /// ([`matmul_bands`], `scratch` its fallback buffer) instead of stored: for a caller that
     /// reads it once, right away (the AIQN actor's head input, `[12288, 400]` at paper sizes).
+    /// `x` and `dy` as values or as bf16 bits ([`Operand`]; see [`Linear::backward_weights`]).
     #[track_caller]
-    pub fn backward_from_bands(&mut self, x: &[T], dy: &[T], rows: usize, scratch: &mut Vec<T>, f: BandFn<'_, T>) {
-        let (i, o) = (self.in_features, self.out_features);
-        self.backward_from(x, dy, rows, None, false);
-        matmul_bands(
-            scratch,
-            MatRef::row_major(&dy[..rows * o], rows, o),
-            MatRef::row_major(&self.weight.value, o, i),
-            None,
-            4 * i,
-            f,
-        );
-    }
-
-    /// [`Linear::backward_from_bands`] with `dy` as bf16 bits (only this layer's products read
-    /// it) and its column sums from the producer (`dy_sums`: blocks of `o` partial sums, added to
-    /// the bias gradient block by block).
-    #[track_caller]
-    pub fn backward_from_bands_a16(
+    pub fn backward_from_bands<'x, 'd>(
         &mut self,
-        x: &[T],
-        dy: &[u16],
-        dy_sums: &[T],
-        rows: usize,
-        scratch: &mut Vec<T>,
-        f: BandFn<'_, T>,
-    ) {
-        self.backward_weights_a16(x, dy, dy_sums, rows);
-        self.input_grad_bands_a16(dy, rows, scratch, f);
-    }
-
-    /// `d loss / d x = dy W` band by band, `dy` as bf16 bits.
-    fn input_grad_bands_a16(&self, dy: &[u16], rows: usize, scratch: &mut Vec<T>, f: BandFn<'_, T>) {
-        let (i, o) = (self.in_features, self.out_features);
-        let dy = MatRef::row_major(&dy[..rows * o], rows, o);
-        matmul_bands_a16(scratch, dy, MatRef::row_major(&self.weight.value, o, i), None, 4 * i, f);
-    }
-
-    /// [`Linear::backward_from_bands_a16`] with the input `x` as bf16 bits too (its producer
-    /// stored it so: only bf16 products read it), the weight gradient from [`matmul_ab16`].
-    #[track_caller]
-    pub fn backward_from_bands_ab16(
-        &mut self,
-        x: &[u16],
-        dy: &[u16],
-        dy_sums: &[T],
+        x: impl Into<Operand<'x, T>>,
+        dy: impl Into<Operand<'d, T>>,
         rows: usize,
         scratch: &mut Vec<T>,
         f: BandFn<'_, T>,
     ) {
         let (i, o) = (self.in_features, self.out_features);
-        assert!(dy.len() >= rows * o && x.len() >= rows * i, "Linear {}: backward buffers too small", self.weight.name);
-        let (dy16, x) = (MatRef::row_major(&dy[..rows * o], rows, o), MatRef::row_major(&x[..rows * i], rows, i));
-        matmul_ab16(MatMut::row_major(&mut self.weight.grad, o, i), dy16.t(), x, true);
-        crate::par::add_column_sums(&mut self.bias.grad, dy_sums);
-        self.input_grad_bands_a16(dy, rows, scratch, f);
+        let dy = dy.into();
+        self.backward_weights(x, dy, rows);
+        matmul_bands(scratch, dy.mat(rows, o), MatRef::row_major(&self.weight.value, o, i), None, 4 * i, f);
     }
 
-    /// The weight and bias gradients of [`Linear::backward_from`] (no dx) with `dy` as bf16
-    /// bits and its column sums from the producer, as in [`Linear::backward_from_bands_a16`].
+    /// The weight and bias gradients of [`Linear::backward_from`] alone: `dW += dy^T x` and
+    /// `db += sum_rows dy`. A `dy` stored as bf16 bits brings its producer's column sums
+    /// (`Operand::Bf16::block_sums`, blocks of `out` values), which the bias gradient adds up
+    /// block by block.
     #[track_caller]
-    pub fn backward_weights_a16(&mut self, x: &[T], dy: &[u16], dy_sums: &[T], rows: usize) {
+    pub fn backward_weights<'x, 'd>(
+        &mut self,
+        x: impl Into<Operand<'x, T>>,
+        dy: impl Into<Operand<'d, T>>,
+        rows: usize,
+    ) {
         let (i, o) = (self.in_features, self.out_features);
+        let (x, dy) = (x.into(), dy.into());
         assert!(dy.len() >= rows * o && x.len() >= rows * i, "Linear {}: backward buffers too small", self.weight.name);
-        let dy = MatRef::row_major(&dy[..rows * o], rows, o);
-        let x = MatRef::row_major(&x[..rows * i], rows, i);
-        matmul_a16(MatMut::row_major(&mut self.weight.grad, o, i), dy.t(), x, true);
-        crate::par::add_column_sums(&mut self.bias.grad, dy_sums);
+        let w_grad = MatMut::row_major(&mut self.weight.grad, o, i);
+        match (x, dy) {
+            // dW and db from one read of dy.
+            (Operand::Values(x), Operand::Values(dy)) => matmul_tn_column_sums(
+                w_grad,
+                &dy[..rows * o],
+                rows,
+                MatRef::row_major(&x[..rows * i], rows, i),
+                true,
+                &mut self.bias.grad,
+            ),
+            (x, Operand::Values(dy)) => {
+                matmul(w_grad, MatRef::row_major(&dy[..rows * o], rows, o).t(), x.mat(rows, i), true);
+                crate::par::add_column_sums(&mut self.bias.grad, &dy[..rows * o]);
+            }
+            (x, Operand::Bf16 { bits, block_sums }) => {
+                assert!(
+                    !block_sums.is_empty(),
+                    "Linear {}: a bf16 dy needs its producer's column sums",
+                    self.weight.name
+                );
+                matmul(w_grad, MatRef::row_major(&bits[..rows * o], rows, o).t(), x.mat(rows, i), true);
+                crate::par::add_column_sums(&mut self.bias.grad, block_sums);
+            }
+        }
     }
 
     /// The output of the last [`Linear::forward`].

@@ -143,3 +143,48 @@ impl<'a, T> MatMut<'a, T> {
         &mut self.data[..self.rows * self.cols]
     }
 }
+
+/// A product's operand as its producer stored it: values, or the bf16 bits of values (a
+/// producer stores bf16 when every product that reads the buffer rounds its operands to bf16
+/// anyway, see [`crate::kernel::bf16_operands`]). The products take either
+/// ([`crate::kernel::matmul`], [`crate::kernel::matmul_bands`]) and give the same bits for bf16
+/// bits as for the values they were rounded from wherever the product runs on AMX.
+#[derive(Clone, Copy, Debug)]
+pub enum MatOperand<'a, T> {
+    Values(MatRef<'a, T>),
+    Bf16(MatRef<'a, u16>),
+}
+
+impl<'a, T: crate::Scalar> From<MatRef<'a, T>> for MatOperand<'a, T> {
+    fn from(m: MatRef<'a, T>) -> Self {
+        MatOperand::Values(m)
+    }
+}
+
+impl<'a, T: crate::Scalar> From<MatRef<'a, u16>> for MatOperand<'a, T> {
+    fn from(m: MatRef<'a, u16>) -> Self {
+        MatOperand::Bf16(m)
+    }
+}
+
+impl<T> MatOperand<'_, T> {
+    /// Rows `start..start + len`, as [`MatRef::rows_range`].
+    pub fn rows_range(self, start: usize, len: usize) -> Self {
+        match self {
+            MatOperand::Values(m) => MatOperand::Values(m.rows_range(start, len)),
+            MatOperand::Bf16(m) => MatOperand::Bf16(m.rows_range(start, len)),
+        }
+    }
+    pub fn rows(&self) -> usize {
+        match self {
+            MatOperand::Values(m) => m.rows,
+            MatOperand::Bf16(m) => m.rows,
+        }
+    }
+    pub fn cols(&self) -> usize {
+        match self {
+            MatOperand::Values(m) => m.cols,
+            MatOperand::Bf16(m) => m.cols,
+        }
+    }
+}

@@ -3,6 +3,7 @@
 use rand::Rng;
 
 use crate::activation::{with_elementwise, Activation};
+use crate::bf16::Operand;
 use crate::kernel::{self, BandFn};
 use crate::linear::Linear;
 use crate::par;
@@ -35,6 +36,8 @@ pub struct Mlp<T> {
     grad_sums: Vec<T>,
     /// With them, the scalar output layer's gradients summed per [`SUM_ROWS`] rows.
     out_sums: Vec<T>,
+    /// Whether the last backward stored `grad16` (else its f32 rows).
+    grad_in_bf16: bool,
     rows: usize,
     cached: bool,
     /// The last training forward copied its input (else the caller keeps it for the backward).
@@ -68,6 +71,7 @@ impl<T: Scalar> Mlp<T> {
             grad16: Vec::new(),
             grad_sums: Vec::new(),
             out_sums: Vec::new(),
+            grad_in_bf16: false,
             rows: 0,
             cached: false,
             input_cached: false,
@@ -107,48 +111,33 @@ impl<T: Scalar> Mlp<T> {
     /// Forward over `rows` rows of `x` (`[rows, in]`); returns `[rows, out]`.
     #[track_caller]
     pub fn forward(&mut self, x: &[T], rows: usize, mode: Mode) -> &[T] {
-        self.forward_impl(Input::F32(x), rows, mode, true)
+        self.forward_impl(Operand::Values(x), rows, mode, true)
     }
 
     /// A training forward that keeps no copy of its input: the caller keeps `x` unchanged and
-    /// hands it to [`Mlp::backward_with_input`] (the AIQN actor's head, whose 12288-row input
-    /// the actor keeps anyway: the copy was a pass over 20 MB).
+    /// hands it to [`Mlp::backward_with_input`] or [`Mlp::backward_with_input_bands`] (the AIQN
+    /// actor's head, whose 12288-row input the actor keeps anyway: the copy was a pass over 20
+    /// MB). `x` as values, or as bf16 bits ([`Operand`]) for a scalar head of one hidden layer
+    /// (`Mlp::scalar_head_from` is 0: the actor's head) whose products alone read it: the bits
+    /// of the f32 input's run where those products run on AMX (elsewhere, of the widened values).
     #[track_caller]
-    pub fn forward_train_borrowed(&mut self, x: &[T], rows: usize) -> &[T] {
-        self.forward_impl(Input::F32(x), rows, Mode::Train, false)
-    }
-
-    /// [`Mlp::forward_train_borrowed`] of a scalar head of one hidden layer
-    /// ([`Mlp::scalar_head_from`] is 0: the AIQN actor's head) on an input given as bf16 bits,
-    /// which only its products read: the bits of the f32 input's run where those products run on
-    /// AMX (elsewhere, of the widened values). Its backward is
-    /// [`Mlp::backward_with_bf16_input_bands`].
-    #[track_caller]
-    pub fn forward_train_borrowed_bf16(&mut self, x: &[u16], rows: usize) -> &[T] {
-        assert_eq!(self.scalar_head_from(), 0, "Mlp: a bf16 input needs a scalar head of one hidden layer");
-        self.forward_impl(Input::Bf16(x), rows, Mode::Train, false)
-    }
-
-    /// The backward of [`Mlp::forward_train_borrowed_bf16`] given the bf16 input it saw, with
-    /// `d loss / d x` handed to `f` band by band as in [`Mlp::backward_with_input_bands`].
-    #[track_caller]
-    pub fn backward_with_bf16_input_bands(&mut self, x: &[u16], dy: &[T], f: BandFn<'_, T>) {
-        assert!(self.cached, "Mlp::backward_with_bf16_input_bands without a training-mode forward");
-        assert_eq!(self.scalar_head_from(), 0, "Mlp: a bf16 input needs a scalar head of one hidden layer");
-        let n_in = self.in_features();
-        assert!(x.len() >= self.rows * n_in, "Mlp backward: input holds {} values, need {}x{n_in}", x.len(), self.rows);
-        self.backward_impl(Input::Bf16(x), dy, None, Some(f));
+    pub fn forward_train_borrowed<'x>(&mut self, x: impl Into<Operand<'x, T>>, rows: usize) -> &[T] {
+        let x = x.into();
+        if matches!(x, Operand::Bf16 { .. }) {
+            assert_eq!(self.scalar_head_from(), 0, "Mlp: a bf16 input needs a scalar head of one hidden layer");
+        }
+        self.forward_impl(x, rows, Mode::Train, false)
     }
 
     #[track_caller]
-    fn forward_impl(&mut self, x: Input<'_, T>, rows: usize, mode: Mode, copy_input: bool) -> &[T] {
+    fn forward_impl(&mut self, x: Operand<'_, T>, rows: usize, mode: Mode, copy_input: bool) -> &[T] {
         let n_in = self.in_features();
         assert!(x.len() >= rows * n_in, "Mlp: input holds {} values, need {rows}x{n_in}", x.len());
         self.rows = rows;
         self.cached = mode == Mode::Train;
         self.input_cached = self.cached && copy_input;
         if self.input_cached {
-            let Input::F32(x) = x else { unreachable!("only f32 inputs are copied") };
+            let Operand::Values(x) = x else { unreachable!("only f32 inputs are copied") };
             ensure_len(&mut self.input, rows * n_in);
             crate::par::copy(&mut self.input[..rows * n_in], &x[..rows * n_in]);
         }
@@ -160,8 +149,8 @@ impl<T: Scalar> Mlp<T> {
             let out = &mut rest[0];
             ensure_len(out, out_len);
             let input = match (l, x) {
-                (0, Input::F32(x)) => x,
-                (0, Input::Bf16(_)) => unreachable!("a bf16 input goes straight into a scalar head"),
+                (0, Operand::Values(x)) => x,
+                (0, Operand::Bf16 { .. }) => unreachable!("a bf16 input goes straight into a scalar head"),
                 _ => &before[l - 1][..],
             };
             self.layers[l].forward_act_into(input, rows, &mut out[..out_len], act);
@@ -174,7 +163,7 @@ impl<T: Scalar> Mlp<T> {
             let (hidden, y) = rest.split_at_mut(1);
             ensure_len(&mut hidden[0], rows * width);
             ensure_len(&mut y[0], rows);
-            let input = if l == 0 { x } else { Input::F32(&before[l - 1][..]) };
+            let input = if l == 0 { x } else { Operand::Values(&before[l - 1][..]) };
             let (kept, ys) = (&mut hidden[0][..rows * width], &mut y[0][..rows]);
             let layers = (&self.layers[l], &self.layers[l + 1]);
             scalar_head(layers, (self.hidden, self.output), input, rows, &mut self.grad_a, Some(kept), ys);
@@ -190,7 +179,7 @@ impl<T: Scalar> Mlp<T> {
         assert!(self.cached, "Mlp::backward without a training-mode forward");
         assert!(self.input_cached, "Mlp::backward after forward_train_borrowed: use backward_with_input");
         let input = std::mem::take(&mut self.input);
-        self.backward_impl(Input::F32(&input), dy, dx, None);
+        self.backward_impl(Operand::Values(&input), dy, dx, None);
         self.input = input;
     }
 
@@ -200,18 +189,21 @@ impl<T: Scalar> Mlp<T> {
         assert!(self.cached, "Mlp::backward_with_input without a training-mode forward");
         let n_in = self.in_features();
         assert!(x.len() >= self.rows * n_in, "Mlp backward: input holds {} values, need {}x{n_in}", x.len(), self.rows);
-        self.backward_impl(Input::F32(x), dy, dx, None);
+        self.backward_impl(Operand::Values(x), dy, dx, None);
     }
 
     /// [`Mlp::backward_with_input`] with `d loss / d x` handed to `f` band by band instead of
     /// stored (see [`crate::kernel::matmul_bands`]: the same bits, in bands of rows that may
-    /// arrive on two threads at once, in any order).
+    /// arrive on two threads at once, in any order); `x` as [`Mlp::forward_train_borrowed`] saw it.
     #[track_caller]
-    pub fn backward_with_input_bands(&mut self, x: &[T], dy: &[T], f: BandFn<'_, T>) {
+    pub fn backward_with_input_bands<'x>(&mut self, x: impl Into<Operand<'x, T>>, dy: &[T], f: BandFn<'_, T>) {
         assert!(self.cached, "Mlp::backward_with_input_bands without a training-mode forward");
-        let n_in = self.in_features();
+        let (x, n_in) = (x.into(), self.in_features());
         assert!(x.len() >= self.rows * n_in, "Mlp backward: input holds {} values, need {}x{n_in}", x.len(), self.rows);
-        self.backward_impl(Input::F32(x), dy, None, Some(f));
+        if matches!(x, Operand::Bf16 { .. }) {
+            assert_eq!(self.scalar_head_from(), 0, "Mlp: a bf16 input needs a scalar head of one hidden layer");
+        }
+        self.backward_impl(x, dy, None, Some(f));
     }
 
     /// The scalar head's backward pass (`grad_a` holds d loss / d y) through its last layer and
@@ -279,7 +271,7 @@ impl<T: Scalar> Mlp<T> {
         self.layers[last].backward_from(&self.acts[last - 1][..rows * i], &self.grad_a[..rows], rows, None, false);
     }
 
-    fn backward_impl(&mut self, x: Input<'_, T>, dy: &[T], dx: Option<&mut [T]>, dx_bands: Option<BandFn<'_, T>>) {
+    fn backward_impl(&mut self, x: Operand<'_, T>, dy: &[T], dx: Option<&mut [T]>, dx_bands: Option<BandFn<'_, T>>) {
         let rows = self.rows;
         let n_out = self.out_features();
         assert!(dy.len() >= rows * n_out, "Mlp backward: dy holds {} values, need {rows}x{n_out}", dy.len());
@@ -295,6 +287,7 @@ impl<T: Scalar> Mlp<T> {
         // runs the other layers.
         let fused = self.scalar_head_from() < n;
         let plain = if fused { n - 1 } else { n };
+        self.grad_in_bf16 = false;
         // The one hidden layer of a scalar head whose input gradient goes to bands (the actor's
         // head): its d loss / d pre-activation feeds only its two products, so with both on
         // AMX it is stored in bf16 (half the memory traffic of the f32 rows, which are not kept).
@@ -302,24 +295,16 @@ impl<T: Scalar> Mlp<T> {
             let (i, n_in) = (self.layers[0].out_features, self.layers[0].in_features);
             if crate::kernel::bf16_operands::<T>(&[(i, n_in, rows), (rows, n_in, i)]) {
                 self.scalar_head_grad_bf16(rows);
+                self.grad_in_bf16 = true;
                 let (grad16, sums) = (&self.grad16[..rows * i], &self.grad_sums[..rows.div_ceil(SUM_ROWS) * i]);
-                let (layer, scratch) = (&mut self.layers[0], &mut self.grad_b);
-                match x {
-                    Input::F32(x) => layer.backward_from_bands_a16(&x[..rows * n_in], grad16, sums, rows, scratch, f),
-                    Input::Bf16(x) => layer.backward_from_bands_ab16(&x[..rows * n_in], grad16, sums, rows, scratch, f),
-                }
+                let dy = Operand::Bf16 { bits: grad16, block_sums: sums };
+                self.layers[0].backward_from_bands(x, dy, rows, &mut self.grad_b, f);
                 return;
             }
         }
         // The f32 passes below read the input as values: a bf16 input (off AMX) is widened.
-        let wide: Vec<T>;
-        let x = match x {
-            Input::F32(x) => x,
-            Input::Bf16(x) => {
-                wide = x.iter().map(|&h| T::of(crate::bf16::bf16_to_f32(h) as f64)).collect();
-                &wide
-            }
-        };
+        let x = x.values();
+        let x = &x[..];
         if fused {
             let last = plain;
             let i = self.layers[last].in_features;
@@ -377,7 +362,7 @@ impl<T: Scalar> Mlp<T> {
                 // output goes to a buffer of its own.
                 ensure_len(&mut scratch.out, rows);
                 let layers = (layer, &self.layers[l + 1]);
-                let input = Input::F32(input);
+                let input = Operand::Values(input);
                 scalar_head(layers, (self.hidden, self.output), input, rows, dst, None, &mut scratch.out[..rows]);
                 return &scratch.out[..rows];
             }
@@ -389,6 +374,13 @@ impl<T: Scalar> Mlp<T> {
         } else {
             &scratch.b[..out]
         }
+    }
+
+    /// Whether the last backward stored the hidden layer's d loss / d pre-activation as bf16
+    /// bits (a scalar head whose products all run in bf16), for tests of that path.
+    #[doc(hidden)]
+    pub fn stores_bf16_gradient(&self) -> bool {
+        self.grad_in_bf16
     }
 
     /// The output of the last forward.
@@ -403,7 +395,7 @@ impl<T: Scalar> Mlp<T> {
 fn scalar_head<T: Scalar>(
     (hidden, last): (&Linear<T>, &Linear<T>),
     (act, out_act): (Activation, Activation),
-    input: Input<'_, T>,
+    input: Operand<'_, T>,
     rows: usize,
     scratch: &mut Vec<T>,
     kept: Option<&mut [T]>,
@@ -422,26 +414,7 @@ fn scalar_head<T: Scalar>(
             None => kernel::head_rows::<T, false>((act, out_act), band, w, b, &mut [], ys),
         }
     };
-    match input {
-        Input::F32(x) => hidden.forward_bands(x, rows, scratch, &f),
-        Input::Bf16(x) => hidden.forward_bands_a16(x, rows, scratch, &f),
-    }
-}
-
-/// A layer's input: values, or bf16 bits of them.
-#[derive(Clone, Copy)]
-enum Input<'a, T> {
-    F32(&'a [T]),
-    Bf16(&'a [u16]),
-}
-
-impl<T> Input<'_, T> {
-    fn len(&self) -> usize {
-        match self {
-            Input::F32(x) => x.len(),
-            Input::Bf16(x) => x.len(),
-        }
-    }
+    hidden.forward_bands(input, rows, scratch, &f)
 }
 
 /// Buffers for [`Mlp::infer`]; they grow to the largest batch seen.

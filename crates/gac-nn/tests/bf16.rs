@@ -69,6 +69,15 @@ fn expect_amx_uncached() -> bool {
     flags.split_whitespace().any(|f| f == "amx_bf16") && flags.split_whitespace().any(|f| f == "amx_tile")
 }
 
+/// `f` under the emulated tile kernel when `on` (see `kernel::with_emulated_amx`).
+fn emulated<R>(on: bool, f: impl FnOnce() -> R) -> R {
+    if on {
+        kernel::with_emulated_amx(f)
+    } else {
+        f()
+    }
+}
+
 /// `matmul_bf16`, asserting AMX ran where it must.
 #[track_caller]
 fn bf16_product(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
@@ -961,42 +970,46 @@ fn grouped_gru_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one(
     let shared = values(groups * g, 42);
     let h0 = values(groups * hidden, 43);
     let dout = values(steps * rows * hidden, 44);
-    for (with_h0, threads) in [(true, 1), (true, 2), (false, 2)] {
+    // Each case also under the emulated tile kernel, which runs the bf16 storage path on a CPU
+    // without AMX too (on AMX it changes nothing).
+    for (with_h0, threads, emulate) in
+        [(true, 1, false), (true, 2, false), (false, 2, false), (true, 1, true), (true, 2, true), (false, 2, true)]
+    {
         let run = |a16: bool| {
-            kernel::with_precision(Precision::Bf16, || {
-                kernel::with_bf16_operands(a16, || {
-                    gac_nn::par::with_threads(threads, || {
-                        let mut gru =
-                            Gru::<f32>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(35));
-                        let mut cache = GruCache::new();
-                        cache.projection_mut(steps, rows, hidden).copy_from_slice(&own);
-                        let h0 = with_h0.then_some(&h0[..]);
-                        gru.forward_projected_shared_with(
-                            &mut cache,
-                            steps,
-                            rows,
-                            h0,
-                            Mode::Train,
-                            &shared,
-                            &row_state,
-                            None,
-                        );
-                        // (Per group with a per-group h0, else per row.)
-                        let mut dh0 = vec![0.0f32; if with_h0 { groups } else { rows } * hidden];
-                        gru.backward_projected_with(&mut cache, &dout, Some(&mut dh0));
-                        let dgi = match cache.projection_grad_bf16() {
-                            Some(d) => d.to_vec(),
-                            None => {
-                                let f = cache.projection_grad();
-                                let mut d = vec![0u16; f.len()];
-                                kernel::store_bf16(f, &mut d);
-                                d
-                            }
-                        };
-                        let stored = cache.projection_grad_bf16().is_some();
-                        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                        let exact = vec![bits(&dh0), bits(cache.shared_grad()), bits(&gru.weight_hh.grad)];
-                        (stored, dgi, exact, gru.bias_hh.grad.clone())
+            emulated(emulate, || {
+                kernel::with_precision(Precision::Bf16, || {
+                    kernel::with_bf16_operands(a16, || {
+                        gac_nn::par::with_threads(threads, || {
+                            let mut gru =
+                                Gru::<f32>::new("gru", 5, hidden, &mut rand_chacha::ChaCha8Rng::seed_from_u64(35));
+                            let mut cache = GruCache::new();
+                            cache.projection_mut(steps, rows, hidden).copy_from_slice(&own);
+                            let h0 = with_h0.then_some(&h0[..]);
+                            gru.forward_projected_shared_with(
+                                &mut cache,
+                                steps,
+                                rows,
+                                h0,
+                                Mode::Train,
+                                &shared,
+                                &row_state,
+                                None,
+                            );
+                            // (Per group with a per-group h0, else per row.)
+                            let mut dh0 = vec![0.0f32; if with_h0 { groups } else { rows } * hidden];
+                            gru.backward_projected_with(&mut cache, &dout, Some(&mut dh0));
+                            let (dgi, stored) = match cache.projection_grad() {
+                                gac_nn::bf16::Operand::Bf16 { bits, .. } => (bits.to_vec(), true),
+                                gac_nn::bf16::Operand::Values(f) => {
+                                    let mut d = vec![0u16; f.len()];
+                                    kernel::store_bf16(f, &mut d);
+                                    (d, false)
+                                }
+                            };
+                            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                            let exact = vec![bits(&dh0), bits(cache.shared_grad()), bits(&gru.weight_hh.grad)];
+                            (stored, dgi, exact, gru.bias_hh.grad.clone())
+                        })
                     })
                 })
             })
@@ -1004,8 +1017,8 @@ fn grouped_gru_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one(
         let (stored16, dgi16, exact16, bias16) = run(true);
         let (stored32, dgi32, exact32, bias32) = run(false);
         assert!(!stored32, "bf16 operands switched off");
-        if expect_amx() {
-            assert!(stored16, "this machine has AMX: the grouped backward must store bf16 operands");
+        if expect_amx() || emulate {
+            assert!(stored16, "with AMX or its emulation the grouped backward must store bf16 operands");
         }
         let differ = |a: &[u32], b: &[u32]| a.len() != b.len() || a.iter().zip(b).any(|(x, y)| x != y);
         assert!(
@@ -1017,7 +1030,7 @@ fn grouped_gru_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one(
         for (i, (a, b)) in exact16.iter().zip(&exact32).enumerate() {
             assert!(
                 !differ(a, b),
-                "tensor {i} (dh0, shared gradient, W_hh gradient), h0: {with_h0}, {threads} threads"
+                "tensor {i} (dh0, shared gradient, W_hh gradient), h0: {with_h0}, {threads} threads, emulated: {emulate}"
             );
         }
         let scale = bias32.iter().fold(0.0f32, |m, x| m.max(x.abs()));
@@ -1030,7 +1043,7 @@ fn grouped_gru_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one(
 
 #[test]
 fn bf16_operands_give_the_bits_of_the_product_of_the_values_they_were_rounded_from() {
-    // kernel::matmul_a16 takes a as bf16 bits (a producer's store_bf16): on AMX the bits of the
+    // kernel::matmul takes a as bf16 bits (a producer's store_bf16): on AMX the bits of the
     // bf16 product of the f32 values, for row-major and transposed a (padded rows: column
     // blocks of wider matrices), edges in every dimension, chunked k, accumulating, 1 and 2
     // threads; elsewhere those of the f32 product of the widened values.
@@ -1060,7 +1073,7 @@ fn bf16_operands_give_the_bits_of_the_product_of_the_values_they_were_rounded_fr
                         kernel::matmul(MatMut::row_major(&mut want, m, n), view_wide, case.b(), true)
                     });
                 }
-                kernel::matmul_a16(MatMut::row_major(&mut got, m, n), view16, case.b(), true);
+                kernel::matmul(MatMut::row_major(&mut got, m, n), view16, case.b(), true);
             });
             let differ = want.iter().zip(&got).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
             assert_eq!(differ, 0, "{m}x{n}x{k}, a transposed: {ta}, {threads} threads");
@@ -1070,7 +1083,7 @@ fn bf16_operands_give_the_bits_of_the_product_of_the_values_they_were_rounded_fr
 
 #[test]
 fn both_operands_in_bf16_give_the_bits_of_the_product_of_the_values_they_were_rounded_from() {
-    // kernel::matmul_ab16 takes a and b as bf16 bits (a weight gradient d^T x whose x a producer
+    // kernel::matmul takes a and b as bf16 bits (a weight gradient d^T x whose x a producer
     // stored in bf16): the bits of the bf16 product of the f32 values on AMX, for row-major and
     // transposed a, b row-major with padded rows, edges in every dimension (n not a multiple of
     // 16, k not of 32), chunked k, accumulating, 1 and 2 threads; elsewhere those of the f32
@@ -1101,7 +1114,7 @@ fn both_operands_in_bf16_give_the_bits_of_the_product_of_the_values_they_were_ro
                         kernel::matmul(MatMut::row_major(&mut want, m, n), a_view(&wa), b_wide, true)
                     });
                 }
-                kernel::matmul_ab16(MatMut::row_major(&mut got, m, n), a_view16, b_view16, true);
+                kernel::matmul(MatMut::row_major(&mut got, m, n), a_view16, b_view16, true);
             });
             let differ = want.iter().zip(&got).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
             assert_eq!(differ, 0, "{m}x{n}x{k}, a transposed: {ta}, {threads} threads");
@@ -1118,54 +1131,63 @@ fn scalar_head_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one(
     // hidden bias's gradient and the output layer's, summed per block in the same pass, agree to
     // f32 rounding; 1 and 2 threads, a row count with a partial block.
     use gac_nn::{Activation, Mlp};
-    // The input is given as bf16 values, so that its bf16 bits (forward_train_borrowed_bf16,
+    // The input is given as bf16 values, so that its bf16 bits (forward_train_borrowed of bits,
     // the actor's u) must give every bit of the f32 run too, with or without AMX.
     let (rows, n_in, hidden) = (333, 72, 96);
     let x: Vec<f32> = values(rows * n_in, 61).into_iter().map(round_to_bf16).collect();
     let mut x16 = vec![0u16; x.len()];
     kernel::store_bf16(&x, &mut x16);
     let dy = values(rows, 62);
-    for threads in [1, 2] {
+    // Also under the emulated tile kernel, which runs the bf16 storage path on a CPU without AMX
+    // too (on AMX it changes nothing).
+    for (threads, emulate) in [(1, false), (2, false), (1, true), (2, true)] {
         let run = |a16: bool, input16: bool| {
-            kernel::with_precision(Precision::Bf16, || {
-                kernel::with_bf16_operands(a16, || {
-                    gac_nn::par::with_threads(threads, || {
-                        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(63);
-                        let mut head = Mlp::<f32>::new(
-                            "head",
-                            &[n_in, hidden, 1],
-                            Activation::LeakyRelu(0.01),
-                            Activation::Tanh,
-                            &mut rng,
-                        );
-                        let ys: Vec<u32> = if input16 {
-                            head.forward_train_borrowed_bf16(&x16, rows).iter().map(|v| v.to_bits()).collect()
-                        } else {
-                            head.forward_train_borrowed(&x, rows).iter().map(|v| v.to_bits()).collect()
-                        };
-                        let dx: Vec<std::sync::atomic::AtomicU32> =
-                            (0..rows * n_in).map(|_| std::sync::atomic::AtomicU32::new(u32::MAX)).collect();
-                        let take = |range: std::ops::Range<usize>, band: &[f32]| {
-                            for (r, row) in range.zip(band.chunks_exact(n_in)) {
-                                for (j, v) in row.iter().enumerate() {
-                                    dx[r * n_in + j].store(v.to_bits(), Ordering::Relaxed);
+            emulated(emulate, || {
+                kernel::with_precision(Precision::Bf16, || {
+                    kernel::with_bf16_operands(a16, || {
+                        gac_nn::par::with_threads(threads, || {
+                            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(63);
+                            let mut head = Mlp::<f32>::new(
+                                "head",
+                                &[n_in, hidden, 1],
+                                Activation::LeakyRelu(0.01),
+                                Activation::Tanh,
+                                &mut rng,
+                            );
+                            let ys: Vec<u32> = if input16 {
+                                head.forward_train_borrowed(&x16[..], rows).iter().map(|v| v.to_bits()).collect()
+                            } else {
+                                head.forward_train_borrowed(&x, rows).iter().map(|v| v.to_bits()).collect()
+                            };
+                            let dx: Vec<std::sync::atomic::AtomicU32> =
+                                (0..rows * n_in).map(|_| std::sync::atomic::AtomicU32::new(u32::MAX)).collect();
+                            let take = |range: std::ops::Range<usize>, band: &[f32]| {
+                                for (r, row) in range.zip(band.chunks_exact(n_in)) {
+                                    for (j, v) in row.iter().enumerate() {
+                                        dx[r * n_in + j].store(v.to_bits(), Ordering::Relaxed);
+                                    }
                                 }
+                            };
+                            if input16 {
+                                head.backward_with_input_bands(&x16[..], &dy, &take);
+                            } else {
+                                head.backward_with_input_bands(&x, &dy, &take);
                             }
-                        };
-                        if input16 {
-                            head.backward_with_bf16_input_bands(&x16, &dy, &take);
-                        } else {
-                            head.backward_with_input_bands(&x, &dy, &take);
-                        }
-                        let mut grads = Vec::new();
-                        head.visit_params(&mut |p| grads.push(p.grad.clone()));
-                        (dx.iter().map(|v| v.load(Ordering::Relaxed)).collect::<Vec<u32>>(), grads, ys)
+                            let mut grads = Vec::new();
+                            head.visit_params(&mut |p| grads.push(p.grad.clone()));
+                            let stored = head.stores_bf16_gradient();
+                            (dx.iter().map(|v| v.load(Ordering::Relaxed)).collect::<Vec<u32>>(), grads, ys, stored)
+                        })
                     })
                 })
             })
         };
-        let ((dx16, g16, ys16), (dx32, g32, ys32)) = (run(true, false), run(false, false));
-        let (dx_in16, g_in16, ys_in16) = run(true, true);
+        let ((dx16, g16, ys16, stored16), (dx32, g32, ys32, stored32)) = (run(true, false), run(false, false));
+        let (dx_in16, g_in16, ys_in16, _) = run(true, true);
+        assert!(!stored32, "bf16 operands switched off");
+        if expect_amx() || emulate {
+            assert!(stored16, "with AMX or its emulation the head must store its gradient as bf16");
+        }
         assert!(ys16 == ys32 && ys_in16 == ys16, "outputs");
         assert!(dx_in16 == dx16, "d loss / d input from the bf16 input");
         let same = |a: &[Vec<f32>], b: &[Vec<f32>]| {

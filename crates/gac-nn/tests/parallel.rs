@@ -268,7 +268,7 @@ fn shared_projection_step_equals_the_gathered_step() {
             }
         }
         gru.forward_projected_with(&mut cache, 1, rows, Some(reference_h0), Mode::Infer);
-        for projection in [Projection::Rows(&own), Projection::Product(xm, wm)] {
+        for projection in [Projection::Rows(&own), Projection::Product(xm.into(), wm)] {
             let mut h1 = vec![0.0; rows * hidden];
             gru.step_shared_infer(projection, &shared, per, rows, h0, grouped, &mut StepScratch::default(), &mut h1);
             let moved = h1.iter().zip(reference_h0).filter(|(a, b)| (*a - *b).abs() > 1e-3).count();
@@ -292,7 +292,7 @@ fn shared_projection_step_equals_the_gathered_step() {
         let run = |threads: usize, product: bool| {
             gac_nn::par::with_threads(threads, || {
                 let projection = if product {
-                    Projection::Product(MatRef::row_major(&x32, rows, input), MatRef::row_major(&w32, input, g))
+                    Projection::Product(MatRef::row_major(&x32, rows, input).into(), MatRef::row_major(&w32, input, g))
                 } else {
                     Projection::Rows(&own32)
                 };
@@ -376,12 +376,12 @@ fn grouped_training_run_equals_the_gathered_run() {
                 Mode::Train,
                 &shared,
                 row_state,
-                first.map(|(x, w)| gac_nn::Projection::Product(x, w)),
+                first.map(|(x, w)| gac_nn::Projection::Product(x.into(), w)),
             );
         }
         let out = cache.outputs().to_vec();
         gru.backward_projected_with(&mut cache, &w, Some(&mut dh0));
-        let dgi = cache.projection_grad().to_vec();
+        let dgi = cache.projection_grad().values().to_vec();
         let (dh0, dshared) = if gathered {
             (group_sums(&dh0, hidden, row_state, groups), group_sums(&dgi, g, row_state, groups))
         } else {
@@ -426,12 +426,12 @@ fn grouped_training_run_equals_the_gathered_run() {
                 Mode::Train,
                 &shared32,
                 &sorted,
-                first.map(|(x, w)| gac_nn::Projection::Product(x, w)),
+                first.map(|(x, w)| gac_nn::Projection::Product(x.into(), w)),
             );
             let out = bits(cache.outputs());
             let mut dh0 = vec![0.0f32; groups * hidden];
             gru32.backward_projected_with(&mut cache, &w32, Some(&mut dh0));
-            let mut all = vec![out, bits(&dh0), bits(cache.shared_grad()), bits(cache.projection_grad())];
+            let mut all = vec![out, bits(&dh0), bits(cache.shared_grad()), bits(&cache.projection_grad().values())];
             gru32.visit_params(&mut |p| all.push(bits(&p.grad)));
             all
         })

@@ -24,9 +24,9 @@
 //! gradient).
 //!
 //! bf16 operands: where every product that reads an operand runs on AMX ([`bf16_operands`]), its
-//! producer may store it as bf16 bits ([`store_bf16`], the packing's rounding) and the products
-//! take it as such ([`matmul_a16`], [`matmul_bands_a16`] for a bf16 left operand,
-//! [`matmul_ab16`] for both): the same product bits, half the bytes.
+//! producer may store it as bf16 bits ([`store_bf16`], the packing's rounding), and [`matmul`]
+//! and [`matmul_bands`] take it as such ([`MatOperand::Bf16`]): the same product bits, half the
+//! bytes.
 
 //! Layout: this file holds the entry points and picks each product's path; [`policy`] the
 //! settings and size rules, `cpu` the f32/f64 kernels, [`amx`] the bf16 tile kernel, `fused`
@@ -37,9 +37,10 @@ pub mod amx;
 mod cpu;
 mod fused;
 pub mod policy;
+mod tiles;
 
 pub use crate::bf16::{bf16_to_f32, f32_to_bf16, round_to_bf16};
-pub use crate::mat::{MatMut, MatRef};
+pub use crate::mat::{MatMut, MatOperand, MatRef};
 pub use amx::FrozenWeights;
 pub use cpu::{
     backend, default_gemm_threshold, gemm_threshold, set_backend, set_gemm_threshold, Backend, GEMM_THRESHOLD_AVX512,
@@ -69,68 +70,71 @@ macro_rules! if_f32 {
     };
 }
 
-/// `c = a * b` (or `c += a * b` when `accumulate`), the one product of gemm-nn.
+/// `c = a * b` (or `c += a * b` when `accumulate`), the one product of gac-nn.
+///
+/// Either operand may be values ([`MatRef`] of `T`) or bf16 bits ([`MatRef`] of `u16`, see
+/// [`MatOperand`]; a bf16 `a` row-major or transposed with unit row stride, a bf16 `b`
+/// row-major): for operands that their producer stored in bf16 because only bf16 products read
+/// them ([`bf16_operands`]). On AMX bf16 bits give the bits of the product of the f32 values
+/// they were rounded from; elsewhere they are widened and multiplied in `T`.
 ///
 /// Shapes must agree (`a` is m x k, `b` is k x n, `c` is m x n); a mismatch is a programming
 /// error and panics with the shapes. An empty inner dimension leaves `c` zeroed (or unchanged).
 #[track_caller]
-pub fn matmul<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<'_, T>, accumulate: bool) {
-    matmul_checked(
-        c,
-        a,
-        b,
-        accumulate,
-        |c, a, b, acc| if_f32!(T, (c, a, b) => matmul_f32(c, a, b, acc), else matmul_f64(c, a, b, acc)),
-    )
+pub fn matmul<'a, 'b, T: Scalar>(
+    c: MatMut<'_, T>,
+    a: impl Into<MatOperand<'a, T>>,
+    b: impl Into<MatOperand<'b, T>>,
+    accumulate: bool,
+) {
+    use MatOperand::{Bf16, Values};
+    match (a.into(), b.into()) {
+        (Values(a), Values(b)) => matmul_checked(
+            c,
+            a,
+            b,
+            accumulate,
+            |c, a, b, acc| if_f32!(T, (c, a, b) => matmul_f32(c, a, b, acc), else matmul_f64(c, a, b, acc)),
+        ),
+        (Bf16(a), Values(b)) => matmul_checked(
+            c,
+            a,
+            b,
+            accumulate,
+            |c, a, b, acc| if_f32!(T, (c, b) => matmul_a16_f32(c, a, b, acc), else matmul_a16_widened(c, a, b, acc)),
+        ),
+        (Bf16(a), Bf16(b)) => matmul_checked(
+            c,
+            a,
+            b,
+            accumulate,
+            |c, a, b, acc| if_f32!(T, (c) => matmul_ab16_f32(c, a, b, acc), else matmul_ab16_widened(c, a, b, acc)),
+        ),
+        (Values(a), Bf16(b)) => {
+            check_shapes(&c, &a, &b);
+            let wide = widen::<T>(b);
+            matmul(c, a, MatRef::row_major(&wide, b.rows, b.cols), accumulate)
+        }
+    }
 }
 
-/// `c (+)= a b` where `a` holds bf16 bits (row-major, or transposed with unit row stride): for
-/// operands that their producer stored in bf16 because only bf16 products read them (see
-/// [`bf16_operands`]). On AMX the same bits as [`matmul`] on the f32 values they were rounded
-/// from; elsewhere the values are widened and multiplied in `T`.
-#[track_caller]
-pub fn matmul_a16<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRef<'_, T>, accumulate: bool) {
-    matmul_checked(
-        c,
-        a,
-        b,
-        accumulate,
-        |c, a, b, acc| if_f32!(T, (c, b) => matmul_a16_f32(c, a, b, acc), else matmul_a16_widened(c, a, b, acc)),
-    )
-}
-
-/// `c (+)= a * b` with both operands given as bf16 bits (`a` row-major or transposed, `b`
-/// row-major): for a weight gradient `d^T x` whose `d` and `x` only bf16 products read. The
-/// bits of [`matmul`] on the values the bits were rounded from, under `Bf16` on AMX; elsewhere
-/// both are widened and multiplied as [`matmul`] multiplies.
-#[track_caller]
-pub fn matmul_ab16<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRef<'_, u16>, accumulate: bool) {
-    matmul_checked(
-        c,
-        a,
-        b,
-        accumulate,
-        |c, a, b, acc| if_f32!(T, (c) => matmul_ab16_f32(c, a, b, acc), else matmul_ab16_widened(c, a, b, acc)),
-    )
-}
-
-/// The portable [`matmul_ab16`]: both widened to `T`, then [`matmul`].
+/// The portable product of two bf16 operands: `b` widened to `T`, then [`matmul`].
 fn matmul_ab16_widened<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRef<'_, u16>, accumulate: bool) {
-    let wide_b = widen(b);
-    matmul_a16(c, a, MatRef::row_major(&wide_b, b.rows, b.cols), accumulate)
+    let wide_b = widen::<T>(b);
+    matmul(c, a, MatRef::row_major(&wide_b, b.rows, b.cols), accumulate)
 }
 
 fn matmul_ab16_f32(c: MatMut<'_, f32>, a: MatRef<'_, u16>, b: MatRef<'_, u16>, accumulate: bool) {
     if bf16_ready() && (a.cs == 1 || a.rs == 1) && b.cs == 1 {
         let threads = amx_call_threads(c.rows, c.cols, a.cols);
-        return amx::matmul_ab16(c, a, b, accumulate, threads);
+        return tiles::matmul_ab16(c, a, b, accumulate, threads);
     }
     matmul_ab16_widened(c, a, b, accumulate)
 }
 
-/// The portable [`matmul_a16`]: `a` widened to `T`, then [`matmul`].
+/// The portable product of a bf16 `a`: widened to `T`, then [`matmul`].
 fn matmul_a16_widened<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRef<'_, T>, accumulate: bool) {
-    let wide = widen(a);
+    let wide = widen::<T>(a);
     matmul(c, MatRef::row_major(&wide, a.rows, a.cols), b, accumulate)
 }
 
@@ -142,7 +146,7 @@ fn widen<T: Scalar>(a: MatRef<'_, u16>) -> Vec<T> {
 fn matmul_a16_f32(c: MatMut<'_, f32>, a: MatRef<'_, u16>, b: MatRef<'_, f32>, accumulate: bool) {
     if bf16_ready() && (a.cs == 1 || a.rs == 1) {
         let threads = amx_call_threads(c.rows, c.cols, a.cols);
-        return amx::matmul_a16(c, a, b, accumulate, threads);
+        return tiles::matmul_a16(c, a, b, accumulate, threads);
     }
     matmul_a16_widened(c, a, b, accumulate)
 }
@@ -227,7 +231,7 @@ fn run_amx_with(
     a_sums: Option<&mut [f32]>,
 ) {
     let threads = amx_call_threads(c.rows, c.cols, a.cols);
-    amx::matmul(c, a, b, accumulate, bias, a_sums, threads)
+    tiles::matmul(c, a, b, accumulate, bias, a_sums, threads)
 }
 
 /// `c = a * b + bias`, the bias (one value per column of c) added to every row: the forward of a
@@ -378,31 +382,27 @@ pub type BandFn<'a, T> = &'a (dyn Fn(std::ops::Range<usize>, &[T]) + Sync);
 /// its own rows, and, like [`crate::par::run`]'s parts, may run on a thread that does not see
 /// this one's settings, so it must not call products or `par` itself. Panics as [`matmul_bias`].
 #[track_caller]
-pub fn matmul_bands<T: Scalar>(
+pub fn matmul_bands<'a, T: Scalar>(
     scratch: &mut Vec<T>,
-    a: MatRef<'_, T>,
+    a: impl Into<MatOperand<'a, T>>,
     b: MatRef<'_, T>,
     bias: Option<&[T]>,
     row_work: usize,
     f: BandFn<'_, T>,
 ) {
-    if check_bands(&a, &b, bias) {
-        if_f32!(T, (scratch, a, b, bias, f) => matmul_bands_f32(scratch, a, b, bias, row_work, f), else matmul_bands_by_parts(scratch, a, b, bias, row_work, f))
-    }
-}
-
-/// [`matmul_bands`] with `a` as bf16 bits, as [`matmul_a16`] is [`matmul`] with them.
-#[track_caller]
-pub fn matmul_bands_a16<T: Scalar>(
-    scratch: &mut Vec<T>,
-    a: MatRef<'_, u16>,
-    b: MatRef<'_, T>,
-    bias: Option<&[T]>,
-    row_work: usize,
-    f: BandFn<'_, T>,
-) {
-    if check_bands(&a, &b, bias) {
-        if_f32!(T, (scratch, b, bias, f) => matmul_bands_a16_f32(scratch, a, b, bias, row_work, f), else matmul_bands_a16_widened(scratch, a, b, bias, row_work, f))
+    match a.into() {
+        MatOperand::Values(a) => {
+            if check_bands(&a, &b, bias) {
+                if_f32!(T, (scratch, a, b, bias, f) => matmul_bands_f32(scratch, a, b, bias, row_work, f),
+                    else matmul_bands_by_parts(scratch, a, b, bias, row_work, f))
+            }
+        }
+        MatOperand::Bf16(a) => {
+            if check_bands(&a, &b, bias) {
+                if_f32!(T, (scratch, b, bias, f) => matmul_bands_a16_f32(scratch, a, b, bias, row_work, f),
+                    else matmul_bands_a16_widened(scratch, a, b, bias, row_work, f))
+            }
+        }
     }
 }
 
@@ -416,7 +416,7 @@ fn check_bands<T, A>(a: &MatRef<'_, A>, b: &MatRef<'_, T>, bias: Option<&[T]>) -
     a.rows > 0
 }
 
-/// The portable [`matmul_bands_a16`]: `a` widened to `T`, then [`matmul_bands`].
+/// The portable band product of a bf16 `a`: widened to `T`, then [`matmul_bands`].
 fn matmul_bands_a16_widened<T: Scalar>(
     scratch: &mut Vec<T>,
     a: MatRef<'_, u16>,
@@ -425,7 +425,7 @@ fn matmul_bands_a16_widened<T: Scalar>(
     row_work: usize,
     f: BandFn<'_, T>,
 ) {
-    let wide = widen(a);
+    let wide = widen::<T>(a);
     matmul_bands_by_parts(scratch, MatRef::row_major(&wide, a.rows, a.cols), b, bias, row_work, f)
 }
 
@@ -439,7 +439,7 @@ fn matmul_bands_a16_f32(
 ) {
     let (m, n, k) = (a.rows, b.cols, a.cols);
     if n > 0 && k > 0 && bf16_ready() && (a.cs == 1 || a.rs == 1) {
-        return amx::matmul_bands_a16(a, b, bias, f, amx_call_threads(m, n, k));
+        return tiles::matmul_bands_a16(a, b, bias, f, amx_call_threads(m, n, k));
     }
     matmul_bands_a16_widened(scratch, a, b, bias, row_work, f)
 }
@@ -481,7 +481,7 @@ fn matmul_bands_f32(
 ) {
     let (m, n, k) = (a.rows, b.cols, a.cols);
     if n > 0 && uses_bf16(m, n, k) {
-        return amx::matmul_bands(a, b, bias, f, amx_call_threads(m, n, k));
+        return tiles::matmul_bands(a, b, bias, f, amx_call_threads(m, n, k));
     }
     matmul_bands_by_parts(scratch, a, b, bias, row_work, f)
 }

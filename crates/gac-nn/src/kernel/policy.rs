@@ -136,6 +136,27 @@ pub fn set_bf16_parallel_threshold(work: usize) {
 }
 
 thread_local! {
+    static EMULATE_AMX: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with this thread's bf16 products emulated where the CPU has no AMX: operands rounded
+/// to bf16 as the packing rounds them, then multiplied by the f32 kernels (`kernel/tiles.rs`). For
+/// tests: the layers' bf16 storage paths then run on any machine, where bf16-stored operands must
+/// give the bits of f32-stored ones as they do on AMX. Where AMX is available it changes nothing.
+#[doc(hidden)]
+pub fn with_emulated_amx<R>(f: impl FnOnce() -> R) -> R {
+    let previous = EMULATE_AMX.with(|c| c.replace(true));
+    let result = f();
+    EMULATE_AMX.with(|c| c.set(previous));
+    result
+}
+
+/// Whether this thread's bf16 products run the emulation ([`with_emulated_amx`]).
+pub(crate) fn emulating_amx() -> bool {
+    EMULATE_AMX.with(|c| c.get()) && !super::amx::available()
+}
+
+thread_local! {
     static PRECISION_OVERRIDE: std::cell::Cell<Option<Precision>> = const { std::cell::Cell::new(None) };
 }
 
@@ -201,6 +222,9 @@ pub fn bf16_calls() -> usize {
 
 /// [`bf16_available`], printing the one-line fallback notice the first time it says no.
 pub(crate) fn bf16_ready() -> bool {
+    if emulating_amx() {
+        return true;
+    }
     static NOTICE: AtomicBool = AtomicBool::new(false);
     match super::amx::status() {
         Ok(()) => true,
