@@ -589,7 +589,7 @@ impl<T: Scalar> AiqnActor<T> {
         // The tau embedding t (kept for the backward) and u = g * t, from each band of t while
         // it is in cache; u in bf16 where only bf16 products read it.
         let m = dims * rows;
-        tr.u16_on = bf16_operands::<T>(&[(m, h, h), (h, h, m)]);
+        tr.u16_on = bf16_operands::<T>(&self.head.input_readers(m));
         let u16_on = tr.u16_on;
         let t = par::DisjointRows::new(buf(&mut tr.t, m * h), h);
         let u = par::DisjointRows::new(if u16_on { &mut [][..] } else { buf(&mut tr.u, m * h) }, h);
@@ -639,18 +639,31 @@ impl<T: Scalar> AiqnActor<T> {
         self.train = tr;
     }
 
+    /// The backward of [`AiqnActor::train_forward_into`], stage by stage in the reverse order of
+    /// the forward: the head and the tau embedding, the recurrent steps 1..D with the
+    /// previous-action embedding, the per-state first step, the state embedding.
     fn train_backward_from(&mut self, tr: &mut AiqnTrain<T>, dpred: &[T]) {
-        let (h, g, dims, nc) = (self.hidden, 3 * self.hidden, self.act_dim, self.n_cos);
-        let (rows, n_states) = (tr.rows, tr.n_states);
+        assert!(dpred.len() >= tr.rows * self.act_dim, "AIQN backward: dpred too small");
+        self.backward_head(tr, dpred);
+        self.backward_later_steps(tr);
+        self.backward_first_step(tr);
+        self.backward_state(tr);
+    }
+
+    /// The head's backward and, from each band of d loss / d u (u = g * t), dg and the tau
+    /// embedding's gradient dt (bf16 with its block sums when the embedding's weight gradient,
+    /// its one reader, runs in bf16); then the tau embedding's own gradients.
+    fn backward_head(&mut self, tr: &mut AiqnTrain<T>, dpred: &[T]) {
+        let (h, dims, nc) = (self.hidden, self.act_dim, self.n_cos);
+        let rows = tr.rows;
         let m = dims * rows;
-        assert!(dpred.len() >= rows * dims, "AIQN backward: dpred too small");
         // Head.
         let da = buf(&mut tr.da, m);
         to_step_major(dpred, rows, dims, da);
         // u = g * t: d loss / d u comes from the head band by band, each band turned into dg
         // and dt while it is in cache (du itself is never stored).
         // dt in bf16 when the tau embedding's weight gradient, its one reader, runs on AMX.
-        let dt16_on = bf16_operands::<T>(&[(h, nc, m)]);
+        let dt16_on = bf16_operands::<T>(&self.tau_emb.weight_grad_readers(m));
         let dg = par::DisjointRows::new(buf(&mut tr.dg, m * h), h);
         let dt = par::DisjointRows::new(if dt16_on { &mut [][..] } else { buf(&mut tr.dt, m * h) }, h);
         let dt16 = par::DisjointRows::new(if dt16_on { buf(&mut tr.dt16, m * h) } else { &mut [][..] }, h);
@@ -702,14 +715,22 @@ impl<T: Scalar> AiqnActor<T> {
         } else {
             self.head.backward_with_input_bands(&tr.u[..m * h], da, &du_bands);
         }
-        let dg = &tr.dg[..m * h];
         if dt16_on {
             let (dt16, sums) = (&tr.dt16[..m * h], &tr.dt_sums[..sum_len]);
             self.tau_emb.backward_weights(&tr.cos_tau[..m * nc], Operand::Bf16 { bits: dt16, block_sums: sums }, m);
         } else {
             self.tau_emb.backward_from(&tr.cos_tau[..m * nc], &tr.dt[..m * h], m, None, false);
         }
-        // The recurrent steps 1..D, then the per-state first step.
+    }
+
+    /// Steps 1..D: the GRU's backward over the later steps (their gradients summed per state into
+    /// dh1 and the shared projection's), then the previous-action embedding's share.
+    fn backward_later_steps(&mut self, tr: &mut AiqnTrain<T>) {
+        let (h, g, dims) = (self.hidden, 3 * self.hidden, self.act_dim);
+        let (rows, n_states) = (tr.rows, tr.n_states);
+        let m = dims * rows;
+        let dg = &tr.dg[..m * h];
+        // dh1, the gradient of each state's h1: from step 1's rows here, the later steps' below.
         let rest = dims - 1;
         let dh1 = buf(&mut tr.dh1, n_states * h);
         dh1.fill(T::zero());
@@ -723,82 +744,101 @@ impl<T: Scalar> AiqnActor<T> {
             let groups = tr.gru_rest.groups();
             add_into(&mut dh1[..groups * h], &dh0[..groups * h]);
             add_into(&mut dstate_proj[..groups * g], tr.gru_rest.shared_grad());
-            // Previous-action block of W_ih, b_ih, and the previous-action embedding.
-            let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);
-            let n = rest * rows;
-            let dgi_in_bf16 = matches!(tr.gru_rest.projection_grad(), Operand::Bf16 { .. });
-            let dp16_on = dgi_in_bf16 && bf16_operands::<T>(&[(h, nc, n)]);
-            if tr.p16_on && !dp16_on {
-                // A path that reads p as values: widened from its bf16 bits.
-                let p = buf(&mut tr.p, n * h);
-                for (v, &b) in p.iter_mut().zip(&tr.p16[..n * h]) {
-                    *v = T::of(bf16_to_f32(b) as f64);
-                }
+            self.backward_prev_action(tr);
+        }
+    }
+
+    /// The previous-action block of W_ih, b_ih's share of steps 1..D, and the previous-action
+    /// embedding, from the GRU's d loss / d gi of the later steps (values or bf16 bits) and the
+    /// embedding's output p (likewise).
+    fn backward_prev_action(&mut self, tr: &mut AiqnTrain<T>) {
+        let (h, g, nc) = (self.hidden, 3 * self.hidden, self.n_cos);
+        let rest = self.act_dim - 1;
+        let rows = tr.rows;
+        // Previous-action block of W_ih, b_ih, and the previous-action embedding.
+        let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);
+        let n = rest * rows;
+        let dgi_in_bf16 = matches!(tr.gru_rest.projection_grad(), Operand::Bf16 { .. });
+        let dp16_on = dgi_in_bf16 && bf16_operands::<T>(&self.prev_emb.weight_grad_readers(n));
+        if tr.p16_on && !dp16_on {
+            // A path that reads p as values: widened from its bf16 bits.
+            let p = buf(&mut tr.p, n * h);
+            for (v, &b) in p.iter_mut().zip(&tr.p16[..n * h]) {
+                *v = T::of(bf16_to_f32(b) as f64);
             }
-            let p = || MatRef::row_major(&tr.p[..n * h], n, h);
-            let w_prev = MatRef::row_major(&self.gru.weight_ih.value, g, 2 * h).cols_range(h, h);
-            let cos_prev = &tr.cos_prev[..n * nc];
-            if let Operand::Bf16 { bits: dgi, .. } = tr.gru_rest.projection_grad() {
-                // dgi in bf16 (only bf16 products read it); its column sums, b_ih's share, are
-                // those of the shared projection's gradient, summed per state from f32 rows.
-                let dgi = MatRef::row_major(dgi, n, g);
-                if tr.p16_on {
-                    matmul(w_prev_grad, dgi.t(), MatRef::row_major(&tr.p16[..n * h], n, h), true);
-                } else {
-                    matmul(w_prev_grad, dgi.t(), p(), true);
-                }
-                add_column_sums(&mut self.gru.bias_ih.grad, tr.gru_rest.shared_grad());
-                if dp16_on {
-                    // dp band by band, through the activation's backward into bf16 with its
-                    // column sums per block: only the embedding's weight gradient reads it.
-                    let dp16 = par::DisjointRows::new(buf(&mut tr.dp16, n * h), h);
-                    let sums = par::DisjointRows::new(buf(&mut tr.dp_sums, n.div_ceil(BLOCK_SUM_ROWS) * h), h);
-                    // p's values, or for its sign (all that LeakyReLU's backward reads) its bits.
-                    let (pv, pv16) = if tr.p16_on { (&[][..], &tr.p16[..n * h]) } else { (&tr.p[..n * h], &[][..]) };
-                    let p16_on = tr.p16_on;
-                    matmul_bands(&mut tr.dp, dgi, w_prev, None, 4 * h, &|range, band| {
-                        let blocks = block_range(&range, n);
-                        // SAFETY: every band comes with rows of its own, and so (checked by
-                        // block_range) with blocks of its own.
-                        let (dp16, sums) = unsafe { (dp16.rows(range.clone()), sums.rows(blocks.clone())) };
-                        sums.fill(T::zero());
-                        let mut row = vec![T::zero(); h];
-                        for ((i, dp16), band) in range.zip(dp16.chunks_exact_mut(h)).zip(band.chunks_exact(h)) {
-                            let sum = &mut sums[(i / BLOCK_SUM_ROWS - blocks.start) * h..][..h];
-                            if p16_on {
-                                let ys = &pv16[i * h..(i + 1) * h];
-                                for (((d, &y), &g), acc) in row.iter_mut().zip(ys).zip(band).zip(sum) {
-                                    *d = LEAKY.grad_of(T::of(bf16_to_f32(y) as f64), g);
-                                    *acc += *d;
-                                }
-                            } else {
-                                let ys = &pv[i * h..(i + 1) * h];
-                                for (((d, &y), &g), acc) in row.iter_mut().zip(ys).zip(band).zip(sum) {
-                                    *d = LEAKY.grad_of(y, g);
-                                    *acc += *d;
-                                }
-                            }
-                            store_bf16(&row, dp16);
-                        }
-                    });
-                    let (dp16, sums) = (&tr.dp16[..n * h], &tr.dp_sums[..n.div_ceil(BLOCK_SUM_ROWS) * h]);
-                    self.prev_emb.backward_weights(cos_prev, Operand::Bf16 { bits: dp16, block_sums: sums }, n);
-                } else {
-                    let dp = buf(&mut tr.dp, n * h);
-                    matmul(MatMut::row_major(dp, n, h), dgi, w_prev, false);
-                    LEAKY.backward_in_place(&tr.p[..n * h], dp);
-                    self.prev_emb.backward_from(cos_prev, dp, n, None, false);
-                }
+        }
+        let p = || MatRef::row_major(&tr.p[..n * h], n, h);
+        let w_prev = MatRef::row_major(&self.gru.weight_ih.value, g, 2 * h).cols_range(h, h);
+        let cos_prev = &tr.cos_prev[..n * nc];
+        if let Operand::Bf16 { bits: dgi, .. } = tr.gru_rest.projection_grad() {
+            // dgi in bf16 (only bf16 products read it); its column sums, b_ih's share, are
+            // those of the shared projection's gradient, summed per state from f32 rows.
+            let dgi = MatRef::row_major(dgi, n, g);
+            if tr.p16_on {
+                matmul(w_prev_grad, dgi.t(), MatRef::row_major(&tr.p16[..n * h], n, h), true);
             } else {
-                let dgi = tr.gru_rest.projection_grad().values();
-                let dgi = &dgi[..];
-                matmul_tn_column_sums(w_prev_grad, dgi, n, p(), true, &mut self.gru.bias_ih.grad);
+                matmul(w_prev_grad, dgi.t(), p(), true);
+            }
+            add_column_sums(&mut self.gru.bias_ih.grad, tr.gru_rest.shared_grad());
+            if dp16_on {
+                // dp band by band, through the activation's backward into bf16 with its
+                // column sums per block: only the embedding's weight gradient reads it.
+                let dp16 = par::DisjointRows::new(buf(&mut tr.dp16, n * h), h);
+                let sums = par::DisjointRows::new(buf(&mut tr.dp_sums, n.div_ceil(BLOCK_SUM_ROWS) * h), h);
+                // p's values, or for its sign (all that LeakyReLU's backward reads) its bits.
+                let (pv, pv16) = if tr.p16_on { (&[][..], &tr.p16[..n * h]) } else { (&tr.p[..n * h], &[][..]) };
+                let p16_on = tr.p16_on;
+                matmul_bands(&mut tr.dp, dgi, w_prev, None, 4 * h, &|range, band| {
+                    let blocks = block_range(&range, n);
+                    // SAFETY: every band comes with rows of its own, and so (checked by
+                    // block_range) with blocks of its own.
+                    let (dp16, sums) = unsafe { (dp16.rows(range.clone()), sums.rows(blocks.clone())) };
+                    sums.fill(T::zero());
+                    let mut row = vec![T::zero(); h];
+                    for ((i, dp16), band) in range.zip(dp16.chunks_exact_mut(h)).zip(band.chunks_exact(h)) {
+                        let sum = &mut sums[(i / BLOCK_SUM_ROWS - blocks.start) * h..][..h];
+                        if p16_on {
+                            let ys = &pv16[i * h..(i + 1) * h];
+                            for (((d, &y), &g), acc) in row.iter_mut().zip(ys).zip(band).zip(sum) {
+                                *d = LEAKY.grad_of(T::of(bf16_to_f32(y) as f64), g);
+                                *acc += *d;
+                            }
+                        } else {
+                            let ys = &pv[i * h..(i + 1) * h];
+                            for (((d, &y), &g), acc) in row.iter_mut().zip(ys).zip(band).zip(sum) {
+                                *d = LEAKY.grad_of(y, g);
+                                *acc += *d;
+                            }
+                        }
+                        store_bf16(&row, dp16);
+                    }
+                });
+                let (dp16, sums) = (&tr.dp16[..n * h], &tr.dp_sums[..n.div_ceil(BLOCK_SUM_ROWS) * h]);
+                self.prev_emb.backward_weights(cos_prev, Operand::Bf16 { bits: dp16, block_sums: sums }, n);
+            } else {
                 let dp = buf(&mut tr.dp, n * h);
-                matmul(MatMut::row_major(dp, n, h), MatRef::row_major(dgi, n, g), w_prev, false);
+                matmul(MatMut::row_major(dp, n, h), dgi, w_prev, false);
                 LEAKY.backward_in_place(&tr.p[..n * h], dp);
                 self.prev_emb.backward_from(cos_prev, dp, n, None, false);
             }
+        } else {
+            let dgi = tr.gru_rest.projection_grad().values();
+            let dgi = &dgi[..];
+            matmul_tn_column_sums(w_prev_grad, dgi, n, p(), true, &mut self.gru.bias_ih.grad);
+            let dp = buf(&mut tr.dp, n * h);
+            matmul(MatMut::row_major(dp, n, h), MatRef::row_major(dgi, n, g), w_prev, false);
+            LEAKY.backward_in_place(&tr.p[..n * h], dp);
+            self.prev_emb.backward_from(cos_prev, dp, n, None, false);
         }
+    }
+
+    /// The per-state first step: the GRU's backward from dh1, step 0's constant previous-action
+    /// term and b_ih's share of it.
+    fn backward_first_step(&mut self, tr: &mut AiqnTrain<T>) {
+        let (h, g, nc) = (self.hidden, 3 * self.hidden, self.n_cos);
+        let n_states = tr.n_states;
+        let dh1 = &tr.dh1[..n_states * h];
+        let dstate_proj = &mut tr.dstate_proj[..n_states * g];
         self.gru.backward_projected_with(&mut tr.gru_first, dh1, None);
         let dgi0 = tr.gru_first.projection_grad().values();
         for (acc, row) in dstate_proj.chunks_exact_mut(g).zip(dgi0.chunks_exact(g)) {
@@ -821,7 +861,13 @@ impl<T: Scalar> AiqnActor<T> {
         matmul(MatMut::row_major(dp0, 1, h), MatRef::row_major(dgi0_sum, 1, g), w_prev, false);
         LEAKY.backward_in_place(&tr.p0[..h], dp0);
         self.prev_emb.backward_from(&tr.ones[..nc], dp0, 1, None, false);
-        // The state's block of W_ih (b_ih is already counted) and the state embedding.
+    }
+
+    /// The state's block of W_ih (b_ih is already counted) and the state embedding.
+    fn backward_state(&mut self, tr: &mut AiqnTrain<T>) {
+        let (h, g) = (self.hidden, 3 * self.hidden);
+        let n_states = tr.n_states;
+        let dstate_proj = &tr.dstate_proj[..n_states * g];
         {
             let w_state_grad = MatMut::strided(&mut self.gru.weight_ih.grad, g, h, 2 * h, 1);
             matmul(

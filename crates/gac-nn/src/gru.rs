@@ -524,6 +524,17 @@ impl<T: Scalar> Gru<T> {
         self.cache.projection_grad_values()
     }
 
+    /// The products that read the gates' `d loss / d pre-activation` of a backward over `steps`
+    /// steps of `rows` rows, as `(m, n, k)`: `dh += dgh W_hh` a step, and `W_hh`'s gradient
+    /// `dgh^T h` over all steps. A grouped backward stores dgh, and dgi beside it, as bf16 bits
+    /// when these run in bf16 ([`crate::kernel::bf16_operands`]); dgi's readers, the input
+    /// weight's gradient and the input's, are the caller's products of the same shapes
+    /// (`[steps * rows, 3H]` against the input width), which it checks for itself.
+    fn gate_grad_readers(&self, steps: usize, rows: usize) -> [(usize, usize, usize); 2] {
+        let (hd, g) = (self.hidden, 3 * self.hidden);
+        [(rows, hd, g), (g, hd, steps * rows)]
+    }
+
     /// The recurrent part of the backward pass of the run in `cache`: accumulates the gradients
     /// of `weight_hh` and `bias_hh` and leaves `d loss / d gi` (`[steps, rows, 3H]`, the
     /// gradient with respect to the input projections) in [`GruCache::projection_grad`], from
@@ -540,7 +551,7 @@ impl<T: Scalar> Gru<T> {
         // The first step of a grouped run with h0 sums its dgh and direct dh per group: the
         // products with W_hh then take one row per group.
         let h0_groups = grouped && !c.h0_zero;
-        let a16 = grouped && crate::kernel::bf16_operands::<T>(&[(rows, hd, g), (g, hd, steps * rows)]);
+        let a16 = grouped && crate::kernel::bf16_operands::<T>(&self.gate_grad_readers(steps, rows));
         c.a16 = a16;
         if a16 {
             ensure_len(&mut c.dgi16, steps * rows * g);

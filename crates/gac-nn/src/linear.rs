@@ -192,6 +192,28 @@ impl<T: Scalar> Linear<T> {
         }
     }
 
+    /// The products that read this layer's input in a training pass, as `(m, n, k)`: the forward
+    /// `x W^T` and the weight gradient `dy^T x`. For the input buffer's owner, deciding whether
+    /// to store it as bf16 ([`crate::kernel::bf16_operands`]): the readers are listed here, beside
+    /// the products, so that a new reader cannot be forgotten by the owner.
+    pub fn input_readers(&self, rows: usize) -> [(usize, usize, usize); 2] {
+        let (i, o) = (self.in_features, self.out_features);
+        [(rows, o, i), (o, i, rows)]
+    }
+
+    /// The products that read `d loss / d output` in [`Linear::backward_from_bands`]: the weight
+    /// gradient `dy^T x` and `dy W`, as [`Linear::input_readers`] lists them.
+    pub fn output_grad_readers(&self, rows: usize) -> [(usize, usize, usize); 2] {
+        let (i, o) = (self.in_features, self.out_features);
+        [(o, i, rows), (rows, i, o)]
+    }
+
+    /// The product that reads `d loss / d output` in [`Linear::backward_weights`]: `dy^T x`.
+    pub fn weight_grad_readers(&self, rows: usize) -> [(usize, usize, usize); 1] {
+        let (i, o) = (self.in_features, self.out_features);
+        [(o, i, rows)]
+    }
+
     /// The output of the last [`Linear::forward`].
     pub fn output(&self) -> &[T] {
         &self.output[..self.rows * self.out_features]

@@ -292,8 +292,8 @@ impl<T: Scalar> Mlp<T> {
         // head): its d loss / d pre-activation feeds only its two products, so with both on
         // AMX it is stored in bf16 (half the memory traffic of the f32 rows, which are not kept).
         if let (true, 1, Some(f)) = (fused, plain, dx_bands) {
-            let (i, n_in) = (self.layers[0].out_features, self.layers[0].in_features);
-            if crate::kernel::bf16_operands::<T>(&[(i, n_in, rows), (rows, n_in, i)]) {
+            let i = self.layers[0].out_features;
+            if crate::kernel::bf16_operands::<T>(&self.layers[0].output_grad_readers(rows)) {
                 self.scalar_head_grad_bf16(rows);
                 self.grad_in_bf16 = true;
                 let (grad16, sums) = (&self.grad16[..rows * i], &self.grad_sums[..rows.div_ceil(SUM_ROWS) * i]);
@@ -374,6 +374,12 @@ impl<T: Scalar> Mlp<T> {
         } else {
             &scratch.b[..out]
         }
+    }
+
+    /// The products that read the input of a training pass ([`Linear::input_readers`] of the first
+    /// layer): for the owner of an input buffer that only this network reads.
+    pub fn input_readers(&self, rows: usize) -> [(usize, usize, usize); 2] {
+        self.layers[0].input_readers(rows)
     }
 
     /// Whether the last backward stored the hidden layer's d loss / d pre-activation as bf16
