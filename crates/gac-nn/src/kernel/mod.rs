@@ -27,10 +27,11 @@
 //! producer may store it as bf16 bits ([`store_bf16`], the packing's rounding), and [`matmul`]
 //! and [`matmul_bands`] take it as such ([`MatOperand::Bf16`]): the same product bits, half the
 //! bytes.
-
+//!
 //! Layout: this file holds the entry points and picks each product's path; [`policy`] the
-//! settings and size rules, `cpu` the f32/f64 kernels, [`amx`] the bf16 tile kernel, `fused`
-//! the scalar head. The f32 path of a generic entry point is chosen by type (`same_type`), so
+//! settings, the size rules and the storage decision, `cpu` the f32/f64 kernels, [`amx`] the
+//! bf16 tile kernel, `tiles` the switch between it and its test-only emulation
+//! ([`with_emulated_amx`]), `fused` the scalar head. The f32 path of a generic entry point is chosen by type (`same_type`), so
 //! [`Scalar`] carries arithmetic only.
 
 pub mod amx;
