@@ -1,5 +1,6 @@
 //! Criterion benches of gac-core at Hopper sizes (obs 11, action 3): a full GAC iteration of the
-//! `paper` and `fast` presets, a TD3 update, a SAC update, and actor sampling. Threads from
+//! `paper` and `fast` presets, a TD3 update, a SAC update, and actor sampling; and one update of
+//! GAC `fast`, TD3 and SAC at each of the six grid tasks' sizes (`task/...`, [`tasks`]). Threads from
 //! `GAC_THREADS` (default 2), product precision from `GAC_PRECISION` (`f32`, the default, or
 //! `bf16`), the f32 kernel from `GAC_BACKEND` (`auto`, the default, `faer` or `gemm`). The GAC
 //! iterations keep half of each state's candidates (`bench_keep_fraction`), as
@@ -11,7 +12,7 @@
 use criterion::{Criterion, Throughput};
 use gac::core::actor::{Actor, SampleScratch};
 use gac::core::agent::Agent;
-use gac::core::config::Config;
+use gac::core::config::{Config, Task};
 use gac::core::gac::Gac;
 use gac::core::replay::ReplayBuffer;
 use gac::core::sac::Sac;
@@ -47,12 +48,17 @@ fn set_backend() {
 }
 
 fn replay() -> ReplayBuffer {
-    let mut replay = ReplayBuffer::new(20_000, OBS, ACT).unwrap();
+    replay_of(OBS, ACT)
+}
+
+/// 10,000 uniform random transitions of `obs` and `act` dimensions.
+fn replay_of(obs: usize, act: usize) -> ReplayBuffer {
+    let mut replay = ReplayBuffer::new(20_000, obs, act).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     for _ in 0..10_000 {
-        let s: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let s2: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let s: Vec<f32> = (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let a: Vec<f32> = (0..act).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let s2: Vec<f32> = (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect();
         replay.push(&s, &a, rng.random_range(-1.0..1.0), &s2, rng.random::<f64>() < 0.01);
     }
     replay
@@ -130,6 +136,49 @@ fn sampling(c: &mut Criterion) {
     group.finish();
 }
 
+/// The six tasks of the results grid by their gymnasium v5 sizes (observation, action).
+const TASKS: [(Task, usize, usize); 6] = [
+    (Task::Hopper, 11, 3),
+    (Task::Walker2d, 17, 6),
+    (Task::HalfCheetah, 17, 6),
+    (Task::Ant, 105, 8),
+    (Task::Humanoid, 348, 17),
+    (Task::Swimmer, 8, 2),
+];
+
+/// One update of GAC's `fast` preset for each task (`Config::fast_for`, every candidate kept as
+/// the update decides, not the iteration benches' half), TD3 and SAC at each task's sizes:
+/// `task/<task>/{gac_fast,td3,sac}`. What a results-grid trial pays per environment step in its
+/// learning phase; run with `GAC_THREADS=1` as the grid runs. `GAC_BENCH_TASKS=hopper,walker2d`
+/// picks tasks (default all six).
+fn tasks(c: &mut Criterion) {
+    let t = threads();
+    gac::nn::par::set_threads(t);
+    set_precision();
+    set_backend();
+    let wanted = std::env::var("GAC_BENCH_TASKS").ok();
+    let mut group = c.benchmark_group("task");
+    for (task, obs, act) in TASKS {
+        if wanted.as_deref().is_some_and(|w| !w.split(',').any(|n| n.eq_ignore_ascii_case(task.name()))) {
+            continue;
+        }
+        let replay = replay_of(obs, act);
+        let cfg = Config::fast_for(task);
+        let mut agent = Gac::new(obs, act, &cfg.gac, 0, t);
+        agent.update(&replay);
+        group.sample_size(10);
+        group.bench_function(format!("{}/gac_fast", task.name()), |b| b.iter(|| agent.update(&replay)));
+        let mut td3 = Td3::new(obs, act, &cfg.td3, 0);
+        td3.update(&replay);
+        group.sample_size(30);
+        group.bench_function(format!("{}/td3", task.name()), |b| b.iter(|| td3.update(&replay)));
+        let mut sac = Sac::new(obs, act, &cfg.sac, 0);
+        sac.update(&replay);
+        group.bench_function(format!("{}/sac", task.name()), |b| b.iter(|| sac.update(&replay)));
+    }
+    group.finish();
+}
+
 /// `GAC_BENCH_BACKENDS=auto,faer[,gemm]`: instead of criterion, GAC iterations of
 /// `GAC_BENCH_PRESET` (default `paper`) with the f32 kernel alternating between the listed
 /// backends, one update each (the order reversed every other round), `GAC_BENCH_ROUNDS` rounds
@@ -190,5 +239,6 @@ fn main() {
     let mut c = Criterion::default().configure_from_args();
     iterations(&mut c);
     sampling(&mut c);
+    tasks(&mut c);
     c.final_summary();
 }
