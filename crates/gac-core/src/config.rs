@@ -324,10 +324,21 @@ pub struct TrainConfig {
     /// arithmetic), or `"bf16"` (rounded to bf16 and multiplied on AMX tiles with f32
     /// accumulation; weights, gradients and Adam stay f32). Every algorithm defaults to f32
     /// until bf16 is shown to learn as well for it (results/RESULTS.md, "bf16 against f32").
-    /// Process-wide: the [`Trainer`](crate::trainer::Trainer) applies it through
-    /// `gac_nn::kernel::set_precision`. Where AMX is unavailable bf16 runs f32, with a one-line
+    /// Process-wide: the [`Trainer`](crate::trainer::Trainer) applies it, with `threads`, at each
+    /// of its entry points ([`TrainConfig::apply_compute`]). Where AMX is unavailable bf16 runs f32, with a one-line
     /// notice. Checkpoints written before the field existed resume in f32.
     pub precision: Precision,
+}
+
+impl TrainConfig {
+    /// Applies this run's compute settings to gac-nn's process-wide knobs: the product threads
+    /// ([`gac_nn::par::set_threads`]) and the operand precision ([`gac_nn::kernel::set_precision`]).
+    /// The one place they are applied: every [`Trainer`](crate::trainer::Trainer) entry point calls
+    /// it, so that trainers side by side in one process (Python models) each run with their own.
+    pub fn apply_compute(&self) {
+        gac_nn::par::set_threads(self.threads);
+        gac_nn::kernel::set_precision(self.precision);
+    }
 }
 
 impl Default for TrainConfig {

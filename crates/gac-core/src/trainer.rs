@@ -209,7 +209,7 @@ impl<A: Agent> Trainer<A> {
         }
         let replay = ReplayBuffer::new(cfg.replay_capacity, od, ad)?;
         let action_space = env.action_space().clone();
-        gac_nn::kernel::set_precision(cfg.precision);
+        cfg.apply_compute();
         Ok(Self {
             agent,
             env,
@@ -289,6 +289,7 @@ impl<A: Agent> Trainer<A> {
         until_step: u64,
         on_event: &mut dyn FnMut(&Event<'_>) -> ControlFlow<()>,
     ) -> Result<(), TrainError> {
+        self.cfg.apply_compute();
         while self.step < until_step {
             let stop = self.env_step(on_event)?;
             if stop {
@@ -373,6 +374,7 @@ impl<A: Agent> Trainer<A> {
     /// `eval_max_episode_steps` without ending is an error ([`TrainError::EndlessEpisode`]), not
     /// a loop that never returns.
     pub fn evaluate(&mut self, episodes: usize) -> Result<EvalResult, TrainError> {
+        self.cfg.apply_compute();
         let ad = self.agent.act_dim();
         let mut unit = vec![0.0f32; ad];
         let mut action = vec![0.0f64; ad];

@@ -443,7 +443,8 @@ pub fn run_with(args: &Args, frontend: &mut dyn Frontend) -> Result<Outcome, Run
     let (env, eval_env) = (make("training")?, make("evaluation")?);
     let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
     let c = &plan.config;
-    gac_nn::par::set_threads(c.train.threads);
+    // Before the agents are made, as their trainer applies it again at every entry point.
+    c.train.apply_compute();
     match c.algorithm {
         Algorithm::Gac => {
             let new = || Gac::new(od, ad, &c.gac, c.train.seed, c.train.threads);

@@ -187,13 +187,11 @@ impl Model {
     }
 
     fn learn(&mut self, steps: u64, progress_bar: bool, poller: &mut Poller) -> Result<Learned, TrainError> {
-        gac_nn::par::set_threads(self.config.train.threads);
         let evaluations = &mut self.evaluations;
         each!(&mut self.trainer, t => learn(t, steps, progress_bar, poller, evaluations))
     }
 
     fn evaluate(&mut self, episodes: usize) -> Result<f64, TrainError> {
-        gac_nn::par::set_threads(self.config.train.threads);
         each!(&mut self.trainer, t => t.evaluate(episodes)).map(|r| r.mean_return)
     }
 }
