@@ -86,6 +86,17 @@ pub enum EvalPolicy {
     BestOfN,
 }
 
+/// How the AIQN actor feeds the previous action coordinate to its cosine embedding.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PrevActionEmbedding {
+    /// cos(pi i (a + 1) / 2): one-to-one on [-1, 1], so a coordinate can depend on the sign of
+    /// the previous one.
+    Signed,
+    /// cos(pi i a), as the reference code: cos is even, so a and -a look the same.
+    Reference,
+}
+
 /// GAC's hyper-parameters (Algorithm 2).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -99,7 +110,7 @@ pub struct GacConfig {
     /// AIQN: how the previous action coordinate enters its cosine embedding (`signed`:
     /// cos(pi i (a + 1) / 2), which keeps the sign, this project's choice; `reference`:
     /// cos(pi i a), even in a, as the authors' code; the paper does not say).
-    pub prev_action_embedding: crate::actor::PrevActionEmbedding,
+    pub prev_action_embedding: PrevActionEmbedding,
     /// Hidden width of the IQN actor's second layer.
     pub iqn_hidden: usize,
     /// Hidden sizes of each critic and of the value network.
@@ -168,7 +179,7 @@ impl Default for GacConfig {
             actor: ActorKind::Aiqn,
             actor_hidden: 400,
             cosine_features: 64,
-            prev_action_embedding: crate::actor::PrevActionEmbedding::Signed,
+            prev_action_embedding: PrevActionEmbedding::Signed,
             iqn_hidden: 200,
             critic_hidden: vec![400, 300],
             samples: 32,
@@ -509,7 +520,7 @@ impl Config {
     pub fn reference() -> Self {
         let mut c = Self::paper();
         let g = &mut c.gac;
-        g.prev_action_embedding = crate::actor::PrevActionEmbedding::Reference;
+        g.prev_action_embedding = PrevActionEmbedding::Reference;
         g.weight_normalization = WeightNormalization::None;
         g.value_top_fraction = Some(0.7);
         g.critic_clip_joint = true;
@@ -862,7 +873,7 @@ mod tests {
         );
         assert_eq!((r.train.learning_starts, r.train.update_every, r.train.eval_episodes), (Some(2048), 2048, 100));
         assert_eq!((p.train.learning_starts, p.train.update_every, p.train.eval_episodes), (None, 1, 10));
-        assert_eq!(r.gac.prev_action_embedding, crate::actor::PrevActionEmbedding::Reference);
+        assert_eq!(r.gac.prev_action_embedding, PrevActionEmbedding::Reference);
         assert_eq!(r.gac.eval_policy, EvalPolicy::Sample);
         // Everything else is the same run.
         let mut r2 = r.clone();

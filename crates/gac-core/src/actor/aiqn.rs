@@ -10,6 +10,8 @@ use gac_nn::param::{Module, Param};
 use gac_nn::{Activation, CosineEmbedding, Gru, GruCache, Linear, Mlp, Mode, Projection, Scalar};
 use rand::Rng;
 
+pub use crate::config::PrevActionEmbedding;
+
 use super::rows::*;
 use super::SampleScratch;
 
@@ -72,17 +74,6 @@ pub struct AiqnActor<T> {
     pub prev_embedding: PrevActionEmbedding,
     cos: CosineEmbedding<T>,
     train: AiqnTrain<T>,
-}
-
-/// How the AIQN actor feeds the previous action coordinate to its cosine embedding.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PrevActionEmbedding {
-    /// cos(pi i (a + 1) / 2): one-to-one on [-1, 1], so a coordinate can depend on the sign of
-    /// the previous one.
-    Signed,
-    /// cos(pi i a), as the reference code: cos is even, so a and -a look the same.
-    Reference,
 }
 
 /// What a training forward keeps for its backward pass. Rows of per-sample tensors are

@@ -440,7 +440,7 @@ fn matmul_bands_a16_f32(
 ) {
     let (m, n, k) = (a.rows, b.cols, a.cols);
     if n > 0 && k > 0 && bf16_ready() && (a.cs == 1 || a.rs == 1) {
-        return tiles::matmul_bands_a16(a, b, bias, f, amx_call_threads(m, n, k));
+        return tiles::matmul_bands(a.into(), b, bias, f, amx_call_threads(m, n, k));
     }
     matmul_bands_a16_widened(scratch, a, b, bias, row_work, f)
 }
@@ -482,7 +482,7 @@ fn matmul_bands_f32(
 ) {
     let (m, n, k) = (a.rows, b.cols, a.cols);
     if n > 0 && uses_bf16(m, n, k) {
-        return tiles::matmul_bands(a, b, bias, f, amx_call_threads(m, n, k));
+        return tiles::matmul_bands(a.into(), b, bias, f, amx_call_threads(m, n, k));
     }
     matmul_bands_by_parts(scratch, a, b, bias, row_work, f)
 }

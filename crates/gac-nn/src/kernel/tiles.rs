@@ -11,7 +11,7 @@ use super::cpu::matmul_f32_kernels;
 use super::policy::emulating_amx;
 use super::{amx, matmul_bands_by_parts, BandFn, BAND_ROWS};
 use crate::bf16::{bf16_to_f32, round_to_bf16};
-use crate::mat::{MatMut, MatRef};
+use crate::mat::{MatMut, MatOperand, MatRef};
 
 /// `c (+)= a b`, or `c = a b + bias`; `a_sums[i] +=` the sum of row i of `a` (k in order), the
 /// bias gradient of a weight gradient `d^T x`.
@@ -64,34 +64,30 @@ pub(super) fn matmul_ab16(
     product(c, view(&wa, a.rows, a.cols), view(&wb, b.rows, b.cols), accumulate, None)
 }
 
-/// `f` on the bands of `a b (+ bias)`.
+/// `f` on the bands of `a b (+ bias)`, `a` as values or bf16 bits.
 pub(super) fn matmul_bands(
-    a: MatRef<'_, f32>,
+    a: MatOperand<'_, f32>,
     b: MatRef<'_, f32>,
     bias: Option<&[f32]>,
     f: BandFn<'_, f32>,
     threads: usize,
 ) {
     if !emulating_amx() {
-        return amx::matmul_bands(a, b, bias, f, threads);
+        return match a {
+            MatOperand::Values(a) => amx::matmul_bands(a, b, bias, f, threads),
+            MatOperand::Bf16(a) => amx::matmul_bands_a16(a, b, bias, f, threads),
+        };
     }
-    let (ra, rb) = (rounded(a), rounded(b));
-    bands(view(&ra, a.rows, a.cols), view(&rb, b.rows, b.cols), bias, f)
-}
-
-/// [`matmul_bands`] with `a` as bf16 bits.
-pub(super) fn matmul_bands_a16(
-    a: MatRef<'_, u16>,
-    b: MatRef<'_, f32>,
-    bias: Option<&[f32]>,
-    f: BandFn<'_, f32>,
-    threads: usize,
-) {
-    if !emulating_amx() {
-        return amx::matmul_bands_a16(a, b, bias, f, threads);
-    }
-    let (wa, rb) = (widened(a), rounded(b));
-    bands(view(&wa, a.rows, a.cols), view(&rb, b.rows, b.cols), bias, f)
+    let wa = match a {
+        MatOperand::Values(a) => rounded(a),
+        MatOperand::Bf16(a) => widened(a),
+    };
+    let rb = rounded(b);
+    // The rounded operands would be rounded again, to the same values, by the products that
+    // `matmul_bands_by_parts` calls: idempotent, so the bits are those of one rounding.
+    let mut scratch = Vec::new();
+    let (a, b) = (view(&wa, a.rows(), a.cols()), view(&rb, b.rows, b.cols));
+    matmul_bands_by_parts(&mut scratch, a, b, bias, BAND_ROWS * b.cols, f)
 }
 
 fn product(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool, bias: Option<&[f32]>) {
@@ -103,13 +99,6 @@ fn product(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulat
         }
         None => matmul_f32_kernels(c, a, b, accumulate),
     }
-}
-
-fn bands(a: MatRef<'_, f32>, b: MatRef<'_, f32>, bias: Option<&[f32]>, f: BandFn<'_, f32>) {
-    // The rounded operands would be rounded again, to the same values, by the products that
-    // `matmul_bands_by_parts` calls: idempotent, so the bits are those of one rounding.
-    let mut scratch = Vec::new();
-    matmul_bands_by_parts(&mut scratch, a, b, bias, BAND_ROWS * b.cols, f)
 }
 
 fn view(data: &[f32], rows: usize, cols: usize) -> MatRef<'_, f32> {
