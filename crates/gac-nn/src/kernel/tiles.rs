@@ -9,8 +9,8 @@
 
 use super::cpu::matmul_f32_kernels;
 use super::policy::emulating_amx;
-use super::{amx, matmul_bands_by_parts, BandFn, BAND_ROWS};
-use crate::bf16::{bf16_to_f32, round_to_bf16};
+use super::{amx, matmul_bands_by_parts, widen, BandFn, BAND_ROWS};
+use crate::bf16::round_to_bf16;
 use crate::mat::{MatMut, MatOperand, MatRef};
 
 /// `c (+)= a b`, or `c = a b + bias`; `a_sums[i] +=` the sum of row i of `a` (k in order), the
@@ -45,7 +45,7 @@ pub(super) fn matmul_a16(c: MatMut<'_, f32>, a: MatRef<'_, u16>, b: MatRef<'_, f
     if !emulating_amx() {
         return amx::matmul_a16(c, a, b, accumulate, threads);
     }
-    let (wa, rb) = (widened(a), rounded(b));
+    let (wa, rb) = (widen::<f32>(a), rounded(b));
     product(c, view(&wa, a.rows, a.cols), view(&rb, b.rows, b.cols), accumulate, None)
 }
 
@@ -60,7 +60,7 @@ pub(super) fn matmul_ab16(
     if !emulating_amx() {
         return amx::matmul_ab16(c, a, b, accumulate, threads);
     }
-    let (wa, wb) = (widened(a), widened(b));
+    let (wa, wb) = (widen::<f32>(a), widen::<f32>(b));
     product(c, view(&wa, a.rows, a.cols), view(&wb, b.rows, b.cols), accumulate, None)
 }
 
@@ -80,7 +80,7 @@ pub(super) fn matmul_bands(
     }
     let wa = match a {
         MatOperand::Values(a) => rounded(a),
-        MatOperand::Bf16(a) => widened(a),
+        MatOperand::Bf16(a) => widen::<f32>(a),
     };
     let rb = rounded(b);
     // The rounded operands would be rounded again, to the same values, by the products that
@@ -108,9 +108,4 @@ fn view(data: &[f32], rows: usize, cols: usize) -> MatRef<'_, f32> {
 /// The bf16-rounded values of a view, row-major.
 fn rounded(m: MatRef<'_, f32>) -> Vec<f32> {
     (0..m.rows * m.cols).map(|i| round_to_bf16(m.data[(i / m.cols) * m.rs + (i % m.cols) * m.cs])).collect()
-}
-
-/// The values of a bf16 view, row-major.
-fn widened(m: MatRef<'_, u16>) -> Vec<f32> {
-    (0..m.rows * m.cols).map(|i| bf16_to_f32(m.data[(i / m.cols) * m.rs + (i % m.cols) * m.cs])).collect()
 }
