@@ -391,7 +391,7 @@ fn verdict(r: &RunResult, threshold: f64) -> &'static str {
 
 type PlotResult = Result<(), Box<dyn std::error::Error>>;
 
-const FONT: &str = "sans-serif";
+const FONT: &str = gac_py::plot_font::FAMILY;
 const GLOBAL_SHADE: RGBColor = RGBColor(255, 236, 179);
 const LOCAL_SHADE: RGBColor = RGBColor(225, 225, 225);
 
@@ -497,6 +497,7 @@ fn evolution_panel(
 
 fn evolution_figure(path: &Path, bandit: &Bandit, run: &RunResult) -> PlotResult {
     let panels = run.snapshots.len();
+    gac_py::plot_font::register();
     let root = BitMapBackend::new(path, (960, 70 + 230 * panels as u32)).into_drawing_area();
     root.fill(&WHITE)?;
     let title = format!(
@@ -522,6 +523,7 @@ fn learning_curve_figure(
     threshold: f64,
 ) -> PlotResult {
     let x_max = runs.iter().map(|r| r.iterations).max().unwrap_or(1) as f64;
+    gac_py::plot_font::register();
     let root = BitMapBackend::new(path, (1000, 600)).into_drawing_area();
     root.fill(&WHITE)?;
     let eps = bandit.config().eps;

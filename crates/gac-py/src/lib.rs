@@ -28,6 +28,8 @@ pub mod bridge;
 #[cfg(feature = "embed")]
 pub mod embed;
 pub mod overrides;
+#[cfg(feature = "runner")]
+pub mod plot_font;
 #[cfg(feature = "embed")]
 pub mod provision;
 #[cfg(feature = "python")]

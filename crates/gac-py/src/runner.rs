@@ -874,6 +874,7 @@ impl Log {
     /// Redraws the learning curve into a temporary file and renames it over `path`.
     fn plot(&self, path: &Path, title: &str) -> Result<(), Box<dyn std::error::Error>> {
         use plotters::prelude::*;
+        crate::plot_font::register();
         let tmp = path.with_extension("tmp.png");
         {
             let root = BitMapBackend::new(&tmp, (1000, 600)).into_drawing_area();
@@ -884,7 +885,7 @@ impl Log {
             let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (0.0, 1.0) };
             let pad = ((hi - lo) * 0.05).max(1e-6);
             let mut chart = ChartBuilder::on(&root)
-                .caption(title, ("sans-serif", 22))
+                .caption(title, (crate::plot_font::FAMILY, 22))
                 .margin(15)
                 .x_label_area_size(45)
                 .y_label_area_size(70)

@@ -10,7 +10,7 @@ Optimization", NeurIPS 2019), TD3 and SAC, trained in Rust on gymnasium environm
     gac.run(env="Hopper-v5", steps=100_000, out="runs/hopper")   # the example's whole program
 
 The work happens in the Rust extension module ``gac._gac``; this package only re-exports it.
-Environments come from gymnasium in this Python (``pip install "gymnasium[mujoco]==1.4.0"``),
+Environments come from gymnasium in this Python (``pip install "gac-py[mujoco]"``),
 except the pure-Rust ones (``Pendulum-v1``, the bandits), which need no Python packages at all.
 """
 

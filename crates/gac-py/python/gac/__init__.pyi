@@ -10,6 +10,8 @@ __version__: str
 
 _Env = str | Any  # a gymnasium id, or a gymnasium.Env with Box observation and action spaces
 _Path = str | os.PathLike[str]
+# A learn() callback: a callable taking the dict of locals (False stops), or an SB3 BaseCallback.
+_Callback = Callable[[dict[str, Any]], bool | None] | Any
 
 class _Agent:
     algorithm: ClassVar[str]
@@ -27,8 +29,33 @@ class _Agent:
         or "section.field" through **{...}); an unknown name or a bad value
         raises ValueError naming the valid fields.
         """
-    def learn(self, total_timesteps: int, progress_bar: bool = False) -> "_Agent":
+    def learn(
+        self,
+        total_timesteps: int,
+        callback: "_Callback | list[_Callback] | None" = None,
+        progress_bar: bool = False,
+        reset_num_timesteps: bool = True,
+        callback_every: int = 1,
+    ) -> "_Agent":
         """Trains for total_timesteps more environment steps and returns self.
+
+        callback: called every callback_every steps (counted from this call's start) and after
+        every evaluation (once when both fall on one step). A callable gets a dict: num_timesteps,
+        total_timesteps, episode_return and episode_length of the latest finished training
+        episode (None before one), eval_return (the mean return of an evaluation at this step,
+        else None) and model (also under "self", as in SB3's locals). A Stable-Baselines3
+        BaseCallback gets init_callback(model) and on_training_start(locals, globals), then
+        update_locals(dict) and on_step() at each call, and on_training_end() after a run that
+        was not interrupted; callbacks that read self.logger or self.training_env need SB3's
+        own model and fail here. A list is called in order. A False return (any false value but
+        None) stops training after that step, and learn returns normally. The model is free
+        during the call: it may predict, evaluate or save (a CheckpointCallback's pattern).
+        An exception in the callback stops training and propagates, the model consistent.
+
+        reset_num_timesteps: accepted for SB3's call sites and ignored. num_timesteps is the
+        agent's own step count (it drives the warm-up, the evaluation schedule and checkpoints),
+        so every call trains total_timesteps more steps from the model's state, which is what
+        SB3's calls do with either value.
 
         Calls continue one another. The GIL is released while Rust updates the agent (only the
         env's steps take it). Ctrl-C: the first press stops at the end of the episode, the second

@@ -186,9 +186,9 @@ impl Model {
         out
     }
 
-    fn learn(&mut self, steps: u64, progress_bar: bool, poller: &mut Poller) -> Result<Learned, TrainError> {
+    fn learn_until(&mut self, until: u64, run: &mut LearnRun, poller: &mut Poller) -> Result<Learned, TrainError> {
         let evaluations = &mut self.evaluations;
-        each!(&mut self.trainer, t => learn(t, steps, progress_bar, poller, evaluations))
+        each!(&mut self.trainer, t => learn_until(t, until, run, poller, evaluations))
     }
 
     fn evaluate(&mut self, episodes: usize) -> Result<f64, TrainError> {
@@ -196,47 +196,66 @@ impl Model {
     }
 }
 
-fn learn<A: Agent>(
+/// One `learn` call's state across the stretches it trains between callback calls.
+struct LearnRun {
+    bar: ProgressBar,
+    /// The step the call started at, for the progress bar.
+    start: u64,
+    /// End a stretch right after an evaluation (so that the callback sees it).
+    stop_at_eval: bool,
+    level: Interrupt,
+    /// Whether the last stretch stopped for a Ctrl-C (or a signal handler's exception).
+    interrupted: bool,
+    /// The latest finished training episode `(return, length)`.
+    last_episode: Option<(f64, u64)>,
+    /// The mean return of an evaluation at the stretch's last step.
+    evaluated: Option<f64>,
+}
+
+/// Trains until step `until`, a callback's next call or an interrupt, whichever comes first.
+fn learn_until<A: Agent>(
     trainer: &mut Trainer<A>,
-    steps: u64,
-    progress_bar: bool,
+    until: u64,
+    run: &mut LearnRun,
     poller: &mut Poller,
     evaluations: &mut Vec<(u64, f64)>,
 ) -> Result<Learned, TrainError> {
-    let start = trainer.step();
-    let until = start.saturating_add(steps);
-    let target = if progress_bar { ProgressDrawTarget::stderr_with_hz(4) } else { ProgressDrawTarget::hidden() };
-    let bar = ProgressBar::with_draw_target(Some(steps), target);
-    bar.set_style(crate::runner::progress_style());
-    let mut level = Interrupt::None;
+    run.evaluated = None;
+    let LearnRun { bar, start, stop_at_eval, level, interrupted, last_episode, evaluated } = run;
     let result = trainer.run(until, &mut |ev| {
         match ev {
             Event::Update { step, .. } => {
-                bar.set_position(step - start);
-                level = level.max(poller.poll(false));
+                bar.set_position(step - *start);
+                *level = (*level).max(poller.poll(false));
             }
-            Event::EpisodeEnd { step, .. } => {
-                bar.set_position(step - start);
-                level = level.max(poller.poll(true));
-                if level >= Interrupt::AtEpisodeEnd {
+            Event::EpisodeEnd { step, ret, length, .. } => {
+                bar.set_position(step - *start);
+                *last_episode = Some((*ret, *length));
+                *level = (*level).max(poller.poll(true));
+                if *level >= Interrupt::AtEpisodeEnd {
+                    *interrupted = true;
                     return ControlFlow::Break(());
                 }
             }
             Event::Eval { step, result } => {
                 evaluations.push((*step, result.mean_return));
+                *evaluated = Some(result.mean_return);
                 bar.set_message(format!("{:.1}", result.mean_return));
+                if *stop_at_eval {
+                    return ControlFlow::Break(());
+                }
             }
         }
-        if level >= Interrupt::Now {
+        if *level >= Interrupt::Now {
+            *interrupted = true;
             ControlFlow::Break(())
         } else {
             ControlFlow::Continue(())
         }
     });
-    bar.abandon();
     match result {
         Err(e) => Err(e),
-        Ok(()) if trainer.step() < until => Ok(Learned::Interrupted),
+        Ok(()) if *interrupted => Ok(Learned::Interrupted),
         Ok(()) => Ok(Learned::Done),
     }
 }
@@ -343,16 +362,173 @@ impl Drop for TempFile {
     }
 }
 
-/// `learn` for either class: trains without the GIL, then raises what stopped it.
-fn learn_py(py: Python<'_>, model: &Mutex<Model>, total_timesteps: u64, progress_bar: bool) -> PyResult<()> {
+/// A `learn` callback: a callable given a dict of locals, or an object with Stable-Baselines3's
+/// `BaseCallback` methods (`init_callback`, `on_training_start`, `update_locals`, `on_step`,
+/// `on_training_end`), or a list of either.
+enum Callback {
+    Function(Py<PyAny>),
+    Sb3(Py<PyAny>),
+}
+
+impl Callback {
+    fn from_python(callback: &Bound<'_, PyAny>) -> PyResult<Vec<Self>> {
+        if callback.is_none() {
+            return Ok(Vec::new());
+        }
+        if let Ok(list) = callback.cast::<pyo3::types::PyList>() {
+            let mut all = Vec::new();
+            for item in list.iter() {
+                all.extend(Self::from_python(&item)?);
+            }
+            return Ok(all);
+        }
+        let has = |name: &str| callback.hasattr(name).unwrap_or(false);
+        if has("on_step") && has("init_callback") && has("update_locals") {
+            Ok(vec![Self::Sb3(callback.clone().unbind())])
+        } else if callback.is_callable() {
+            Ok(vec![Self::Function(callback.clone().unbind())])
+        } else {
+            Err(PyValueError::new_err(format!(
+                "learn: callback must be a callable taking a dict of locals, a Stable-Baselines3 BaseCallback, or a \
+                 list of them; got {}",
+                callback.get_type().name()?
+            )))
+        }
+    }
+
+    fn start(&self, py: Python<'_>, model: &Bound<'_, PyAny>, locals: &Bound<'_, PyDict>) -> PyResult<()> {
+        if let Self::Sb3(cb) = self {
+            let cb = cb.bind(py);
+            cb.call_method1("init_callback", (model,))?;
+            cb.call_method1("on_training_start", (locals, PyDict::new(py)))?;
+        }
+        Ok(())
+    }
+
+    /// Whether training goes on: a function's `False` (or another false value but None) stops,
+    /// as does `on_step()` returning False.
+    fn call(&self, py: Python<'_>, locals: &Bound<'_, PyDict>) -> PyResult<bool> {
+        let verdict = match self {
+            Self::Function(f) => f.bind(py).call1((locals,))?,
+            Self::Sb3(cb) => {
+                let cb = cb.bind(py);
+                cb.call_method1("update_locals", (locals,))?;
+                cb.call_method0("on_step")?
+            }
+        };
+        Ok(verdict.is_none() || verdict.is_truthy()?)
+    }
+
+    fn end(&self, py: Python<'_>) -> PyResult<()> {
+        if let Self::Sb3(cb) = self {
+            cb.bind(py).call_method0("on_training_end")?;
+        }
+        Ok(())
+    }
+}
+
+/// The dict a callback sees (SB3 calls these `locals`).
+fn callback_locals<'py>(
+    py: Python<'py>,
+    model: &Bound<'py, PyAny>,
+    step: u64,
+    total: u64,
+    run: &LearnRun,
+) -> PyResult<Bound<'py, PyDict>> {
+    let locals = PyDict::new(py);
+    locals.set_item("self", model)?;
+    locals.set_item("model", model)?;
+    locals.set_item("num_timesteps", step)?;
+    locals.set_item("total_timesteps", total)?;
+    locals.set_item("episode_return", run.last_episode.map(|e| e.0))?;
+    locals.set_item("episode_length", run.last_episode.map(|e| e.1))?;
+    locals.set_item("eval_return", run.evaluated)?;
+    Ok(locals)
+}
+
+/// `learn` for every class: trains without the GIL in stretches between the callbacks' calls
+/// (taken with the GIL and the model's lock free, so that a callback may `predict`, `save` or
+/// `evaluate`), then raises what stopped it.
+fn learn_py(
+    model_obj: &Bound<'_, PyAny>,
+    model: &Mutex<Model>,
+    total_timesteps: u64,
+    callback: &Bound<'_, PyAny>,
+    callback_every: u64,
+    progress_bar: bool,
+) -> PyResult<()> {
+    let py = model_obj.py();
+    if callback_every == 0 {
+        return Err(PyValueError::new_err("learn: callback_every must be at least 1 (environment steps)"));
+    }
+    let callbacks = Callback::from_python(callback)?;
+    let start = py.detach(|| lock(model).step());
+    let until = start.saturating_add(total_timesteps);
+    let target = if progress_bar { ProgressDrawTarget::stderr_with_hz(4) } else { ProgressDrawTarget::hidden() };
+    let bar = ProgressBar::with_draw_target(Some(total_timesteps), target);
+    bar.set_style(crate::runner::progress_style());
+    let mut run = LearnRun {
+        bar,
+        start,
+        stop_at_eval: !callbacks.is_empty(),
+        level: Interrupt::None,
+        interrupted: false,
+        last_episode: None,
+        evaluated: None,
+    };
+    let locals = callback_locals(py, model_obj, start, total_timesteps, &run)?;
+    for cb in &callbacks {
+        cb.start(py, model_obj, &locals)?;
+    }
     let guard = SigintGuard::install(py)?;
     let mut poller = guard.poller();
-    let result = with_model(py, model, "learn", |m| m.learn(total_timesteps, progress_bar, &mut poller));
+    let mut step = start;
+    let outcome = loop {
+        // The callbacks' calls fall every `callback_every` steps counted from this call's start.
+        let next = if callbacks.is_empty() {
+            until
+        } else {
+            until.min(start + ((step - start) / callback_every + 1) * callback_every)
+        };
+        let result = with_model(py, model, "learn", |m| {
+            let r = m.learn_until(next, &mut run, &mut poller);
+            (r, m.step())
+        });
+        let (result, now) = match result {
+            Ok(r) => r,
+            Err(e) => break Err(e),
+        };
+        step = now;
+        match result {
+            Ok(Learned::Done) => {}
+            other => break Ok(other),
+        }
+        if !callbacks.is_empty() && (step == next || run.evaluated.is_some()) {
+            let locals = callback_locals(py, model_obj, step, total_timesteps, &run)?;
+            let mut go_on = true;
+            for cb in &callbacks {
+                go_on &= cb.call(py, &locals)?;
+            }
+            if !go_on {
+                break Ok(Ok(Learned::Done));
+            }
+        }
+        if step >= until {
+            break Ok(Ok(Learned::Done));
+        }
+    };
+    run.bar.abandon();
     drop(guard);
     if let Some(e) = poller.pending.take() {
         return Err(e);
     }
-    match result? {
+    let result = outcome?;
+    if matches!(result, Ok(Learned::Done)) {
+        for cb in &callbacks {
+            cb.end(py)?;
+        }
+    }
+    match result {
         Ok(Learned::Done) => Ok(()),
         Ok(Learned::Interrupted) => {
             let step = py.detach(|| lock(model).step());
@@ -445,16 +621,37 @@ macro_rules! agent_class {
                 Ok(Self { inner: Mutex::new(Model::new(py, $algo, env, preset, seed, overrides)?) })
             }
 
-            /// Trains for `total_timesteps` more environment steps (a later call continues, as
-            /// with Stable-Baselines3's `reset_num_timesteps=False`) and returns self. The GIL is
-            /// released while Rust updates the agent, and taken only for the env's steps.
-            /// KeyboardInterrupt: the first press stops at the end of the episode, the second
-            /// after the current step; either way the model keeps a consistent state and
-            /// KeyboardInterrupt is raised. Evaluations (the config's `eval_every`) are kept in
-            /// `evaluations`.
-            #[pyo3(signature = (total_timesteps, progress_bar = false))]
-            fn learn(slf: Bound<'_, Self>, total_timesteps: u64, progress_bar: bool) -> PyResult<Bound<'_, Self>> {
-                learn_py(slf.py(), &slf.borrow().inner, total_timesteps, progress_bar)?;
+            /// Trains for `total_timesteps` more environment steps and returns self. The GIL is
+            /// released while Rust updates the agent, and taken only for the env's steps and the
+            /// callback. `callback`: called every `callback_every` steps (counted from this
+            /// call's start) and after every evaluation, once when both fall on a step; a
+            /// callable gets a dict (`num_timesteps`, `total_timesteps`, `episode_return` and
+            /// `episode_length` of the latest finished episode or None, `eval_return` of an
+            /// evaluation at this step or None, `model`), a Stable-Baselines3 `BaseCallback`
+            /// gets `init_callback(model)`, `on_training_start`, then `update_locals(dict)` and
+            /// `on_step()` per call, and `on_training_end()`; a list of either is called in
+            /// order. False from any stops training there (learn returns normally); the model's
+            /// lock is free during the call, so it may `predict`, `evaluate` or `save`.
+            /// `reset_num_timesteps` is accepted for SB3's call sites and changes nothing:
+            /// `num_timesteps` is the agent's own step count, which drives its warm-up and
+            /// evaluation schedule and its checkpoints, so both values train `total_timesteps`
+            /// more steps from the model's state, as SB3's do. KeyboardInterrupt: the first press
+            /// stops at the end of the episode, the second after the current step; either way
+            /// the model keeps a consistent state and KeyboardInterrupt is raised. Evaluations
+            /// (the config's `eval_every`) are kept in `evaluations`.
+            #[pyo3(signature = (total_timesteps, callback = None, progress_bar = false, reset_num_timesteps = true, callback_every = 1))]
+            fn learn<'py>(
+                slf: Bound<'py, Self>,
+                total_timesteps: u64,
+                callback: Option<Bound<'py, PyAny>>,
+                progress_bar: bool,
+                reset_num_timesteps: bool,
+                callback_every: u64,
+            ) -> PyResult<Bound<'py, Self>> {
+                let _ = reset_num_timesteps;
+                let none = slf.py().None().into_bound(slf.py());
+                let callback = callback.unwrap_or(none);
+                learn_py(slf.as_any(), &slf.borrow().inner, total_timesteps, &callback, callback_every, progress_bar)?;
                 Ok(slf)
             }
 

@@ -23,7 +23,7 @@ use crate::GymEnv;
 
 /// What to install when gymnasium or its MuJoCo environments are missing (the pins of
 /// `provision::REQUIREMENTS`, which the example's venv uses).
-pub(crate) const INSTALL: &str = "pip install \"gymnasium[mujoco]==1.4.0\"";
+pub(crate) const INSTALL: &str = "pip install \"gac-py[mujoco]\"";
 
 #[pymodule]
 #[pyo3(name = "_gac")]

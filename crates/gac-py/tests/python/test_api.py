@@ -100,7 +100,7 @@ def test_config_overrides_and_their_errors():
 
 def test_missing_gymnasium_is_an_import_error_naming_the_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "gymnasium", None)
-    with pytest.raises(ImportError, match=r'pip install "gymnasium\[mujoco\]==1\.4\.0"'):
+    with pytest.raises(ImportError, match=r'pip install "gac-py\[mujoco\]"'):
         gac.GAC("Hopper-v5")
     # The pure-Rust envs need no Python packages.
     assert gac.GAC("Pendulum-v1", **SMALL).predict(np.zeros(3), deterministic=True)[0].shape == (1,)

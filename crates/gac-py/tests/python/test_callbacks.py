@@ -1,0 +1,136 @@
+"""learn(callback=...): plain callables and Stable-Baselines3 BaseCallbacks, their schedule, their
+locals, stopping, calling back into the model, and that they change no number."""
+
+import numpy as np
+import pytest
+
+import gac
+
+SMALL = dict(warmup_steps=100, eval_every=250, eval_episodes=1, threads=1)
+OBS = np.random.default_rng(11).normal(size=(16, 4))
+
+
+def test_calls_fall_every_n_steps_and_after_each_evaluation_and_change_no_number():
+    calls = []
+    model = gac.GAC("InvertedPendulum-v5", seed=4, **SMALL)
+    model.learn(600, callback=lambda l: calls.append(dict(l, model=None, self=None)), callback_every=100)
+    plain = gac.GAC("InvertedPendulum-v5", seed=4, **SMALL).learn(600)
+    np.testing.assert_array_equal(model.predict(OBS, deterministic=True)[0], plain.predict(OBS, deterministic=True)[0])
+    assert model.evaluations == plain.evaluations
+    steps = [c["num_timesteps"] for c in calls]
+    assert steps == [100, 200, 250, 300, 400, 500, 600], steps
+    evals = {c["num_timesteps"]: c["eval_return"] for c in calls if c["eval_return"] is not None}
+    assert evals == dict(plain.evaluations)
+    assert all(c["total_timesteps"] == 600 for c in calls)
+    # InvertedPendulum's random episodes end within a few dozen steps.
+    assert calls[0]["episode_return"] is not None and calls[0]["episode_length"] >= 1
+
+
+def test_false_stops_after_that_step_and_learn_goes_on_from_there():
+    seen = []
+
+    def stop_at_230(locals_):
+        seen.append(locals_["num_timesteps"])
+        return locals_["num_timesteps"] < 230
+
+    model = gac.TD3("InvertedPendulum-v5", seed=1, **SMALL).learn(1000, callback=stop_at_230, callback_every=10)
+    assert model.num_timesteps == 230 and seen[-1] == 230
+    # None (a function without a return) goes on; stopping left a state a plain run also passes through.
+    model.learn(170, callback=lambda l: None, callback_every=50)
+    plain = gac.TD3("InvertedPendulum-v5", seed=1, **SMALL).learn(400)
+    assert model.num_timesteps == 400
+    np.testing.assert_array_equal(model.predict(OBS, deterministic=True)[0], plain.predict(OBS, deterministic=True)[0])
+
+
+def test_a_callback_may_predict_evaluate_and_save_the_model(tmp_path):
+    def use_model(locals_):
+        m, step = locals_["model"], locals_["num_timesteps"]
+        assert m.num_timesteps == step
+        assert m.predict(OBS[0], deterministic=True)[0].shape == (1,)
+        m.save(tmp_path / f"at_{step}.safetensors")
+
+    model = gac.SAC("InvertedPendulum-v5", seed=2, **dict(SMALL, eval_every=0)).learn(300, callback=use_model, callback_every=150)
+    for step in (150, 300):
+        assert gac.SAC.load(tmp_path / f"at_{step}.safetensors").num_timesteps == step
+    assert model.evaluate(1) > 0
+
+
+def test_an_exception_in_the_callback_stops_learn_and_propagates():
+    def fail(locals_):
+        if locals_["num_timesteps"] == 120:
+            raise ZeroDivisionError("raised by the test's callback")
+
+    model = gac.GAC("Pendulum-v1", seed=3, **SMALL)
+    with pytest.raises(ZeroDivisionError, match="test's callback"):
+        model.learn(500, callback=fail, callback_every=40)
+    assert model.num_timesteps == 120
+    model.learn(10)
+    assert model.num_timesteps == 130
+
+
+def test_bad_callback_arguments_raise_value_error():
+    model = gac.TD3("Pendulum-v1", **SMALL)
+    with pytest.raises(ValueError, match="callback must be a callable"):
+        model.learn(10, callback=42)
+    with pytest.raises(ValueError, match="callback_every must be at least 1"):
+        model.learn(10, callback=print, callback_every=0)
+    assert model.num_timesteps == 0
+    # SB3's reset_num_timesteps is accepted either way and trains the steps asked for.
+    assert model.learn(20, reset_num_timesteps=True).learn(20, reset_num_timesteps=False).num_timesteps == 40
+
+
+class BaseCallbackLike:
+    """The methods and attributes of stable_baselines3's BaseCallback that gac calls and sets."""
+
+    def __init__(self, stop_after_calls=None):
+        self.n_calls, self.num_timesteps, self.locals, self.globals = 0, 0, {}, {}
+        self.events, self.stop_after_calls = [], stop_after_calls
+
+    def init_callback(self, model):
+        self.model = model
+        self.events.append("init")
+
+    def on_training_start(self, locals_, globals_):
+        self.locals, self.globals = locals_, globals_
+        self.num_timesteps = self.model.num_timesteps
+        self.events.append("start")
+
+    def update_locals(self, locals_):
+        self.locals.update(locals_)
+
+    def on_step(self):
+        self.n_calls += 1
+        self.num_timesteps = self.model.num_timesteps
+        return self.stop_after_calls is None or self.n_calls < self.stop_after_calls
+
+    def on_training_end(self):
+        self.events.append("end")
+
+
+def test_base_callback_protocol_is_followed():
+    cb = BaseCallbackLike()
+    model = gac.GAC("Pendulum-v1", seed=5, **dict(SMALL, eval_every=0)).learn(250, callback=[cb], callback_every=50)
+    assert cb.events == ["init", "start", "end"] and cb.model is model
+    assert cb.n_calls == 5 and cb.num_timesteps == 250 and cb.locals["num_timesteps"] == 250
+    # on_step() returning False stops; a list goes on calling the others at that step.
+    stopper, watcher = BaseCallbackLike(stop_after_calls=2), BaseCallbackLike()
+    model.learn(1000, callback=[stopper, watcher], callback_every=30)
+    assert model.num_timesteps == 310 and watcher.n_calls == 2 and watcher.events[-1] == "end"
+
+
+def test_stable_baselines3s_own_callbacks_run(tmp_path):
+    callbacks = pytest.importorskip("stable_baselines3.common.callbacks")
+
+    class Count(callbacks.BaseCallback):
+        def _on_step(self):
+            return self.num_timesteps < 200
+
+    count = Count()
+    saver = callbacks.CheckpointCallback(save_freq=2, save_path=str(tmp_path), name_prefix="gac")
+    model = gac.TD3("Pendulum-v1", seed=6, **dict(SMALL, eval_every=0)).learn(
+        1000, callback=callbacks.CallbackList([count, saver]), callback_every=50
+    )
+    assert model.num_timesteps == 200 and count.n_calls == 4
+    saved = sorted(p.name for p in tmp_path.iterdir())
+    assert saved == ["gac_100_steps.zip", "gac_200_steps.zip"], saved
+    assert gac.TD3.load(tmp_path / "gac_200_steps.zip").num_timesteps == 200
