@@ -339,6 +339,11 @@ pub struct TrainConfig {
     /// of its entry points ([`TrainConfig::apply_compute`]). Where AMX is unavailable bf16 runs f32, with a one-line
     /// notice. Checkpoints written before the field existed resume in f32.
     pub precision: Precision,
+    /// Keyword arguments for the environment's constructor, as a table (gymnasium:
+    /// `gymnasium.make(id, **env_kwargs)`, e.g. `{ ctrl_cost_weight = 0.1 }`); both the training
+    /// and the evaluation env get them. Empty: the env's defaults (the pure-Rust envs take none).
+    #[serde(skip_serializing_if = "toml::Table::is_empty")]
+    pub env_kwargs: toml::Table,
 }
 
 impl TrainConfig {
@@ -367,6 +372,7 @@ impl Default for TrainConfig {
             eval_max_episode_steps: 100_000,
             threads: 0,
             precision: Precision::F32,
+            env_kwargs: toml::Table::new(),
         }
     }
 }
@@ -755,7 +761,23 @@ impl Config {
         if tr.eval_every > 0 && tr.eval_episodes == 0 {
             return Err(ConfigError("train.eval_episodes must be at least 1 when train.eval_every > 0".into()));
         }
+        for (key, value) in &tr.env_kwargs {
+            env_kwarg(key, value)?;
+        }
         Ok(())
+    }
+}
+
+/// An env keyword argument must mean the same to every constructor it may reach (Python's
+/// JSON-like values): TOML's dates and times have no such counterpart.
+fn env_kwarg(key: &str, value: &toml::Value) -> Result<(), ConfigError> {
+    match value {
+        toml::Value::Datetime(_) => {
+            Err(ConfigError(format!("train.env_kwargs.{key}: a date or time is not a valid env argument")))
+        }
+        toml::Value::Array(items) => items.iter().try_for_each(|v| env_kwarg(key, v)),
+        toml::Value::Table(t) => t.iter().try_for_each(|(k, v)| env_kwarg(&format!("{key}.{k}"), v)),
+        _ => Ok(()),
     }
 }
 
@@ -792,6 +814,21 @@ mod or_none {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn env_kwargs_round_trip_and_refuse_dates() {
+        let mut c = Config::fast();
+        assert!(!c.to_toml().contains("env_kwargs"), "an empty table is left out of the file");
+        c.train.env_kwargs =
+            "ctrl_cost_weight = 0.1\nterminate_when_unhealthy = false\nrange = [0.5, 1.5]\n".parse().unwrap();
+        c.validate().unwrap();
+        let text = c.to_toml();
+        assert_eq!(Config::from_toml(&text).unwrap(), c, "{text}");
+        assert_eq!(serde_json::from_str::<Config>(&serde_json::to_string(&c).unwrap()).unwrap(), c);
+        c.train.env_kwargs.insert("when".into(), toml::Value::Datetime("1979-05-27T07:32:00Z".parse().unwrap()));
+        let err = c.validate().unwrap_err();
+        assert!(err.0.contains("train.env_kwargs.when") && err.0.contains("date"), "{}", err.0);
+    }
 
     #[test]
     fn none_survives_toml_and_json_round_trips() {

@@ -180,11 +180,22 @@ impl GymEnv {
     /// `gymnasium.make(id)`: a registered environment with its default wrappers (time limit,
     /// order enforcing, passive checker), exactly as a Python loop would get it.
     pub fn make(id: &str) -> Result<Self, EnvError> {
-        let context = format!("gymnasium.make({id:?})");
+        Self::make_with(id, &toml::Table::new())
+    }
+
+    /// `gymnasium.make(id, **kwargs)`: the env's constructor arguments (`ctrl_cost_weight`, ...)
+    /// from a table, whose values reach Python as `json.loads` would give them.
+    pub fn make_with(id: &str, kwargs: &toml::Table) -> Result<Self, EnvError> {
+        let context = if kwargs.is_empty() {
+            format!("gymnasium.make({id:?})")
+        } else {
+            format!("gymnasium.make({id:?}, **{})", serde_json::to_string(kwargs).unwrap_or_default())
+        };
         let env = with_python(&context, |py| {
             py.import("numpy")?;
             let gym = py.import("gymnasium")?;
-            Ok(gym.call_method1("make", (id,))?.unbind())
+            let kwargs = kwargs_dict(py, kwargs)?;
+            Ok(gym.call_method("make", (id,), Some(&kwargs))?.unbind())
         })?;
         Self::from_python_with_id(env, Some(id.to_string()))
     }
@@ -417,11 +428,32 @@ impl Env for GymEnv {
     }
 }
 
-/// An environment by id, pure-Rust first (`gac_core::envs::KNOWN_IDS`, no Python involved), then
-/// gymnasium, wrapped in [`Checked`] either way.
+/// An environment by id with its default arguments, pure-Rust first (`gac_core::envs::KNOWN_IDS`,
+/// no Python involved), then gymnasium, wrapped in [`Checked`] either way.
 pub fn make_env(id: &str) -> Result<Box<dyn Env>, EnvError> {
+    make_env_with(id, &toml::Table::new())
+}
+
+/// [`make_env`] with constructor arguments (a config's `train.env_kwargs`): gymnasium's
+/// `make(id, **kwargs)`; the pure-Rust envs take none, so any is an error there.
+pub fn make_env_with(id: &str, kwargs: &toml::Table) -> Result<Box<dyn Env>, EnvError> {
     if gac_core::envs::KNOWN_IDS.contains(&id) {
+        if let Some(key) = kwargs.keys().next() {
+            return Err(EnvError::InvalidConfig(format!(
+                "{id} is one of gac's pure-Rust envs, which take no env_kwargs (got `{key}`)"
+            )));
+        }
         return gac_core::envs::make(id);
     }
-    Ok(Box::new(Checked::new(GymEnv::make(id)?)))
+    Ok(Box::new(Checked::new(GymEnv::make_with(id, kwargs)?)))
+}
+
+/// A table of env arguments as a Python dict, through JSON (numbers, strings, booleans, lists
+/// and nested dicts; the config's validation refuses TOML's dates).
+pub fn kwargs_dict<'py>(py: Python<'py>, kwargs: &toml::Table) -> PyResult<Bound<'py, PyDict>> {
+    if kwargs.is_empty() {
+        return Ok(PyDict::new(py));
+    }
+    let text = serde_json::to_string(kwargs).map_err(|e| PyValueError::new_err(format!("env_kwargs: {e}")))?;
+    py.import("json")?.call_method1("loads", (text,))?.cast_into::<PyDict>().map_err(PyErr::from)
 }

@@ -39,7 +39,7 @@ pub mod runner;
 #[cfg(feature = "runner")]
 pub mod tensorboard;
 
-pub use bridge::{make_env, GymEnv};
+pub use bridge::{make_env, make_env_with, GymEnv};
 /// The PyO3 and numpy versions the bridge is built with, for callers that build Python objects
 /// to hand to [`GymEnv::from_python`] (the tests do).
 pub use {numpy, pyo3};

@@ -62,6 +62,11 @@ pub struct Args {
     /// [default: Hopper-v5; on --resume, the checkpoint's]
     #[arg(long)]
     pub env: Option<String>,
+    /// The env's constructor arguments as a JSON object, `gymnasium.make(env, **kwargs)`:
+    /// '{"ctrl_cost_weight": 0.1}'; stored in the config (train.env_kwargs), so --resume
+    /// makes the same env [default: the config's, none]
+    #[arg(long, value_name = "JSON")]
+    pub env_kwargs: Option<String>,
     /// Algorithm [default: gac]
     #[arg(long, value_enum)]
     pub algo: Option<AlgoArg>,
@@ -185,8 +190,9 @@ pub trait Frontend {
     /// Makes Python ready before the first gymnasium env is made (the command line provisions
     /// and starts it; in the Python module it is running already).
     fn prepare_python(&mut self) -> Result<(), String>;
-    /// An env by id (pure-Rust ids first, then gymnasium), wrapped in `Checked`.
-    fn make_env(&mut self, id: &str) -> Result<Box<dyn Env>, String>;
+    /// An env by id with the config's constructor arguments (pure-Rust ids first, then
+    /// gymnasium), wrapped in `Checked`.
+    fn make_env(&mut self, id: &str, kwargs: &toml::Table) -> Result<Box<dyn Env>, String>;
     /// Polled after every update and at every episode end; must be cheap when nothing happened.
     fn interrupt(&mut self, at_episode_end: bool) -> Interrupt;
     /// After each evaluation (logged and plotted); a stop request is honoured like an interrupt,
@@ -254,6 +260,7 @@ fn plan(args: &Args) -> Result<Plan, String> {
             ("--eval-every", args.eval_every.is_some()),
             ("--eval-episodes", args.eval_episodes.is_some()),
             ("--warmup", args.warmup.is_some()),
+            ("--env-kwargs", args.env_kwargs.is_some()),
             ("config overrides", !args.overrides.is_empty()),
         ]
         .into_iter()
@@ -347,6 +354,9 @@ fn plan(args: &Args) -> Result<Plan, String> {
     if let Some(n) = args.warmup {
         t.warmup_steps = n;
     }
+    if let Some(json) = &args.env_kwargs {
+        t.env_kwargs = parse_env_kwargs(json)?;
+    }
     config.validate().map_err(|e| e.to_string())?;
     let out = args.out.clone().unwrap_or_else(|| default_out(&env_id, config.algorithm, config.train.seed));
     if out.join(CHECKPOINT).exists() {
@@ -357,6 +367,19 @@ fn plan(args: &Args) -> Result<Plan, String> {
     }
     let until = config.train.total_steps;
     Ok(Plan { env_id, config, out, until, resume: None, no_tensorboard: args.no_tensorboard })
+}
+
+/// `--env-kwargs`: a JSON object, as a config table (JSON's null has no TOML counterpart).
+pub fn parse_env_kwargs(json: &str) -> Result<toml::Table, String> {
+    let value: serde_json::Value =
+        serde_json::from_str(json).map_err(|e| format!("--env-kwargs {json:?} is not valid JSON: {e}"))?;
+    if !value.is_object() {
+        return Err(format!(
+            "--env-kwargs {json:?}: expected a JSON object of keyword arguments, like '{{\"ctrl_cost_weight\": 0.1}}'"
+        ));
+    }
+    serde_json::from_value(value)
+        .map_err(|e| format!("--env-kwargs {json:?}: {e} (null is not allowed: leave the argument out)"))
 }
 
 /// Runs the whole program from the command line; `Err` is a message for the user.
@@ -378,8 +401,8 @@ impl Frontend for Cli {
         Ok(())
     }
 
-    fn make_env(&mut self, id: &str) -> Result<Box<dyn Env>, String> {
-        crate::make_env(id).map_err(|e| e.to_string())
+    fn make_env(&mut self, id: &str, kwargs: &toml::Table) -> Result<Box<dyn Env>, String> {
+        crate::bridge::make_env_with(id, kwargs).map_err(|e| e.to_string())
     }
 
     fn interrupt(&mut self, _at_episode_end: bool) -> Interrupt {
@@ -438,7 +461,9 @@ pub fn run_with(args: &Args, frontend: &mut dyn Frontend) -> Result<Outcome, Run
         plan.config.save(&path).map_err(|e| format!("writing {}: {e}", path.display()))?;
     }
     let mut make = |what: &str| {
-        frontend.make_env(&plan.env_id).map_err(|e| format!("making the {what} environment {}: {e}", plan.env_id))
+        frontend
+            .make_env(&plan.env_id, &plan.config.train.env_kwargs)
+            .map_err(|e| format!("making the {what} environment {}: {e}", plan.env_id))
     };
     let (env, eval_env) = (make("training")?, make("evaluation")?);
     let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
@@ -918,5 +943,41 @@ impl Log {
         }
         std::fs::rename(&tmp, path)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn env_kwargs_flag_parses_objects_and_explains_the_rest() {
+        let t = parse_env_kwargs(r#"{"ctrl_cost_weight": 0.1, "terminate_when_unhealthy": false, "n": 3}"#).unwrap();
+        assert_eq!(t["ctrl_cost_weight"].as_float(), Some(0.1));
+        assert_eq!(t["terminate_when_unhealthy"].as_bool(), Some(false));
+        assert_eq!(t["n"].as_integer(), Some(3));
+        for (bad, says) in [
+            ("{ctrl_cost_weight: 1}", "not valid JSON"),
+            ("[1, 2]", "expected a JSON object"),
+            (r#"{"x": null}"#, "null"),
+        ] {
+            let err = parse_env_kwargs(bad).unwrap_err();
+            assert!(err.contains(says), "{bad}: {err}");
+        }
+    }
+
+    #[test]
+    fn pure_rust_envs_refuse_env_kwargs() {
+        let t = parse_env_kwargs(r#"{"g": 9.81}"#).unwrap();
+        let err = crate::make_env_with("Pendulum-v1", &t).err().expect("kwargs refused");
+        assert!(err.to_string().contains("take no env_kwargs (got `g`)"), "{err}");
+        assert!(crate::make_env_with("Pendulum-v1", &toml::Table::new()).is_ok());
+    }
+
+    #[test]
+    fn resume_refuses_env_kwargs() {
+        let args = Args { resume: true, env_kwargs: Some("{}".into()), ..Args::default() };
+        let err = plan(&args).err().expect("refused");
+        assert!(err.contains("--env-kwargs"), "{err}");
     }
 }

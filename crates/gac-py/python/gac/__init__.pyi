@@ -15,7 +15,9 @@ _Callback = Callable[[dict[str, Any]], bool | None] | Any
 
 class _Agent:
     algorithm: ClassVar[str]
-    def __init__(self, env: _Env, preset: str = "fast", seed: int = 0, **overrides: Any) -> None:
+    def __init__(
+        self, env: _Env, preset: str = "fast", seed: int = 0, env_kwargs: dict[str, Any] | None = None, **overrides: Any
+    ) -> None:
         """Builds the agent and its training and evaluation envs.
 
         env: a gymnasium id ("Hopper-v5", ...), a pure-Rust id ("Pendulum-v1", ...), or a
@@ -24,6 +26,10 @@ class _Agent:
         preset: "fast", "paper" (both per task for the six tasks of the paper's table, from the env's
         id), "reference", or "paper-walker2d" and the like. seed: drives networks, exploration,
         replay and env resets.
+        env_kwargs: gymnasium.make(env, **env_kwargs) for an id (ctrl_cost_weight=0.1, ...), for
+        the training and the evaluation env; stored in the config (train.env_kwargs) and in saved
+        models, so load() makes the same env. An env object, a pure-Rust id or a None value with
+        them raises ValueError; an argument the env does not take, gymnasium's TypeError.
         overrides: config fields by name, looked up in the algorithm's section then in "train"
         (batch_size=32, actor_lr=1e-4, warmup_steps=1000, eval_every=0, target="uniform",
         or "section.field" through **{...}); an unknown name or a bad value
@@ -152,6 +158,7 @@ def run(
     on_interrupt: Literal["raise", "return"] = "raise",
     precision: Literal["f32", "bf16"] | None = None,
     tensorboard: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> RunReport:
     """Runs exactly the program of `cargo run --release --example hopper`, once.
 
@@ -175,6 +182,10 @@ def run(
     update statistic averaged over the episode (losses/critic_loss, losses/actor_loss,
     losses/value_loss, charts/kept_fraction, ...). A resumed run's file starts where it resumed,
     and TensorBoard drops the earlier file's points past it.
+
+    env_kwargs: the example's --env-kwargs, as a dict: gymnasium.make(env, **env_kwargs), stored
+    in config.toml (train.env_kwargs) so that resume makes the same env (giving them with
+    resume=True is an error).
 
     callback is called after every evaluation (and its checkpoint) with an EvalReport; an
     exception from it stops the run, which is saved, and is raised. Ctrl-C: once, stop at the end

@@ -75,6 +75,7 @@ impl Model {
         env: &Bound<'_, PyAny>,
         preset: &str,
         seed: u64,
+        env_kwargs: Option<&Bound<'_, PyDict>>,
         overrides: Option<&Bound<'_, PyDict>>,
     ) -> PyResult<Self> {
         // The per-task presets follow the env's id, or a gymnasium env object's spec id.
@@ -85,7 +86,9 @@ impl Model {
         config.algorithm = algorithm;
         config.train.seed = seed;
         crate::overrides::apply(&mut config, &super::overrides_from(overrides)?).map_err(config_error)?;
-        let (env, eval_env) = super::envs_for(py, env)?;
+        config.train.env_kwargs = super::env_kwargs_from(env_kwargs)?;
+        config.validate().map_err(config_error)?;
+        let (env, eval_env) = super::envs_for(py, env, &config.train.env_kwargs)?;
         Self::build(config, env, eval_env, None)
     }
 
@@ -141,9 +144,12 @@ impl Model {
             )));
         }
         let env_id = ckpt.env_id().map_err(config_error)?.to_string();
+        // An env object given here is used as it was made; an id gets the stored arguments.
+        let kwargs = &config.train.env_kwargs;
         let (env, eval_env) = match env {
-            Some(env) => super::envs_for(py, env)?,
-            None => (super::env_by_id(py, &env_id)?, super::env_by_id(py, &env_id)?),
+            Some(env) if env.is_instance_of::<pyo3::types::PyString>() => super::envs_for(py, env, kwargs)?,
+            Some(env) => super::envs_for(py, env, &toml::Table::new())?,
+            None => (super::env_by_id(py, &env_id, kwargs)?, super::env_by_id(py, &env_id, kwargs)?),
         };
         Self::build(config, env, eval_env, Some(&ckpt))
     }
@@ -608,17 +614,20 @@ macro_rules! agent_class {
             /// six tasks), `"reference"`, or a per-task name (`"paper-walker2d"`). `seed` drives networks, exploration, replay sampling and env resets.
             /// `**overrides`: config fields by name (`batch_size=32`, `actor_lr=1e-4`,
             /// `warmup_steps=1000`, `gac.samples=16` through `**{...}`); an unknown name is a
-            /// ValueError listing the valid ones.
+            /// ValueError listing the valid ones. `env_kwargs`: a dict for
+            /// `gymnasium.make(env, **env_kwargs)` (an id only), kept in the config and in saved
+            /// models, so `load` makes the same env.
             #[new]
-            #[pyo3(signature = (env, preset = "fast", seed = 0, **overrides))]
+            #[pyo3(signature = (env, preset = "fast", seed = 0, env_kwargs = None, **overrides))]
             fn new(
                 py: Python<'_>,
                 env: &Bound<'_, PyAny>,
                 preset: &str,
                 seed: u64,
+                env_kwargs: Option<&Bound<'_, PyDict>>,
                 overrides: Option<&Bound<'_, PyDict>>,
             ) -> PyResult<Self> {
-                Ok(Self { inner: Mutex::new(Model::new(py, $algo, env, preset, seed, overrides)?) })
+                Ok(Self { inner: Mutex::new(Model::new(py, $algo, env, preset, seed, env_kwargs, overrides)?) })
             }
 
             /// Trains for `total_timesteps` more environment steps and returns self. The GIL is

@@ -95,12 +95,13 @@ fn wrap_env(env: Py<PyAny>) -> PyResult<Box<dyn Env>> {
 
 /// An env by id: a pure-Rust one (`Pendulum-v1`, ..., as in the example) or `gymnasium.make(id)`
 /// in this Python, whose exception (e.g. `NameNotFound`) is raised as it is.
-pub(crate) fn env_by_id(py: Python<'_>, id: &str) -> PyResult<Box<dyn Env>> {
+pub(crate) fn env_by_id(py: Python<'_>, id: &str, kwargs: &toml::Table) -> PyResult<Box<dyn Env>> {
     if gac_core::envs::KNOWN_IDS.contains(&id) {
-        return crate::make_env(id).map_err(|e| env_error(id, e));
+        return crate::make_env_with(id, kwargs).map_err(|e| env_error(id, e));
     }
     let gym = import_gymnasium(py)?;
-    let env = gym.call_method1("make", (id,)).map_err(|e| {
+    let kwargs = crate::bridge::kwargs_dict(py, kwargs)?;
+    let env = gym.call_method("make", (id,), Some(&kwargs)).map_err(|e| {
         if is_missing_dependency(py, &e) {
             missing_dependency(py, e)
         } else {
@@ -114,10 +115,19 @@ pub(crate) fn env_by_id(py: Python<'_>, id: &str) -> PyResult<Box<dyn Env>> {
 /// is used for training and a second copy is made for evaluation (`gymnasium.make(env.spec)`,
 /// which keeps its registered wrappers and arguments, or else `copy.deepcopy(env)`), so that
 /// evaluating never disturbs the training episode.
-pub(crate) fn envs_for(py: Python<'_>, env: &Bound<'_, PyAny>) -> PyResult<(Box<dyn Env>, Box<dyn Env>)> {
+pub(crate) fn envs_for(
+    py: Python<'_>,
+    env: &Bound<'_, PyAny>,
+    kwargs: &toml::Table,
+) -> PyResult<(Box<dyn Env>, Box<dyn Env>)> {
     if let Ok(id) = env.cast::<PyString>() {
         let id = id.to_str()?;
-        return Ok((env_by_id(py, id)?, env_by_id(py, id)?));
+        return Ok((env_by_id(py, id, kwargs)?, env_by_id(py, id, kwargs)?));
+    }
+    if !kwargs.is_empty() {
+        return Err(PyValueError::new_err(
+            "env_kwargs go with an env id (gymnasium.make(id, **env_kwargs)); an env object is already made",
+        ));
     }
     if !env.hasattr("step")? || !env.hasattr("action_space")? {
         let kind = env.get_type().name().map(|n| n.to_string()).unwrap_or_default();
@@ -222,6 +232,14 @@ pub(crate) fn from_json<'py>(py: Python<'py>, v: &Value) -> PyResult<Bound<'py, 
             d.into_any()
         }
     })
+}
+
+/// `env_kwargs=` of the classes as a config table.
+pub(crate) fn env_kwargs_from(kwargs: Option<&Bound<'_, PyDict>>) -> PyResult<toml::Table> {
+    let Some(kwargs) = kwargs else { return Ok(toml::Table::new()) };
+    let text = to_json(kwargs.as_any())?.to_string();
+    crate::runner::parse_env_kwargs(&text)
+        .map_err(|e| PyValueError::new_err(e.replacen("--env-kwargs", "env_kwargs", 1)))
 }
 
 /// `**overrides` as (name, value) pairs.

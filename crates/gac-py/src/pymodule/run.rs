@@ -45,8 +45,8 @@ impl Frontend for PythonFrontend {
         }
     }
 
-    fn make_env(&mut self, id: &str) -> Result<Box<dyn Env>, String> {
-        match Python::attach(|py| super::env_by_id(py, id)) {
+    fn make_env(&mut self, id: &str, kwargs: &toml::Table) -> Result<Box<dyn Env>, String> {
+        match Python::attach(|py| super::env_by_id(py, id, kwargs)) {
             Ok(env) => Ok(env),
             Err(e) => Err(self.keep(e)),
         }
@@ -93,7 +93,7 @@ impl Frontend for PythonFrontend {
 #[pyo3(signature = (
     env = None, algo = None, preset = None, steps = None, seed = None, threads = None, out = None, resume = false,
     eval_every = None, eval_episodes = None, warmup = None, config = None, progress_bar = false, callback = None,
-    on_interrupt = "raise", precision = None, tensorboard = true
+    on_interrupt = "raise", precision = None, tensorboard = true, env_kwargs = None
 ))]
 pub(crate) fn run<'py>(
     py: Python<'py>,
@@ -114,7 +114,9 @@ pub(crate) fn run<'py>(
     on_interrupt: &str,
     precision: Option<&str>,
     tensorboard: bool,
+    env_kwargs: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyDict>> {
+    let env_kwargs = env_kwargs.map(|d| Ok::<_, PyErr>(super::to_json(d.as_any())?.to_string())).transpose()?;
     let precision = precision.map(str::parse).transpose().map_err(PyValueError::new_err)?;
     let return_on_interrupt = match on_interrupt {
         "raise" => false,
@@ -165,6 +167,7 @@ pub(crate) fn run<'py>(
         overrides,
         precision,
         no_tensorboard: !tensorboard,
+        env_kwargs,
     };
 
     let guard = SigintGuard::install(py)?;

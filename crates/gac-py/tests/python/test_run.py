@@ -4,6 +4,7 @@ import csv
 import pathlib
 import subprocess
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -172,3 +173,42 @@ def test_best_model_is_the_best_evaluations_policy(tmp_path):
     # The same policy on the same evaluation episodes gives the best evaluation's return exactly.
     assert best.evaluate(2) == max(evals)
     assert (out / "best.safetensors").stat().st_size < (out / "checkpoint.safetensors").stat().st_size
+
+
+def test_env_kwargs_reach_gymnasium_and_survive_resume_and_load(tmp_path):
+    """Hopper-v5 without its unhealthy-state termination: an untrained policy's evaluation
+    episodes run to the 1000-step time limit, where by default they end within a few hundred."""
+    lengths = []
+    common = dict(env="Hopper-v5", algo="td3", warmup=100, eval_every=100, eval_episodes=1, threads=1)
+    kwargs = {"terminate_when_unhealthy": False}
+    gac.run(steps=100, out=tmp_path / "default", callback=lambda e: lengths.append(e["lengths"][0]), **common)
+    assert lengths[-1] < 1000
+    out = tmp_path / "kwargs"
+    gac.run(steps=100, out=out, env_kwargs=kwargs, callback=lambda e: lengths.append(e["lengths"][0]), **common)
+    assert lengths[-1] == 1000
+    assert "terminate_when_unhealthy = false" in (out / "config.toml").read_text()
+    # --resume makes the same env from the checkpoint's config, and refuses new arguments.
+    gac.run(resume=True, steps=200, out=out, callback=lambda e: lengths.append(e["lengths"][0]))
+    assert lengths[-1] == 1000
+    with pytest.raises(ValueError, match="--env-kwargs"):
+        gac.run(resume=True, steps=300, out=out, env_kwargs=kwargs)
+    model = gac.TD3.load(out / "checkpoint.safetensors")
+    assert model.config["train"]["env_kwargs"] == kwargs
+
+
+def test_env_kwargs_of_the_classes_and_their_errors(tmp_path):
+    # All three reward weights at zero: every step's reward is exactly 0.
+    zero = {"forward_reward_weight": 0.0, "ctrl_cost_weight": 0.0, "healthy_reward": 0.0}
+    model = gac.SAC("Hopper-v5", env_kwargs=zero, warmup_steps=50, threads=1)
+    assert model.evaluate(1) == 0.0 != gac.SAC("Hopper-v5", warmup_steps=50, threads=1).evaluate(1)
+    model.save(tmp_path / "m.safetensors")
+    loaded = gac.SAC.load(tmp_path / "m.safetensors")
+    assert loaded.config["train"]["env_kwargs"] == zero and loaded.evaluate(1) == 0.0
+    with pytest.raises(TypeError, match="no_such_argument"):
+        gac.TD3("Hopper-v5", env_kwargs={"no_such_argument": 1})
+    with pytest.raises(ValueError, match="pure-Rust envs, which take no env_kwargs"):
+        gac.TD3("Pendulum-v1", env_kwargs={"g": 9.81})
+    with pytest.raises(ValueError, match="env object is already made"):
+        gac.TD3(gym.make("Hopper-v5"), env_kwargs={"ctrl_cost_weight": 0.0})
+    with pytest.raises(ValueError, match="null"):
+        gac.TD3("Hopper-v5", env_kwargs={"ctrl_cost_weight": None})
