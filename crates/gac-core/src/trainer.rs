@@ -266,7 +266,7 @@ impl<A: Agent> Trainer<A> {
     /// training, so evaluation never replays a training start, and independent of when the
     /// evaluation happens, so every evaluation sees the same episodes.
     pub fn eval_reset_seed(&self, i: u64) -> u64 {
-        stream_seed(self.cfg.seed, Purpose::Eval, i, 0)
+        eval_reset_seed(self.cfg.seed, i)
     }
 
     pub(crate) fn set_counters(&mut self, step: u64, episode: u64, current: EpisodeState) {
@@ -375,46 +375,67 @@ impl<A: Agent> Trainer<A> {
     /// a loop that never returns.
     pub fn evaluate(&mut self, episodes: usize) -> Result<EvalResult, TrainError> {
         self.cfg.apply_compute();
-        let ad = self.agent.act_dim();
-        let mut unit = vec![0.0f32; ad];
-        let mut action = vec![0.0f64; ad];
-        let mut returns = Vec::with_capacity(episodes);
-        let mut lengths = Vec::with_capacity(episodes);
-        let limit = self.cfg.eval_max_episode_steps;
-        for i in 0..episodes {
-            let failed = |env: &dyn Env, step: u64, call: &'static str, source: EnvError| TrainError::Env {
-                env: env.id().to_string(),
-                role: EnvRole::Evaluation { episode: i, episodes },
-                call,
-                step,
-                source,
-            };
-            let seed = self.eval_reset_seed(i as u64);
-            let first = self.eval_env.reset(Some(seed)).map_err(|e| failed(&*self.eval_env, self.step, "reset", e))?;
-            let mut obs = to_f32(&first);
-            let (mut ret, mut len) = (0.0, 0u64);
-            loop {
-                if len >= limit {
-                    return Err(TrainError::EndlessEpisode {
-                        env: self.eval_env.id().to_string(),
-                        limit,
-                        step: self.step,
-                    });
-                }
-                self.agent.predict(&obs, 1, true, &mut unit);
-                self.action_space.from_unit(&unit, &mut action);
-                let s = self.eval_env.step(&action).map_err(|e| failed(&*self.eval_env, self.step, "step", e))?;
-                ret += s.reward;
-                len += 1;
-                if s.terminated || s.truncated {
-                    break;
-                }
-                obs = to_f32(&s.obs);
-            }
-            returns.push(ret);
-            lengths.push(len);
-        }
-        let mean_return = if episodes == 0 { f64::NAN } else { returns.iter().sum::<f64>() / episodes as f64 };
-        Ok(EvalResult { mean_return, returns, lengths })
+        let Self { agent, action_space, cfg, step, eval_env, .. } = self;
+        evaluate_policy(agent, action_space, cfg, *step, &mut **eval_env, episodes)
     }
+
+    /// [`Trainer::evaluate`] on another env of the same task (a recording one, say): the same
+    /// reset seeds, so the same episodes as the evaluations during training.
+    pub fn evaluate_on(&mut self, env: &mut dyn Env, episodes: usize) -> Result<EvalResult, TrainError> {
+        self.cfg.apply_compute();
+        evaluate_policy(&mut self.agent, &self.action_space, &self.cfg, self.step, env, episodes)
+    }
+}
+
+fn eval_reset_seed(seed: u64, i: u64) -> u64 {
+    stream_seed(seed, Purpose::Eval, i, 0)
+}
+
+/// The body of [`Trainer::evaluate`]: `episodes` deterministic-policy episodes on `env`, episode
+/// `i` reset with the evaluation seed `i` of `cfg.seed`; `step` is the training step, for errors.
+fn evaluate_policy<A: Agent>(
+    agent: &mut A,
+    action_space: &BoxSpace,
+    cfg: &TrainConfig,
+    step: u64,
+    env: &mut dyn Env,
+    episodes: usize,
+) -> Result<EvalResult, TrainError> {
+    let ad = agent.act_dim();
+    let mut unit = vec![0.0f32; ad];
+    let mut action = vec![0.0f64; ad];
+    let mut returns = Vec::with_capacity(episodes);
+    let mut lengths = Vec::with_capacity(episodes);
+    let limit = cfg.eval_max_episode_steps;
+    for i in 0..episodes {
+        let failed = |env: &dyn Env, call: &'static str, source: EnvError| TrainError::Env {
+            env: env.id().to_string(),
+            role: EnvRole::Evaluation { episode: i, episodes },
+            call,
+            step,
+            source,
+        };
+        let seed = eval_reset_seed(cfg.seed, i as u64);
+        let first = env.reset(Some(seed)).map_err(|e| failed(&*env, "reset", e))?;
+        let mut obs = to_f32(&first);
+        let (mut ret, mut len) = (0.0, 0u64);
+        loop {
+            if len >= limit {
+                return Err(TrainError::EndlessEpisode { env: env.id().to_string(), limit, step });
+            }
+            agent.predict(&obs, 1, true, &mut unit);
+            action_space.from_unit(&unit, &mut action);
+            let s = env.step(&action).map_err(|e| failed(&*env, "step", e))?;
+            ret += s.reward;
+            len += 1;
+            if s.terminated || s.truncated {
+                break;
+            }
+            obs = to_f32(&s.obs);
+        }
+        returns.push(ret);
+        lengths.push(len);
+    }
+    let mean_return = if episodes == 0 { f64::NAN } else { returns.iter().sum::<f64>() / episodes as f64 };
+    Ok(EvalResult { mean_return, returns, lengths })
 }

@@ -14,6 +14,8 @@
 //! the trainer may move it to another thread. Wrap it in [`gac_core::env::Checked`] (as
 //! [`make_env`] does) to turn a NaN in an observation into [`EnvError::NonFinite`].
 
+use std::path::Path;
+
 use gac_core::env::{BoxSpace, Checked, Env, EnvError, Step};
 use numpy::{PyArray1, PyArrayMethods};
 use pyo3::exceptions::{PyImportError, PyTypeError, PyValueError};
@@ -446,6 +448,81 @@ pub fn make_env_with(id: &str, kwargs: &toml::Table) -> Result<Box<dyn Env>, Env
         return gac_core::envs::make(id);
     }
     Ok(Box::new(Checked::new(GymEnv::make_with(id, kwargs)?)))
+}
+
+/// Whether this Python can record videos (gymnasium's RecordVideo needs MoviePy), checked
+/// before training rather than after it.
+pub fn check_video_support() -> Result<(), String> {
+    with_python("", |py| py.import("moviepy").map(|_| ())).map_err(|e| {
+        format!(
+            "--video needs MoviePy in this Python (`pip install \"{}\"`; the example's venv gets it on its own): {e}",
+            crate::VIDEO_REQUIREMENT
+        )
+    })
+}
+
+/// An env that records every episode to MP4 (gymnasium's `RecordVideo` around
+/// `gymnasium.make(id, render_mode="rgb_array", **kwargs)`), for evaluation episodes. Rendering
+/// is offscreen: where `MUJOCO_GL` is unset it becomes `egl` (MuJoCo's headless backend; with
+/// Mesa's EGL it needs no GPU), since MuJoCo's default, GLFW, needs a display. Videos are
+/// written as `<folder>/<name_prefix>-episode-<i>.mp4` when the next episode starts and by
+/// [`RecordingEnv::close`]; RecordVideo needs `moviepy`.
+pub struct RecordingEnv {
+    env: Checked<GymEnv>,
+    python: Py<PyAny>,
+}
+
+impl RecordingEnv {
+    pub fn make(id: &str, kwargs: &toml::Table, folder: &Path, name_prefix: &str) -> Result<Self, EnvError> {
+        if gac_core::envs::KNOWN_IDS.contains(&id) {
+            return Err(EnvError::InvalidConfig(format!(
+                "{id} is one of gac's pure-Rust envs, which do not render: videos need a gymnasium env"
+            )));
+        }
+        let context = format!("recording videos of {id} to {}", folder.display());
+        let (python, copy) = with_python(&context, |py| {
+            let environ = py.import("os")?.getattr("environ")?;
+            environ.call_method1("setdefault", ("MUJOCO_GL", "egl"))?;
+            if environ.get_item("MUJOCO_GL")?.extract::<String>()? == "egl" {
+                environ.call_method1("setdefault", ("PYOPENGL_PLATFORM", "egl"))?;
+            }
+            let gym = py.import("gymnasium")?;
+            let kwargs = kwargs_dict(py, kwargs)?;
+            kwargs.set_item("render_mode", "rgb_array")?;
+            let env = gym.call_method("make", (id,), Some(&kwargs))?;
+            let record = PyDict::new(py);
+            record.set_item("video_folder", folder)?;
+            record.set_item("name_prefix", name_prefix)?;
+            record.set_item("episode_trigger", py.eval(c"lambda episode: True", None, None)?)?;
+            record.set_item("disable_logger", true)?;
+            let env = gym.getattr("wrappers")?.getattr("RecordVideo")?.call((env,), Some(&record))?;
+            Ok((env.clone().unbind(), env.unbind()))
+        })?;
+        Ok(Self { env: Checked::new(GymEnv::from_python_with_id(copy, Some(id.to_string()))?), python })
+    }
+
+    /// Writes the last episode's video and closes the env.
+    pub fn close(self) -> Result<(), EnvError> {
+        with_python("closing the recording env", |py| self.python.bind(py).call_method0("close").map(|_| ()))
+    }
+}
+
+impl Env for RecordingEnv {
+    fn id(&self) -> &str {
+        self.env.id()
+    }
+    fn observation_space(&self) -> &BoxSpace {
+        self.env.observation_space()
+    }
+    fn action_space(&self) -> &BoxSpace {
+        self.env.action_space()
+    }
+    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
+        self.env.reset(seed)
+    }
+    fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
+        self.env.step(action)
+    }
 }
 
 /// A table of env arguments as a Python dict, through JSON (numbers, strings, booleans, lists

@@ -40,6 +40,10 @@ pub mod runner;
 pub mod tensorboard;
 
 pub use bridge::{make_env, make_env_with, GymEnv};
+
+/// The package `--video` needs (gymnasium's RecordVideo writes MP4 through MoviePy), pinned as
+/// the project's venv installs it (`provision::VIDEO_REQUIREMENTS`).
+pub const VIDEO_REQUIREMENT: &str = "moviepy==2.2.1";
 /// The PyO3 and numpy versions the bridge is built with, for callers that build Python objects
 /// to hand to [`GymEnv::from_python`] (the tests do).
 pub use {numpy, pyo3};

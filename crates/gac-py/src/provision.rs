@@ -19,6 +19,9 @@ use crate::SetupError;
 /// What the bridge needs, pinned: gymnasium's MuJoCo extra brings imageio, which the MuJoCo
 /// environments import (a bare `gymnasium` + `mujoco` install fails on `gym.make("Hopper-v5")`).
 pub const REQUIREMENTS: &[&str] = &["gymnasium[mujoco]==1.4.0", "mujoco==4.0.1", "numpy==2.4.6"];
+/// What `--video` adds: gymnasium's `RecordVideo` writes MP4 through MoviePy (which brings
+/// imageio-ffmpeg and its own ffmpeg binary). Installed on the first `--video` run only.
+pub const VIDEO_REQUIREMENTS: &[&str] = &[crate::VIDEO_REQUIREMENT];
 
 /// Environment variable that overrides the venv's location.
 pub const VENV_ENV_VAR: &str = "GAC_VENV";
@@ -58,10 +61,15 @@ impl Venv {
 
     /// The requirements not installed at their pinned version.
     pub fn missing(&self) -> Vec<&'static str> {
+        self.missing_of(REQUIREMENTS)
+    }
+
+    /// Those of `requirements` not installed at their pinned version.
+    pub fn missing_of(&self, requirements: &[&'static str]) -> Vec<&'static str> {
         let installed: Vec<String> = std::fs::read_dir(&self.site_packages)
             .map(|rd| rd.filter_map(|e| e.ok()?.file_name().into_string().ok()).collect())
             .unwrap_or_default();
-        REQUIREMENTS
+        requirements
             .iter()
             .copied()
             .filter(|req| {
@@ -88,6 +96,29 @@ fn normalise(name: &str) -> String {
 pub fn install_command(python: &Path) -> String {
     let reqs: Vec<String> = REQUIREMENTS.iter().map(|r| format!("\"{r}\"")).collect();
     format!("{} -m pip install {}", python.display(), reqs.join(" "))
+}
+
+/// Installs those of `requirements` (pinned, like [`VIDEO_REQUIREMENTS`]) that the venv at `dir`,
+/// already provisioned by [`ensure_venv`], lacks.
+pub fn ensure_extra(dir: &Path, requirements: &[&'static str]) -> Result<(), SetupError> {
+    let venv = Venv::at(dir);
+    let missing = venv.missing_of(requirements);
+    if missing.is_empty() {
+        return Ok(());
+    }
+    let _lock = Lock::acquire(dir)?;
+    eprintln!("gac: installing {} into {} (first use only; needs PyPI)", missing.join(" "), dir.display());
+    let mut cmd = Command::new(&venv.python);
+    cmd.args(["-m", "pip", "install", "--disable-pip-version-check", "--no-input", "-q"]).args(&missing);
+    run(&mut cmd).map_err(|m| SetupError::Provision {
+        step: "installing the Python packages".into(),
+        message: format!(
+            "pip could not install {}: {m}\nTry by hand: {} -m pip install {}",
+            missing.join(", "),
+            venv.python.display(),
+            missing.iter().map(|r| format!("\"{r}\"")).collect::<Vec<_>>().join(" ")
+        ),
+    })
 }
 
 /// Makes sure `dir` is a venv of the linked Python with [`REQUIREMENTS`] installed, creating and

@@ -108,6 +108,13 @@ pub struct Args {
     /// names: charts/episodic_return, eval/mean_return, losses/critic_loss, ...)
     #[arg(long)]
     pub no_tensorboard: bool,
+    /// Once training is done, record this many evaluation episodes (the evaluations' seeds) of
+    /// the latest and of the best policy as MP4 under <out>/videos/{latest,best}/, with
+    /// gymnasium's RecordVideo (offscreen: MUJOCO_GL=egl unless set; installs moviepy into the
+    /// project's venv on first use); `--resume --video N` on a finished run records without
+    /// training
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub video: usize,
     /// Uniform-random steps before the policy acts and, unless the config's
     /// train.learning_starts says otherwise, learning starts [default: the preset's, 10000]
     #[arg(long)]
@@ -248,6 +255,7 @@ struct Plan {
     until: u64,
     resume: Option<Checkpoint>,
     no_tensorboard: bool,
+    video: usize,
 }
 
 fn plan(args: &Args) -> Result<Plan, String> {
@@ -318,6 +326,7 @@ fn plan(args: &Args) -> Result<Plan, String> {
             until,
             resume: Some(ckpt),
             no_tensorboard: args.no_tensorboard,
+            video: args.video,
         });
     }
 
@@ -366,7 +375,7 @@ fn plan(args: &Args) -> Result<Plan, String> {
         ));
     }
     let until = config.train.total_steps;
-    Ok(Plan { env_id, config, out, until, resume: None, no_tensorboard: args.no_tensorboard })
+    Ok(Plan { env_id, config, out, until, resume: None, no_tensorboard: args.no_tensorboard, video: args.video })
 }
 
 /// `--env-kwargs`: a JSON object, as a config table (JSON's null has no TOML counterpart).
@@ -385,12 +394,15 @@ pub fn parse_env_kwargs(json: &str) -> Result<toml::Table, String> {
 /// Runs the whole program from the command line; `Err` is a message for the user.
 #[cfg(feature = "cli")]
 pub fn run(args: &Args) -> Result<Outcome, String> {
-    run_with(args, &mut Cli).map_err(|e| e.to_string())
+    run_with(args, &mut Cli { video: args.video > 0 }).map_err(|e| e.to_string())
 }
 
 /// The command line's front end: embedded Python, Ctrl-C through the `ctrlc` crate.
 #[cfg(feature = "cli")]
-struct Cli;
+struct Cli {
+    /// `--video`: the venv needs the video packages too.
+    video: bool,
+}
 
 #[cfg(feature = "cli")]
 impl Frontend for Cli {
@@ -398,6 +410,10 @@ impl Frontend for Cli {
         crate::embed::reexec_if_wrong_libpython().map_err(|e| e.to_string())?;
         let interp = crate::setup().map_err(|e| e.to_string())?;
         eprintln!("gac: Python {} at {}", interp.version, interp.executable);
+        if self.video {
+            let dir = crate::provision::default_venv_dir();
+            crate::provision::ensure_extra(&dir, crate::provision::VIDEO_REQUIREMENTS).map_err(|e| e.to_string())?;
+        }
         Ok(())
     }
 
@@ -451,8 +467,17 @@ fn record_session(path: &Path, config: &Config, start_step: u64) -> Result<(), S
 pub fn run_with(args: &Args, frontend: &mut dyn Frontend) -> Result<Outcome, RunError> {
     let plan = plan(args).map_err(RunError::Usage)?;
     let python = !gac_core::envs::KNOWN_IDS.contains(&plan.env_id.as_str());
+    if plan.video > 0 && !python {
+        return Err(RunError::Usage(format!(
+            "--video: {} is one of gac's pure-Rust envs, which do not render; videos need a gymnasium env",
+            plan.env_id
+        )));
+    }
     if python {
         frontend.prepare_python()?;
+    }
+    if plan.video > 0 {
+        crate::bridge::check_video_support().map_err(RunError::Usage)?;
     }
     std::fs::create_dir_all(&plan.out).map_err(|e| format!("creating {}: {e}", plan.out.display()))?;
     frontend.on_start(&plan.out, &plan.env_id, &plan.config);
@@ -474,17 +499,17 @@ pub fn run_with(args: &Args, frontend: &mut dyn Frontend) -> Result<Outcome, Run
         Algorithm::Gac => {
             let new = || Gac::new(od, ad, &c.gac, c.train.seed, c.train.threads);
             let names = stat_names(new(), c.gac.batch_size, od, ad);
-            Ok(train(&plan, new(), env, eval_env, names, frontend)?)
+            Ok(train(&plan, new(), &new, env, eval_env, names, frontend)?)
         }
         Algorithm::Td3 => {
             let new = || Td3::new(od, ad, &c.td3, c.train.seed);
             let names = stat_names(new(), c.td3.batch_size, od, ad);
-            Ok(train(&plan, new(), env, eval_env, names, frontend)?)
+            Ok(train(&plan, new(), &new, env, eval_env, names, frontend)?)
         }
         Algorithm::Sac => {
             let new = || Sac::new(od, ad, &c.sac, c.train.seed);
             let names = stat_names(new(), c.sac.batch_size, od, ad);
-            Ok(train(&plan, new(), env, eval_env, names, frontend)?)
+            Ok(train(&plan, new(), &new, env, eval_env, names, frontend)?)
         }
     }
 }
@@ -530,6 +555,7 @@ enum Stop {
 fn train<A: Agent>(
     plan: &Plan,
     agent: A,
+    fresh_agent: &dyn Fn() -> A,
     env: Box<dyn Env>,
     eval_env: Box<dyn Env>,
     stat_names: Vec<&'static str>,
@@ -675,6 +701,12 @@ fn train<A: Agent>(
         save(&trainer, &log)?;
     }
     bar.abandon();
+    if plan.video > 0 {
+        match status {
+            None => record_videos(plan, &mut trainer, fresh_agent)?,
+            Some(_) => eprintln!("gac: no videos recorded (interrupted); `--resume --video N` records them once done"),
+        }
+    }
     let summary = format!(
         "{} steps (episode {}), last evaluation return {}; {} / {} / {}",
         trainer.step(),
@@ -694,6 +726,46 @@ fn train<A: Agent>(
             Ok(Outcome::Finished { step: trainer.step() })
         }
     }
+}
+
+/// `--video`'s folder under `--out`: `latest/` and `best/`, one MP4 per episode.
+pub const VIDEOS: &str = "videos";
+
+/// Records `plan.video` evaluation episodes of the trainer's policy and of best.safetensors'.
+fn record_videos<A: Agent>(plan: &Plan, trainer: &mut Trainer<A>, fresh_agent: &dyn Fn() -> A) -> Result<(), String> {
+    let kwargs = &plan.config.train.env_kwargs;
+    let record = |trainer: &mut Trainer<A>, which: &str| -> Result<(), String> {
+        let folder = plan.out.join(VIDEOS).join(which);
+        let prefix = format!("step{}", trainer.step());
+        let mut env = crate::bridge::RecordingEnv::make(&plan.env_id, kwargs, &folder, &prefix)
+            .map_err(|e| format!("--video: {e}"))?;
+        let result = trainer.evaluate_on(&mut env, plan.video).map_err(|e| format!("--video: {e}"));
+        // Closing writes the last episode's file, so it comes before any error is returned.
+        let closed = env.close().map_err(|e| format!("--video: {e}"));
+        let result = result?;
+        closed?;
+        let returns: Vec<String> = result.returns.iter().map(|r| format!("{r:.1}")).collect();
+        eprintln!(
+            "gac: recorded {} episodes of the {which} policy (step {}, returns {}) to {}/{prefix}-episode-*.mp4",
+            plan.video,
+            trainer.step(),
+            returns.join(", "),
+            folder.display()
+        );
+        Ok(())
+    };
+    record(trainer, "latest")?;
+    let best = plan.out.join(BEST);
+    if best.exists() {
+        let ckpt = Checkpoint::open(&best).map_err(|e| format!("--video: {e}"))?;
+        let env = |what: &str| {
+            crate::bridge::make_env_with(&plan.env_id, kwargs)
+                .map_err(|e| format!("--video: making the {what} env: {e}"))
+        };
+        let mut best = ckpt.restore(fresh_agent(), env("training")?, env("evaluation")?).map_err(|e| e.to_string())?;
+        record(&mut best, "best")?;
+    }
+    Ok(())
 }
 
 /// The progress bar's look (steps, rate, last evaluation return, ETA).

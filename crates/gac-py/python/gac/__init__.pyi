@@ -159,6 +159,7 @@ def run(
     precision: Literal["f32", "bf16"] | None = None,
     tensorboard: bool = True,
     env_kwargs: dict[str, Any] | None = None,
+    video: int = 0,
 ) -> RunReport:
     """Runs exactly the program of `cargo run --release --example hopper`, once.
 
@@ -186,6 +187,13 @@ def run(
     env_kwargs: the example's --env-kwargs, as a dict: gymnasium.make(env, **env_kwargs), stored
     in config.toml (train.env_kwargs) so that resume makes the same env (giving them with
     resume=True is an error).
+
+    video: the example's --video N. Once training has finished, N evaluation episodes (the
+    evaluations' seeds) of the latest and of the best policy are recorded as MP4 under
+    <out>/videos/latest/ and <out>/videos/best/ (step<step>-episode-<i>.mp4) with gymnasium's
+    RecordVideo, which needs moviepy in this Python (checked before training: ValueError).
+    Rendering is offscreen, MUJOCO_GL=egl unless it is set; a pure-Rust env is a ValueError.
+    resume=True with video on a finished run records without training.
 
     callback is called after every evaluation (and its checkpoint) with an EvalReport; an
     exception from it stops the run, which is saved, and is raised. Ctrl-C: once, stop at the end

@@ -93,7 +93,7 @@ impl Frontend for PythonFrontend {
 #[pyo3(signature = (
     env = None, algo = None, preset = None, steps = None, seed = None, threads = None, out = None, resume = false,
     eval_every = None, eval_episodes = None, warmup = None, config = None, progress_bar = false, callback = None,
-    on_interrupt = "raise", precision = None, tensorboard = true, env_kwargs = None
+    on_interrupt = "raise", precision = None, tensorboard = true, env_kwargs = None, video = 0
 ))]
 pub(crate) fn run<'py>(
     py: Python<'py>,
@@ -115,6 +115,7 @@ pub(crate) fn run<'py>(
     precision: Option<&str>,
     tensorboard: bool,
     env_kwargs: Option<&Bound<'py, PyDict>>,
+    video: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
     let env_kwargs = env_kwargs.map(|d| Ok::<_, PyErr>(super::to_json(d.as_any())?.to_string())).transpose()?;
     let precision = precision.map(str::parse).transpose().map_err(PyValueError::new_err)?;
@@ -168,6 +169,7 @@ pub(crate) fn run<'py>(
         precision,
         no_tensorboard: !tensorboard,
         env_kwargs,
+        video,
     };
 
     let guard = SigintGuard::install(py)?;

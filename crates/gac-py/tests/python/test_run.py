@@ -3,6 +3,7 @@
 import csv
 import pathlib
 import subprocess
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -212,3 +213,29 @@ def test_env_kwargs_of_the_classes_and_their_errors(tmp_path):
         gac.TD3(gym.make("Hopper-v5"), env_kwargs={"ctrl_cost_weight": 0.0})
     with pytest.raises(ValueError, match="null"):
         gac.TD3("Hopper-v5", env_kwargs={"ctrl_cost_weight": None})
+
+
+def test_video_records_evaluation_episodes_that_decode_with_their_frame_counts(tmp_path):
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")  # moviepy's dependency, which CI installs
+    lengths = []
+    out = tmp_path / "video"
+    gac.run(env="InvertedPendulum-v5", algo="td3", steps=300, warmup=200, eval_every=300, eval_episodes=2, threads=1,
+            out=out, video=2, callback=lambda e: lengths.append(e["lengths"]))
+    # The videos replay the evaluation's episodes (same seeds, same policy): one frame per step
+    # and the reset's.
+    for which in ("latest", "best"):
+        for i, length in enumerate(lengths[-1]):
+            frames, _ = imageio_ffmpeg.count_frames_and_secs(str(out / "videos" / which / f"step300-episode-{i}.mp4"))
+            assert frames == length + 1, (which, i, frames, length)
+    # A finished run records again on resume without training.
+    report = gac.run(resume=True, out=out, video=1)
+    assert report["step"] == 300 and (out / "videos" / "latest" / "step300-episode-0.mp4").stat().st_size > 0
+
+
+def test_video_refuses_pure_rust_envs_and_a_python_without_moviepy(tmp_path, monkeypatch):
+    with pytest.raises(ValueError, match="do not render"):
+        gac.run(env="Pendulum-v1", steps=10, out=tmp_path / "p", video=1)
+    monkeypatch.setitem(sys.modules, "moviepy", None)
+    with pytest.raises(ValueError, match="needs MoviePy"):
+        gac.run(env="InvertedPendulum-v5", steps=10, out=tmp_path / "m", video=1)
+    assert not (tmp_path / "m" / "checkpoint.safetensors").exists()
