@@ -42,6 +42,8 @@ class _Agent:
         progress_bar: bool = False,
         reset_num_timesteps: bool = True,
         callback_every: int = 1,
+        tensorboard_log: _Path | None = None,
+        best_model_path: _Path | None = None,
     ) -> "_Agent":
         """Trains for total_timesteps more environment steps and returns self.
 
@@ -57,6 +59,14 @@ class _Agent:
         None) stops training after that step, and learn returns normally. The model is free
         during the call: it may predict, evaluate or save (a CheckpointCallback's pattern).
         An exception in the callback stops training and propagates, the model consistent.
+
+        tensorboard_log: a folder for a TensorBoard event file with the scalars gac.run writes
+        (charts/episodic_return, charts/episodic_length, charts/SPS, eval/mean_return, the update
+        statistics averaged per episode: losses/critic_loss, ...); off by default, as in SB3.
+
+        best_model_path: after each evaluation above every earlier one of this object's, the
+        policy is saved there without the replay buffer (SB3's EvalCallback best model; load()
+        it to predict).
 
         reset_num_timesteps: accepted for SB3's call sites and ignored. num_timesteps is the
         agent's own step count (it drives the warm-up, the evaluation schedule and checkpoints),

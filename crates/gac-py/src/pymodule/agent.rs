@@ -197,6 +197,12 @@ impl Model {
         each!(&mut self.trainer, t => learn_until(t, until, run, poller, evaluations))
     }
 
+    /// Whether `mean_return`, the latest of `evaluations`, beats every earlier one.
+    fn is_best_evaluation(&self, mean_return: f64) -> bool {
+        let earlier = &self.evaluations[..self.evaluations.len().saturating_sub(1)];
+        earlier.iter().all(|&(_, r)| mean_return > r)
+    }
+
     fn evaluate(&mut self, episodes: usize) -> Result<f64, TrainError> {
         each!(&mut self.trainer, t => t.evaluate(episodes)).map(|r| r.mean_return)
     }
@@ -216,6 +222,49 @@ struct LearnRun {
     last_episode: Option<(f64, u64)>,
     /// The mean return of an evaluation at the stretch's last step.
     evaluated: Option<f64>,
+    /// `tensorboard_log`: the event file and the episode's update statistics so far.
+    tensorboard: Option<LearnTensorboard>,
+}
+
+/// `learn(tensorboard_log=...)`: the runner's TensorBoard scalars, with its names (CleanRL's),
+/// per episode and per evaluation.
+struct LearnTensorboard {
+    writer: crate::tensorboard::EventWriter,
+    /// `(statistic, sum, count)` over the episode in progress.
+    sums: Vec<(&'static str, f64, u64)>,
+    since: (u64, std::time::Instant),
+    error: Option<String>,
+}
+
+impl LearnTensorboard {
+    fn update(&mut self, stats: &gac_core::agent::UpdateStats) {
+        for &(name, v) in stats.values.iter().filter(|(_, v)| v.is_finite()) {
+            match self.sums.iter_mut().find(|s| s.0 == name) {
+                Some(s) => (s.1, s.2) = (s.1 + v, s.2 + 1),
+                None => self.sums.push((name, v, 1)),
+            }
+        }
+    }
+
+    fn write(&mut self, step: u64, values: &[(&str, f64)]) {
+        if self.error.is_none() {
+            if let Err(e) = self.writer.scalars(step, values).and_then(|()| self.writer.flush()) {
+                self.error = Some(format!("learn: writing {}: {e}", self.writer.path().display()));
+            }
+        }
+    }
+
+    fn episode(&mut self, step: u64, ret: f64, length: u64) {
+        let seconds = self.since.1.elapsed().as_secs_f64().max(1e-6);
+        let sps = step.saturating_sub(self.since.0) as f64 / seconds;
+        self.since = (step, std::time::Instant::now());
+        let tags: Vec<String> = self.sums.iter().map(|s| crate::tensorboard::stat_tag(s.0)).collect();
+        let mut values: Vec<(&str, f64)> =
+            vec![("charts/episodic_return", ret), ("charts/episodic_length", length as f64), ("charts/SPS", sps)];
+        values.extend(tags.iter().zip(&self.sums).map(|(t, s)| (t.as_str(), s.1 / s.2 as f64)));
+        self.write(step, &values);
+        self.sums.clear();
+    }
 }
 
 /// Trains until step `until`, a callback's next call or an interrupt, whichever comes first.
@@ -227,16 +276,22 @@ fn learn_until<A: Agent>(
     evaluations: &mut Vec<(u64, f64)>,
 ) -> Result<Learned, TrainError> {
     run.evaluated = None;
-    let LearnRun { bar, start, stop_at_eval, level, interrupted, last_episode, evaluated } = run;
+    let LearnRun { bar, start, stop_at_eval, level, interrupted, last_episode, evaluated, tensorboard } = run;
     let result = trainer.run(until, &mut |ev| {
         match ev {
-            Event::Update { step, .. } => {
+            Event::Update { step, stats, .. } => {
                 bar.set_position(step - *start);
+                if let Some(tb) = tensorboard.as_mut() {
+                    tb.update(stats);
+                }
                 *level = (*level).max(poller.poll(false));
             }
             Event::EpisodeEnd { step, ret, length, .. } => {
                 bar.set_position(step - *start);
                 *last_episode = Some((*ret, *length));
+                if let Some(tb) = tensorboard.as_mut() {
+                    tb.episode(*step, *ret, *length);
+                }
                 *level = (*level).max(poller.poll(true));
                 if *level >= Interrupt::AtEpisodeEnd {
                     *interrupted = true;
@@ -244,6 +299,9 @@ fn learn_until<A: Agent>(
                 }
             }
             Event::Eval { step, result } => {
+                if let Some(tb) = tensorboard.as_mut() {
+                    tb.write(*step, &[("eval/mean_return", result.mean_return)]);
+                }
                 evaluations.push((*step, result.mean_return));
                 *evaluated = Some(result.mean_return);
                 bar.set_message(format!("{:.1}", result.mean_return));
@@ -462,6 +520,8 @@ fn learn_py(
     callback: &Bound<'_, PyAny>,
     callback_every: u64,
     progress_bar: bool,
+    tensorboard_log: Option<&Path>,
+    best_model_path: Option<&Path>,
 ) -> PyResult<()> {
     let py = model_obj.py();
     if callback_every == 0 {
@@ -473,11 +533,23 @@ fn learn_py(
     let target = if progress_bar { ProgressDrawTarget::stderr_with_hz(4) } else { ProgressDrawTarget::hidden() };
     let bar = ProgressBar::with_draw_target(Some(total_timesteps), target);
     bar.set_style(crate::runner::progress_style());
+    let tensorboard = match tensorboard_log {
+        None => None,
+        Some(dir) => Some(LearnTensorboard {
+            writer: crate::tensorboard::EventWriter::create(dir, (start > 0).then_some(start)).map_err(|e| {
+                PyOSError::new_err(format!("learn: creating a TensorBoard event file in {}: {e}", dir.display()))
+            })?,
+            sums: Vec::new(),
+            since: (start, std::time::Instant::now()),
+            error: None,
+        }),
+    };
     let mut run = LearnRun {
         bar,
         start,
-        stop_at_eval: !callbacks.is_empty(),
+        stop_at_eval: !callbacks.is_empty() || best_model_path.is_some(),
         level: Interrupt::None,
+        tensorboard,
         interrupted: false,
         last_episode: None,
         evaluated: None,
@@ -498,12 +570,24 @@ fn learn_py(
         };
         let result = with_model(py, model, "learn", |m| {
             let r = m.learn_until(next, &mut run, &mut poller);
-            (r, m.step())
+            let saved = match (best_model_path, run.evaluated) {
+                (Some(path), Some(now)) if m.is_best_evaluation(now) => m
+                    .save(path, checkpoint::Contents::WeightsOnly)
+                    .map_err(|e| format!("learn: saving the best model: {e}")),
+                _ => Ok(()),
+            };
+            (r, saved, m.step())
         });
-        let (result, now) = match result {
+        let (result, saved, now) = match result {
             Ok(r) => r,
             Err(e) => break Err(e),
         };
+        if let Err(e) = saved {
+            break Err(PyOSError::new_err(e));
+        }
+        if let Some(e) = run.tensorboard.as_mut().and_then(|tb| tb.error.take()) {
+            break Err(PyOSError::new_err(e));
+        }
         step = now;
         match result {
             Ok(Learned::Done) => {}
@@ -647,8 +731,16 @@ macro_rules! agent_class {
             /// more steps from the model's state, as SB3's do. KeyboardInterrupt: the first press
             /// stops at the end of the episode, the second after the current step; either way
             /// the model keeps a consistent state and KeyboardInterrupt is raised. Evaluations
-            /// (the config's `eval_every`) are kept in `evaluations`.
-            #[pyo3(signature = (total_timesteps, callback = None, progress_bar = false, reset_num_timesteps = true, callback_every = 1))]
+            /// (the config's `eval_every`) are kept in `evaluations`. `tensorboard_log`: a folder
+            /// for a TensorBoard event file with the runner's names (`charts/episodic_return`,
+            /// `eval/mean_return`, `losses/critic_loss`, ...; off by default, as in SB3).
+            /// `best_model_path`: after each evaluation above every earlier one of this object's,
+            /// the policy is saved there without the replay buffer (SB3's EvalCallback's best
+            /// model; `load` it to `predict`).
+            #[pyo3(signature = (
+                total_timesteps, callback = None, progress_bar = false, reset_num_timesteps = true, callback_every = 1,
+                tensorboard_log = None, best_model_path = None
+            ))]
             fn learn<'py>(
                 slf: Bound<'py, Self>,
                 total_timesteps: u64,
@@ -656,11 +748,22 @@ macro_rules! agent_class {
                 progress_bar: bool,
                 reset_num_timesteps: bool,
                 callback_every: u64,
+                tensorboard_log: Option<PathBuf>,
+                best_model_path: Option<PathBuf>,
             ) -> PyResult<Bound<'py, Self>> {
                 let _ = reset_num_timesteps;
                 let none = slf.py().None().into_bound(slf.py());
                 let callback = callback.unwrap_or(none);
-                learn_py(slf.as_any(), &slf.borrow().inner, total_timesteps, &callback, callback_every, progress_bar)?;
+                learn_py(
+                    slf.as_any(),
+                    &slf.borrow().inner,
+                    total_timesteps,
+                    &callback,
+                    callback_every,
+                    progress_bar,
+                    tensorboard_log.as_deref(),
+                    best_model_path.as_deref(),
+                )?;
                 Ok(slf)
             }
 

@@ -134,3 +134,30 @@ def test_stable_baselines3s_own_callbacks_run(tmp_path):
     saved = sorted(p.name for p in tmp_path.iterdir())
     assert saved == ["gac_100_steps.zip", "gac_200_steps.zip"], saved
     assert gac.TD3.load(tmp_path / "gac_200_steps.zip").num_timesteps == 200
+
+
+def test_learn_writes_the_runners_tensorboard_scalars_and_keeps_the_best_model(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    def scalars(folder):
+        acc = EventAccumulator(str(folder), size_guidance={"scalars": 0})
+        acc.Reload()
+        return {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in acc.Tags()["scalars"] if t != "charts/SPS"}
+
+    setup = dict(seed=1, warmup_steps=100, eval_every=200, eval_episodes=1, threads=1)
+    model = gac.TD3("Pendulum-v1", **setup)
+    model.learn(400, tensorboard_log=tmp_path / "learn", best_model_path=tmp_path / "best.safetensors")
+    gac.run(env="Pendulum-v1", algo="td3", seed=1, warmup=100, eval_every=200, eval_episodes=1, threads=1,
+            steps=400, out=tmp_path / "run")
+    # The same loop, the same seeds: the same scalars, tag for tag, as the runner's file.
+    learned, ran = scalars(tmp_path / "learn"), scalars(tmp_path / "run" / "tensorboard")
+    assert {"charts/episodic_return", "eval/mean_return", "losses/critic_loss"} <= set(learned)
+    assert learned == ran
+    assert learned["eval/mean_return"] == [(s, pytest.approx(r, rel=1e-6)) for s, r in model.evaluations]
+    # The best evaluation's policy, as the runner's best.safetensors holds it.
+    best_step = max(model.evaluations, key=lambda e: e[1])[0]
+    best = gac.TD3.load(tmp_path / "best.safetensors")
+    runner_best = gac.TD3.load(tmp_path / "run" / "best.safetensors")
+    assert best.num_timesteps == runner_best.num_timesteps == best_step
+    np.testing.assert_array_equal(best.predict(OBS[:, :3], deterministic=True)[0],
+                                  runner_best.predict(OBS[:, :3], deterministic=True)[0])
