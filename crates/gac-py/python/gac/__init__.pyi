@@ -97,6 +97,14 @@ class _Agent:
         (SB3's default) samples the policy; True gives its point action (GAC: the per-dimension
         median; SAC: tanh of the mean; TD3: the actor's output either way). Wrong shapes and
         non-finite values raise ValueError."""
+    def record_video(
+        self, video_folder: _Path, n_episodes: int = 1, name_prefix: str | None = None
+    ) -> dict[str, list[Any]]:
+        """Records n_episodes evaluation episodes (the evaluations' seeds, deterministic policy) as
+        MP4 in video_folder, <name_prefix>-episode-<i>.mp4 (default prefix step<num_timesteps>),
+        with gymnasium's RecordVideo on a new env of this model's id and env_kwargs. Offscreen
+        (MUJOCO_GL=egl unless set); needs moviepy (ValueError without it, or for a pure-Rust
+        env). Returns {"returns", "lengths", "files"}; changes no training state."""
     def evaluate(self, n_episodes: int = 10) -> float:
         """Mean return of deterministic-policy episodes on the evaluation env (fixed seeds).
         Errors as in learn(); an episode longer than train.eval_max_episode_steps (an env

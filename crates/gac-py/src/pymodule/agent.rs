@@ -197,6 +197,23 @@ impl Model {
         each!(&mut self.trainer, t => learn_until(t, until, run, poller, evaluations))
     }
 
+    /// Evaluation episodes on a recording env of the same id and arguments (RecordVideo).
+    fn record_video(
+        &mut self,
+        folder: &Path,
+        prefix: &str,
+        episodes: usize,
+    ) -> Result<gac_core::trainer::EvalResult, String> {
+        let id = self.env_id();
+        let mut env = crate::bridge::RecordingEnv::make(&id, &self.config.train.env_kwargs, folder, prefix)
+            .map_err(|e| e.to_string())?;
+        let result = each!(&mut self.trainer, t => t.evaluate_on(&mut env, episodes)).map_err(|e| e.to_string());
+        let closed = env.close().map_err(|e| e.to_string());
+        let result = result?;
+        closed?;
+        Ok(result)
+    }
+
     /// Whether `mean_return`, the latest of `evaluations`, beats every earlier one.
     fn is_best_evaluation(&self, mean_return: f64) -> bool {
         let earlier = &self.evaluations[..self.evaluations.len().saturating_sub(1)];
@@ -796,6 +813,42 @@ macro_rules! agent_class {
             fn evaluate(&self, py: Python<'_>, n_episodes: usize) -> PyResult<f64> {
                 with_model(py, &self.inner, "evaluate", |m| m.evaluate(n_episodes))?
                     .map_err(|e| train_error("evaluate", &e))
+            }
+
+            /// Records `n_episodes` evaluation episodes (the evaluations' seeds, the deterministic
+            /// policy) as MP4 in `video_folder`, `<name_prefix>-episode-<i>.mp4` (default prefix
+            /// `step<num_timesteps>`), with gymnasium's RecordVideo on a new env of this model's
+            /// id and env_kwargs; offscreen (MUJOCO_GL=egl unless set); needs moviepy. Returns
+            /// `{"returns": [...], "lengths": [...], "files": [...]}`; changes no training state.
+            #[pyo3(signature = (video_folder, n_episodes = 1, name_prefix = None))]
+            fn record_video<'py>(
+                &self,
+                py: Python<'py>,
+                video_folder: PathBuf,
+                n_episodes: usize,
+                name_prefix: Option<String>,
+            ) -> PyResult<Bound<'py, PyDict>> {
+                let id = py.detach(|| lock(&self.inner).env_id());
+                if gac_core::envs::KNOWN_IDS.contains(&id.as_str()) {
+                    return Err(PyValueError::new_err(format!(
+                        "record_video: {id} is one of gac's pure-Rust envs, which do not render"
+                    )));
+                }
+                crate::bridge::check_video_support()
+                    .map_err(|e| PyValueError::new_err(e.replacen("--video", "record_video", 1)))?;
+                let prefix = match name_prefix {
+                    Some(p) => p,
+                    None => format!("step{}", py.detach(|| lock(&self.inner).step())),
+                };
+                let result = with_model(py, &self.inner, "record_video", |m| m.record_video(&video_folder, &prefix, n_episodes))?
+                    .map_err(|e| PyRuntimeError::new_err(format!("record_video: {e}")))?;
+                let files: Vec<PathBuf> =
+                    (0..n_episodes).map(|i| video_folder.join(format!("{prefix}-episode-{i}.mp4"))).collect();
+                let report = PyDict::new(py);
+                report.set_item("returns", result.returns)?;
+                report.set_item("lengths", result.lengths)?;
+                report.set_item("files", files)?;
+                Ok(report)
             }
 
             /// Panics inside a model call, for the test that a panic becomes a RuntimeError and

@@ -239,3 +239,17 @@ def test_video_refuses_pure_rust_envs_and_a_python_without_moviepy(tmp_path, mon
     with pytest.raises(ValueError, match="needs MoviePy"):
         gac.run(env="InvertedPendulum-v5", steps=10, out=tmp_path / "m", video=1)
     assert not (tmp_path / "m" / "checkpoint.safetensors").exists()
+
+
+def test_record_video_of_a_model_replays_its_evaluation(tmp_path):
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
+    model = gac.SAC("InvertedPendulum-v5", seed=2, warmup_steps=100, eval_every=0, threads=1).learn(150)
+    report = model.record_video(tmp_path / "v", n_episodes=2)
+    # The same seeds and policy as evaluate(): the same returns.
+    assert np.mean(report["returns"]) == pytest.approx(model.evaluate(2), rel=1e-12)
+    for path, length in zip(report["files"], report["lengths"]):
+        assert path.name.startswith("step150-episode-")
+        assert imageio_ffmpeg.count_frames_and_secs(str(path))[0] == length + 1
+    assert model.num_timesteps == 150
+    with pytest.raises(ValueError, match="do not render"):
+        gac.TD3("Pendulum-v1", threads=1).record_video(tmp_path / "p")
