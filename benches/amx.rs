@@ -3,7 +3,7 @@
 //! `benches/reference/amx_bench.py` times PyTorch's bf16 matmul on the same shapes.
 //!
 //! ```sh
-//! CARGO_TARGET_DIR=/work/target-amx cargo bench --bench amx
+//! cargo bench --bench amx
 //! ```
 //!
 //! Shapes are M x N x K (c is M x N, inner K), in the layouts the layers use: `x W^T` is the

@@ -3,7 +3,7 @@
 //! compare; see `BENCHMARKS.md` for the numbers and the method).
 //!
 //! ```sh
-//! CARGO_TARGET_DIR=/work/target-bench GAC_THREADS=2 cargo bench --bench nn
+//! GAC_THREADS=2 cargo bench --bench nn
 //! ```
 //!
 //! Benchmark ids (FLOPs per call, reported as criterion's `Elements` throughput, so its

@@ -15,7 +15,7 @@ Method as nn_bench.py: warm up, calibrate calls per round to --min-time, --round
 rounds, median of the per-round mean time per call; GFLOP/s = 2MNK / time.
 
 Usage:
-    /work/torchvenv/bin/python benches/reference/amx_bench.py [--threads 2] [--rounds 9] [--min-time 0.1]
+    python benches/reference/amx_bench.py [--threads 2] [--rounds 9] [--min-time 0.1]
         [--shapes large|small|all]
 """
 

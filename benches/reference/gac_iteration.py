@@ -1,9 +1,8 @@
 #!/usr/bin/env python3
 """One GAC training iteration (AIQN actor) in PyTorch f32 on the CPU, timed.
 
-A PyTorch baseline for the Rust iteration bench, written from the facts in
-/work/shared/REFERENCE.md and the paper's Algorithm 2 (appendix B of
-/work/shared/paper/dpo-gac-neurips2019.tex), *without* the exact savings: like the authors'
+A PyTorch baseline for the Rust iteration bench, written from the paper's
+Algorithm 2 (appendix B) and the authors' code's layer sizes, *without* the exact savings: like the authors'
 code, every sampled row recomputes its own state embedding, its own prev-action embedding of
 the constant first coordinate 0 and its own first GRU step, and the value target and the actor
 candidates draw their own delayed-actor samples.
@@ -50,10 +49,10 @@ forward product, training passes counted as 3x forward (backward ~ 2x), all prod
 skips input gradients nobody needs and the h0 = 0 weight gradient of the GRU).
 
 Usage:
-    /work/torchvenv/bin/python benches/reference/gac_iteration.py [--sizes paper|fast]
+    python benches/reference/gac_iteration.py [--sizes paper|fast]
         [--threads 2] [--warmup 3] [--iters 15] [--keep-fraction 0.5|paper] [--autocast]
         [--seed 0] [--no-flops] [--json out.json]
-    /work/torchvenv/bin/python benches/reference/gac_iteration.py --check [--check-iters 40]
+    python benches/reference/gac_iteration.py --check [--check-iters 40]
 
 Run timings only on a quiet machine, never next to another timed job, and state the thread
 count: PyTorch with 2 threads on 2 busy cores collapses.

@@ -11,7 +11,7 @@ In every fixture the scalar loss is  loss = (output * upstream).sum()  with a fi
 gradients are exactly the vector-Jacobian products the Rust backward passes compute.
 
 Usage:
-    /work/torchvenv/bin/python benches/reference/make_nn_fixtures.py \
+    python benches/reference/make_nn_fixtures.py \
         [--out crates/gac-nn/tests/fixtures]
 
 Requirements: torch, safetensors, numpy. The generated files are committed, so CI never

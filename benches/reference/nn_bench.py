@@ -29,7 +29,7 @@ Always state the thread count (--threads, default 2), and never run this next to
 timed job: PyTorch with 2 threads on 2 busy cores collapses.
 
 Usage:
-    /work/torchvenv/bin/python benches/reference/nn_bench.py [--threads 2] [--rounds 15]
+    python benches/reference/nn_bench.py [--threads 2] [--rounds 15]
         [--min-time 0.2] [--cases matmul_2048,critic_step_128] [--json out.json]
 """
 

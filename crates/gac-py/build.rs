@@ -3,8 +3,7 @@
 //!
 //! PyO3's own build script links `-lpython3.X` and adds `-L <libdir>`, but nothing tells the
 //! dynamic loader where that library lives at run time, so a binary can silently load another
-//! libpython of the same name (Debian ships one in /lib) than the one it was built for
-//! (`../../shared/PERFORMANCE-NOTES.md`). With the `embed` feature, and unless maturin is building
+//! libpython of the same name (Debian ships one in /lib) than the one it was built for. With the `embed` feature, and unless maturin is building
 //! the extension module (`PYO3_BUILD_EXTENSION_MODULE`), this script:
 //! - adds `-Wl,-rpath,<libdir>` to this crate's own binaries, tests and examples (Cargo applies a
 //!   build script's link arguments to its own package only);

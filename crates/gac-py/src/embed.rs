@@ -1,8 +1,7 @@
 //! Starting Python inside a Rust program (feature `embed`): the libpython check, and
 //! initialisation with a virtual environment's interpreter as `sys.executable`.
 //!
-//! Two things go wrong silently when a Rust binary embeds CPython
-//! (`../../shared/PERFORMANCE-NOTES.md`, "Python bridge"):
+//! Two things go wrong silently when a Rust binary embeds CPython:
 //! - the loader finds another libpython of the same SONAME than the one the binary was built
 //!   against (Debian ships `/lib/x86_64-linux-gnu/libpython3.11.so.1.0`; pyenv's lives in its own
 //!   prefix). [`check_libpython`] compares the file actually mapped with the one recorded at build

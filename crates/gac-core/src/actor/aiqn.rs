@@ -57,7 +57,9 @@ pub struct SampleConstants<T> {
     owner: usize,
 }
 
-/// The autoregressive implicit quantile network of `../shared/REFERENCE.md`.
+/// The autoregressive implicit quantile network (Ostrovski et al. 2018) of the paper's "Method"
+/// section: the action's dimensions drawn one after another, each from an implicit quantile
+/// network conditioned on the state and the dimensions before it.
 #[derive(Clone, Debug)]
 pub struct AiqnActor<T> {
     pub obs_dim: usize,

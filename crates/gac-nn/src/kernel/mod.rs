@@ -8,7 +8,7 @@
 //!
 //! Threads: [`crate::par::set_threads`] is the knob; products whose work `m * n * k` is below
 //! [`set_parallel_threshold`] run on the calling thread, since splitting small products across
-//! threads costs more than it saves (`../shared/PERFORMANCE-NOTES.md`; the default is measured:
+//! threads costs more than it saves (the hand-off to a thread and back is microseconds; the default is measured:
 //! BENCHMARKS.md, tuning constants: `DEFAULT_PARALLEL_THRESHOLD`). Both kernels split the output
 //! into fixed blocks, so for a given thread count the result does not depend on scheduling.
 //!
