@@ -3,7 +3,7 @@
 //! GAC `fast`, TD3 and SAC at each of the six grid tasks' sizes (`task/...`, [`tasks`]). Threads from
 //! `GAC_THREADS` (default 2), product precision from `GAC_PRECISION` (`f32`, the default, or
 //! `bf16`), the f32 kernel from `GAC_BACKEND` (`auto`, the default, `faer` or `gemm`). The GAC
-//! iterations keep half of each state's candidates (`bench_keep_fraction`), as
+//! iterations keep half of each state's candidates (`gac.keep_top_fraction = 0.5`), as
 //! `benches/reference/gac_iteration.py --keep-fraction 0.5` does, so both sides do the same actor
 //! work. `GAC_BENCH_BACKENDS=auto,faer` compares f32 kernels on the iteration instead ([`backends_interleaved`]; with
 //! `GAC_GEMM_THRESHOLD=122880000`, `auto` is the AVX-512 rule). Results and the PyTorch ratios
@@ -66,9 +66,9 @@ fn replay_of(obs: usize, act: usize) -> ReplayBuffer {
 
 /// A GAC agent of `preset` that keeps half of each state's candidates, after one warm-up update.
 fn bench_agent(preset: &str, threads: usize, replay: &ReplayBuffer) -> Gac {
-    let cfg = Config::preset(preset).unwrap();
+    let mut cfg = Config::preset(preset).unwrap();
+    cfg.gac.keep_top_fraction = Some(0.5);
     let mut agent = Gac::new(OBS, ACT, &cfg.gac, 0, threads);
-    agent.bench_keep_fraction = Some(0.5);
     agent.update(replay);
     agent
 }

@@ -26,8 +26,9 @@ fn main() {
         replay.push(&[x; 11], &[x - 0.5; 3], x, &[x; 11], false);
     }
     let after_replay = status_kib("VmRSS:");
-    let mut agent = Gac::new(11, 3, &cfg.gac, 0, 2);
-    agent.bench_keep_fraction = Some(1.0);
+    let mut gac = cfg.gac.clone();
+    gac.keep_top_fraction = Some(1.0);
+    let mut agent = Gac::new(11, 3, &gac, 0, 2);
     for _ in 0..3 {
         agent.update(&replay);
     }

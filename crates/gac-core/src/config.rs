@@ -146,6 +146,12 @@ pub struct GacConfig {
     /// all K, Algorithm 2; the reference keeps the top 0.7).
     #[serde(with = "or_none")]
     pub value_top_fraction: Option<f64>,
+    /// Which candidates train the actor: `"none"`, those with positive advantage (the paper's
+    /// rule, Algorithm 2); a fraction f keeps each state's best `round(f * C)` by advantage
+    /// instead, a fixed amount of actor work per iteration, as the benchmarks and the PyTorch
+    /// reference bench time it.
+    #[serde(with = "or_none")]
+    pub keep_top_fraction: Option<f64>,
     /// Std of the Gaussian noise added to delayed-actor candidates.
     pub candidate_noise: f64,
     /// Clamp of that noise (candidates are then clamped to [-1, 1]).
@@ -197,6 +203,7 @@ impl Default for GacConfig {
             target: TargetDistribution::ExpClipped { clip: 20.0 },
             weight_normalization: WeightNormalization::Batch,
             value_top_fraction: None,
+            keep_top_fraction: None,
             candidate_noise: 0.01,
             candidate_noise_clip: 0.05,
             critic_action_noise: 0.01,
@@ -703,6 +710,9 @@ impl Config {
             TargetDistribution::Boltzmann { temperature } => rate("gac.target.temperature", temperature)?,
             TargetDistribution::ExpClipped { clip } => rate("gac.target.clip", clip)?,
             TargetDistribution::Linear | TargetDistribution::Uniform => {}
+        }
+        if let Some(f) = g.keep_top_fraction {
+            unit("gac.keep_top_fraction", f, false)?;
         }
         if let Some(f) = g.value_top_fraction {
             unit("gac.value_top_fraction", f, true)?;

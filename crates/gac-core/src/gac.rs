@@ -48,10 +48,6 @@ pub struct ActorBuffers {
 /// target copy; all f32.
 pub struct Gac {
     pub cfg: GacConfig,
-    /// Benchmarks only: keep each state's best `round(f * C)` candidates by advantage instead of
-    /// those with positive advantage, so that timed runs do a fixed amount of actor work (the
-    /// PyTorch reference bench does the same). `None` (the default) is the algorithm.
-    pub bench_keep_fraction: Option<f64>,
     seed: u64,
     obs_dim: usize,
     act_dim: usize,
@@ -98,7 +94,6 @@ impl Gac {
             q2_opt: Adam::for_module(AdamConfig::with_lr(cfg.critic_lr), &q2),
             value_opt: Adam::for_module(AdamConfig::with_lr(cfg.value_lr), &value),
             cfg: cfg.clone(),
-            bench_keep_fraction: None,
             seed,
             obs_dim,
             act_dim,
@@ -157,7 +152,7 @@ impl Gac {
         ab.kept_adv.clear();
         let mut order: Vec<(f64, usize)> = Vec::new();
         for i in 0..n {
-            let threshold = match self.bench_keep_fraction {
+            let threshold = match cfg.keep_top_fraction {
                 None => 0.0,
                 Some(f) => {
                     let keep = ((f * c as f64).round() as usize).min(c);
@@ -173,7 +168,7 @@ impl Gac {
             };
             for j in 0..c {
                 let adv = eval.candidate_q[i * c + j] as f64 - eval.state_value[i] as f64;
-                if adv > threshold || (self.bench_keep_fraction.is_some() && adv >= threshold) {
+                if adv > threshold || (cfg.keep_top_fraction.is_some() && adv >= threshold) {
                     ab.kept_rows.push(i);
                     ab.kept_adv.push(adv);
                     ab.kept_actions.extend_from_slice(&eval.candidates[(i * c + j) * act..(i * c + j + 1) * act]);

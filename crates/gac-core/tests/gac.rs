@@ -63,6 +63,25 @@ fn all_values(agent: &Gac) -> Vec<f32> {
 }
 
 #[test]
+fn keep_top_fraction_keeps_a_fixed_share_of_each_states_candidates() {
+    let replay = random_replay(5, 3, 2);
+    for (fraction, want) in [(0.5, 0.5), (0.25, 0.25), (1.0, 1.0), (0.0, 0.0)] {
+        let cfg = GacConfig { keep_top_fraction: Some(fraction), ..small_config() };
+        let mut agent = Gac::new(5, 3, &cfg, 3, 1);
+        // A high delayed value leaves no candidate with positive advantage: the paper's rule
+        // would keep none, the fixed share keeps round(f * 16) per state regardless.
+        agent.value_target.layers.last_mut().unwrap().bias.value[0] = 50.0;
+        for _ in 0..2 {
+            let kept = agent.update(&replay).get("kept_fraction").unwrap();
+            assert_eq!(kept, want, "fraction {fraction}");
+        }
+    }
+    let mut paper = Gac::new(5, 3, &small_config(), 3, 1);
+    paper.value_target.layers.last_mut().unwrap().bias.value[0] = 50.0;
+    assert_eq!(paper.update(&replay).get("kept_fraction").unwrap(), 0.0);
+}
+
+#[test]
 fn one_and_two_threads_give_identical_numbers() {
     // Force even small products onto both threads, so that the kernels' splitting is exercised.
     gac_nn::kernel::set_parallel_threshold(0);
