@@ -731,19 +731,34 @@ fn train<A: Agent>(
 /// `--video`'s folder under `--out`: `latest/` and `best/`, one MP4 per episode.
 pub const VIDEOS: &str = "videos";
 
+/// `episodes` evaluation episodes of `trainer`'s policy (the evaluations' seeds) on a
+/// [`RecordingEnv`](crate::bridge::RecordingEnv) of `env_id`, as `<folder>/<prefix>-episode-<i>.mp4`;
+/// `--video` and the classes' `record_video`.
+pub(crate) fn record_evaluation<A: Agent>(
+    trainer: &mut Trainer<A>,
+    env_id: &str,
+    kwargs: &toml::Table,
+    folder: &Path,
+    prefix: &str,
+    episodes: usize,
+) -> Result<EvalResult, String> {
+    let mut env = crate::bridge::RecordingEnv::make(env_id, kwargs, folder, prefix).map_err(|e| e.to_string())?;
+    let result = trainer.evaluate_on(&mut env, episodes).map_err(|e| e.to_string());
+    // Closing writes the last episode's file, so it comes before any error is returned.
+    let closed = env.close().map_err(|e| e.to_string());
+    let result = result?;
+    closed?;
+    Ok(result)
+}
+
 /// Records `plan.video` evaluation episodes of the trainer's policy and of best.safetensors'.
 fn record_videos<A: Agent>(plan: &Plan, trainer: &mut Trainer<A>, fresh_agent: &dyn Fn() -> A) -> Result<(), String> {
     let kwargs = &plan.config.train.env_kwargs;
     let record = |trainer: &mut Trainer<A>, which: &str| -> Result<(), String> {
         let folder = plan.out.join(VIDEOS).join(which);
         let prefix = format!("step{}", trainer.step());
-        let mut env = crate::bridge::RecordingEnv::make(&plan.env_id, kwargs, &folder, &prefix)
+        let result = record_evaluation(trainer, &plan.env_id, kwargs, &folder, &prefix, plan.video)
             .map_err(|e| format!("--video: {e}"))?;
-        let result = trainer.evaluate_on(&mut env, plan.video).map_err(|e| format!("--video: {e}"));
-        // Closing writes the last episode's file, so it comes before any error is returned.
-        let closed = env.close().map_err(|e| format!("--video: {e}"));
-        let result = result?;
-        closed?;
         let returns: Vec<String> = result.returns.iter().map(|r| format!("{r:.1}")).collect();
         eprintln!(
             "gac: recorded {} episodes of the {which} policy (step {}, returns {}) to {}/{prefix}-episode-*.mp4",

@@ -204,14 +204,8 @@ impl Model {
         prefix: &str,
         episodes: usize,
     ) -> Result<gac_core::trainer::EvalResult, String> {
-        let id = self.env_id();
-        let mut env = crate::bridge::RecordingEnv::make(&id, &self.config.train.env_kwargs, folder, prefix)
-            .map_err(|e| e.to_string())?;
-        let result = each!(&mut self.trainer, t => t.evaluate_on(&mut env, episodes)).map_err(|e| e.to_string());
-        let closed = env.close().map_err(|e| e.to_string());
-        let result = result?;
-        closed?;
-        Ok(result)
+        let (id, kwargs) = (self.env_id(), &self.config.train.env_kwargs);
+        each!(&mut self.trainer, t => crate::runner::record_evaluation(t, &id, kwargs, folder, prefix, episodes))
     }
 
     /// Whether `mean_return`, the latest of `evaluations`, beats every earlier one.
