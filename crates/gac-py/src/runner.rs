@@ -944,22 +944,19 @@ impl Log {
         let rate: f64 = timing[2].parse().unwrap_or(f64::NAN);
         let mut row: Vec<String> = timing.into();
         row.extend([episode.to_string(), format!("{ret}"), length.to_string(), String::new()]);
-        let mut scalars: Vec<(String, f64)> = vec![
-            ("charts/episodic_return".into(), ret),
-            ("charts/episodic_length".into(), length as f64),
-            ("charts/SPS".into(), rate),
-        ];
+        let mut means = Vec::new();
         for (name, s) in self.stat_names.iter().zip(&mut self.sums) {
             if s.1 > 0 {
                 let mean = s.0 / s.1 as f64;
                 row.push(format!("{mean}"));
-                scalars.push((crate::tensorboard::stat_tag(name), mean));
+                means.push((name.as_str(), mean));
             } else {
                 row.push(String::new());
             }
             *s = (0.0, 0);
         }
         self.episodes.push((step, ret));
+        let scalars = crate::tensorboard::episode_scalars(ret, length, rate, means);
         let scalars: Vec<(&str, f64)> = scalars.iter().map(|(t, v)| (t.as_str(), *v)).collect();
         self.log_tensorboard(step, &scalars)?;
         self.write(row)

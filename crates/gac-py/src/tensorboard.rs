@@ -148,6 +148,24 @@ pub fn stat_tag(name: &str) -> String {
     }
 }
 
+/// The scalars of one finished training episode, under the names the runner and `learn` both
+/// write: its return, length and steps per second, and each update statistic's mean over the
+/// episode (`(name, mean)`, tagged by [`stat_tag`]).
+pub fn episode_scalars<'a>(
+    ret: f64,
+    length: u64,
+    steps_per_s: f64,
+    stat_means: impl IntoIterator<Item = (&'a str, f64)>,
+) -> Vec<(String, f64)> {
+    let mut values = vec![
+        ("charts/episodic_return".to_string(), ret),
+        ("charts/episodic_length".to_string(), length as f64),
+        ("charts/SPS".to_string(), steps_per_s),
+    ];
+    values.extend(stat_means.into_iter().map(|(name, mean)| (stat_tag(name), mean)));
+    values
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

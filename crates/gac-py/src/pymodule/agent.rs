@@ -269,10 +269,9 @@ impl LearnTensorboard {
         let seconds = self.since.1.elapsed().as_secs_f64().max(1e-6);
         let sps = step.saturating_sub(self.since.0) as f64 / seconds;
         self.since = (step, std::time::Instant::now());
-        let tags: Vec<String> = self.sums.iter().map(|s| crate::tensorboard::stat_tag(s.0)).collect();
-        let mut values: Vec<(&str, f64)> =
-            vec![("charts/episodic_return", ret), ("charts/episodic_length", length as f64), ("charts/SPS", sps)];
-        values.extend(tags.iter().zip(&self.sums).map(|(t, s)| (t.as_str(), s.1 / s.2 as f64)));
+        let means = self.sums.iter().map(|s| (s.0, s.1 / s.2 as f64));
+        let values = crate::tensorboard::episode_scalars(ret, length, sps, means);
+        let values: Vec<(&str, f64)> = values.iter().map(|(t, v)| (t.as_str(), *v)).collect();
         self.write(step, &values);
         self.sums.clear();
     }
