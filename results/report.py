@@ -18,7 +18,7 @@ Metrics, as the field reports them:
                       replacement, 10,000 times, fixed seed); with fewer than 4 trials nothing is
                       trimmed and the IQM is the mean.
 
-Only numpy and matplotlib are needed (results/requirements.txt).
+Only numpy and matplotlib are needed (both in results/requirements.txt).
 """
 
 from __future__ import annotations
@@ -167,6 +167,25 @@ def common_curve(trials: list[Trial]) -> tuple[np.ndarray, np.ndarray, list[str]
     return np.array(steps), curves, filled
 
 
+def seed_band(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A 95% percentile-bootstrap interval of the seed mean at each evaluation step (curves are
+    trials x steps; 2000 resamples of the trials, fixed seed)."""
+    rng = np.random.default_rng(1)
+    idx = rng.integers(0, len(curves), size=(2000, len(curves)))
+    return tuple(np.quantile(curves[idx].mean(axis=1), [0.025, 0.975], axis=0))
+
+
+def save_figure(fig, ax, png: Path) -> None:
+    """The curves' common finish: grid, legend top left, written as `png`."""
+    import matplotlib.pyplot as plt
+
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+
+
 def fmt(x: float, digits: int = 0) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
@@ -220,11 +239,7 @@ def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) 
                 [t.algo, t.preset, t.precision, t.seed, t.last_step, t.eval_returns[-1], t.eval_returns.max(),
                  t.steps_per_s, t.learning_steps_per_s, t.wall_clock_s]
             )
-        # The band: a 95% bootstrap interval of the seed mean at each evaluation step.
-        rng = np.random.default_rng(1)
-        idx = rng.integers(0, len(group), size=(2000, len(group)))
-        boot = curves[idx].mean(axis=1)
-        lo, hi = np.quantile(boot, [0.025, 0.975], axis=0)
+        lo, hi = seed_band(curves)
         colour = f"C{i}"
         ax.plot(steps, mean_curve, color=colour, label=f"{label} ({len(group)} seed{'s' if len(group) > 1 else ''})")
         ax.fill_between(steps, lo, hi, color=colour, alpha=0.2, linewidth=0)
@@ -238,12 +253,8 @@ def hopper_section(env: str, trials: list[Trial], out_dir: Path, min_step: int) 
     ax.set_ylabel("evaluation return (mean of 10 episodes)")
     ax.set_title(f"{env}: evaluation return (mean over seeds, 95% bootstrap band; thin: single seeds)")
     ax.title.set_fontsize(9)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
-    fig.tight_layout()
     png = out_dir / f"{env}_curves.png"
-    fig.savefig(png)
-    plt.close(fig)
+    save_figure(fig, ax, png)
 
     summary = out_dir / f"{env}_summary.csv"
     with summary.open("w", newline="") as f:
@@ -264,7 +275,7 @@ def bandit_section(path: Path) -> list[str]:
     with path.open() as f:
         rows = list(csv.DictReader(f))
     lines = [
-        "### Proposition 1 bandit",
+        "## Proposition 1 bandit",
         "",
         "Every run starts with the policy at the local mode (`examples/bandit.rs`). A run counts as "
         "global when at least 80% of 1000 samples of its final policy lie in the global mode's interval.",

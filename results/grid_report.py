@@ -1,0 +1,301 @@
+#!/usr/bin/env python3
+"""The 1M-step grid's report (issue 19): per task and across tasks, from the trials' CSV logs.
+
+    python results/grid_report.py [--logs results/grid1m] [--final-step 1000000]
+
+Reads the logs that `results/export_logs.py` copies out of the grid's run folders
+(`<logs>/<env>/<algo>-<preset>-s<seed>/progress.csv` and `config.toml`) and writes
+  <logs>/<env>_curves.png   evaluation return against steps, every trial that started
+  <logs>/aggregate.png      across tasks: interval estimates and performance profiles
+  <logs>/summary.csv        one row per trial
+  results/RESULTS.md        the part between the GENERATED GRID markers (the prose is kept)
+
+A trial counts as finished once it has an evaluation at `--final-step` (its DONE file may be left
+from an earlier, shorter stage of the grid); finished trials make the numbers, and every trial
+that started is listed and drawn. Per task, as the paper's table: the final return (the
+evaluation at the final step; mean +- sd over seeds) and the max-average return (the maximum over
+evaluation steps of the seed-averaged curve, +- the seeds' sd at that step), the IQM of the final
+returns with a 95% stratified-bootstrap interval, and the paper's number beside them.
+
+Across tasks (rliable, Agarwal et al. 2021): final returns normalised per task by TD3's mean
+final return on that task in this grid (1 = TD3's level, 0 = a return of zero), on the tasks
+where every algorithm has finished trials and the seeds that all of them finished; IQM, mean,
+median and optimality gap (below 1) with 95% stratified-bootstrap intervals, performance profiles,
+and the probability that one algorithm's trial beats another's.
+
+Needs results/requirements.txt (rliable with the arch and pandas it works with).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+import report
+from report import Trial, fmt, read_trial
+
+HERE = Path(__file__).resolve().parent
+BEGIN = "<!-- BEGIN GENERATED GRID (results/grid_report.py) -->"
+END = "<!-- END GENERATED GRID -->"
+ORDER = ["GAC", "TD3", "SAC"]
+COLOURS = {"GAC": "tab:red", "TD3": "tab:blue", "SAC": "tab:green"}
+# Resamples of every bootstrap; `--reps` changes it (rliable's probability of improvement takes
+# about 1 s per 200 resamples and pair of algorithms on a 2-core machine).
+BOOTSTRAP_REPS = 10_000
+# The paper's table (max average return over 1M steps, 5 seeds, gym v2): GAC AIQN (mean, sd) and
+# TD3 as the paper ran it (no sd given). The paper has no SAC.
+PAPER_GAC = {"Hopper": (3234, 122), "Walker2d": (4357, 160), "HalfCheetah": (9300, 515), "Ant": (5064, 208),
+             "Humanoid": (4056, 878), "Swimmer": (238, 3)}
+PAPER_TD3 = {"Hopper": 2521, "Walker2d": 3824, "HalfCheetah": 9681, "Ant": 5508, "Humanoid": 184, "Swimmer": 60}
+TASK_ORDER = ["Hopper", "Walker2d", "HalfCheetah", "Ant", "Humanoid", "Swimmer"]
+
+
+def rliable():
+    # rliable 1.2 passes arch's deprecated `random_state`; the warning is about arch's future.
+    warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+    try:
+        from rliable import library as rly
+        from rliable import metrics
+    except ImportError as e:
+        sys.exit(f"grid_report.py needs rliable: pip install -r {HERE / 'requirements.txt'} ({e})")
+    return rly, metrics
+
+
+def algorithm(t: Trial) -> str:
+    """The row name: the algorithm, with GAC's preset family when it is not the per-task `fast`."""
+    if t.algo != "gac":
+        return t.algo.upper()
+    return "GAC" if t.preset == "fast" else f"GAC {t.preset}"
+
+
+def family(env: str) -> str:
+    return env.split("-v")[0]
+
+
+def final_return(t: Trial, final_step: int) -> float | None:
+    hit = np.nonzero(t.eval_steps == final_step)[0]
+    return float(t.eval_returns[hit[0]]) if len(hit) else None
+
+
+def interval(rly, scores: dict[str, np.ndarray], func, reps: int, seed: int = 0):
+    """rliable's stratified-bootstrap point estimates and 95% intervals (score arrays are
+    runs x tasks), with a fixed generator so the report is reproducible."""
+    return rly.get_interval_estimates(
+        scores, func, reps=reps, random_state=np.random.RandomState(seed)
+    )
+
+
+def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly, metrics,
+                 reps: int) -> tuple[list[str], dict]:
+    """The task's table and curves; returns the lines and {algorithm: {seed: final return}}."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    groups: dict[str, list[Trial]] = {}
+    for t in sorted(trials, key=lambda t: (ORDER.index(t.algo.upper()) if t.algo.upper() in ORDER else 9, t.preset,
+                                            t.seed)):
+        groups.setdefault(algorithm(t), []).append(t)
+    task = family(env)
+    lines = [
+        f"### {env}",
+        "",
+        f"| algorithm | seeds started | finished ({final_step:,} steps) | final return: mean +- sd | final IQM [95% CI] "
+        "| max-average return +- sd (step) | the paper (gym v2, 5 seeds) | learning steps/s | hours per 1M steps (pace so far) "
+        "| still running (step: last return) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    finals: dict[str, dict[int, float]] = {}
+    fig, ax = plt.subplots(figsize=(8, 4.8), dpi=110)
+    for i, (name, group) in enumerate(groups.items()):
+        colour = COLOURS.get(name, f"C{i + 3}")
+        done = [t for t in group if final_return(t, final_step) is not None]
+        running = [t for t in group if t not in done]
+        finals[name] = {t.seed: final_return(t, final_step) for t in done}
+        paper = "-"
+        if name == "GAC" and task in PAPER_GAC:
+            paper = f"GAC AIQN {PAPER_GAC[task][0]} +- {PAPER_GAC[task][1]}"
+        elif name == "TD3" and task in PAPER_TD3:
+            paper = f"TD3 {PAPER_TD3[task]}"
+        final_cells = ["-", "-", "-"]
+        if done:
+            steps, curves, _ = report.common_curve(done)
+            keep = steps <= final_step
+            steps, curves = steps[keep], curves[:, keep]
+            final = np.array([final_return(t, final_step) for t in done])
+            mean_curve = curves.mean(axis=0)
+            at = int(mean_curve.argmax())
+            sd = lambda x: fmt(float(np.std(x, ddof=1))) if len(x) > 1 else "-"  # noqa: E731
+            point, ci = interval(rly, {name: final[:, None]}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps)
+            ci_text = f"[{fmt(ci[name][0][0])}, {fmt(ci[name][1][0])}]" if len(final) > 1 else "(one seed)"
+            final_cells = [
+                f"{fmt(final.mean())} +- {sd(final)}" if len(final) > 1 else f"{fmt(final[0])} (one seed)",
+                f"{fmt(point[name][0])} {ci_text}",
+                f"{fmt(mean_curve[at])} +- {sd(curves[:, at])} ({steps[at]:,})" if len(final) > 1
+                else f"{fmt(mean_curve[at])} ({steps[at]:,})",
+            ]
+        learn_sps = np.median([t.learning_steps_per_s for t in group])
+        hours = np.median([t.wall_clock_s / t.last_step * final_step / 3600 for t in group])
+        lines.append(
+            f"| {name} | {len(group)} ({', '.join(str(t.seed) for t in group)}) "
+            f"| {len(done)} ({', '.join(str(t.seed) for t in done) or '-'}) | {' | '.join(final_cells)} | {paper} "
+            f"| {fmt(learn_sps, 1)} | {fmt(hours, 1)} "
+            f"| {'; '.join(f'seed {t.seed}: {t.eval_steps[-1]:,}: {fmt(float(t.eval_returns[-1]))}' for t in running) or '-'} |"
+        )
+        # The mean and its band over the steps that all of the algorithm's trials have reached.
+        steps, curves, _ = report.common_curve(group)
+        if len(group) > 1:
+            lo, hi = report.seed_band(curves)
+            ax.fill_between(steps, lo, hi, color=colour, alpha=0.2, linewidth=0)
+        ax.plot(steps, curves.mean(axis=0), color=colour, lw=1.8,
+                label=f"{name} ({len(group)} trial{'s' if len(group) > 1 else ''}, {len(done)} finished)")
+        for t in group:
+            ax.plot(t.eval_steps, t.eval_returns, color=colour, alpha=0.3, lw=0.7)
+    if task in PAPER_GAC:
+        ax.axhline(PAPER_GAC[task][0], color=COLOURS["GAC"], ls=":", lw=1)
+        ax.text(final_step, PAPER_GAC[task][0], "the paper's GAC (v2) ", color=COLOURS["GAC"], va="bottom", ha="right",
+                fontsize=7)
+    ax.set_xlim(0, final_step)
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k" if x else "0"))
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("evaluation return (mean of 10 episodes)")
+    ax.set_title(f"{env}: mean over the trials, 95% bootstrap band over seeds, up to the step all reached; "
+                 "thin: each trial", fontsize=8)
+    png = out / f"{env}_curves.png"
+    report.save_figure(fig, ax, png)
+    lines += ["", f"![{env} learning curves]({out.name}/{png.name})", ""]
+    return lines, finals
+
+
+def aggregate_section(finals: dict[str, dict[str, dict[int, float]]], out: Path, rly, metrics, reps: int) -> list[str]:
+    """Across tasks: rliable's aggregates of TD3-normalised final returns."""
+    algos = sorted({a for per_task in finals.values() for a in per_task}, key=lambda a: (ORDER + [a]).index(a))
+    tasks = [env for env, per in finals.items() if "TD3" in per and all(per.get(a) for a in algos)]
+    lines = ["### Across tasks", ""]
+    seeds = sorted(set.intersection(*[set(finals[env][a]) for env in tasks for a in algos])) if tasks else []
+    if "TD3" not in algos or not tasks or not seeds:
+        return lines + [
+            "Not yet: the aggregate needs a task on which every algorithm (TD3 among them) has finished trials "
+            "with the same seeds. The tasks so far: "
+            + "; ".join(f"{env}: " + ", ".join(f"{a} {len(per.get(a, {}))} finished" for a in algos)
+                        for env, per in finals.items()) + ".",
+            "",
+        ]
+    scale = {env: float(np.mean([finals[env]["TD3"][s] for s in seeds])) for env in tasks}
+    scores = {a: np.array([[finals[env][a][s] / scale[env] for env in tasks] for s in seeds]) for a in algos}
+
+    def aggregates(x):
+        return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x), metrics.aggregate_median(x),
+                         metrics.aggregate_optimality_gap(x, 1.0)])
+
+    point, ci = interval(rly, scores, aggregates, reps)
+    lines += [
+        f"Final returns at the last step, divided by TD3's mean final return on the same task (so TD3's mean is 1 "
+        f"on every task); tasks: {', '.join(tasks)}; seeds {', '.join(map(str, seeds))} (those every algorithm "
+        f"finished). 95% stratified-bootstrap intervals over seeds ({reps:,} resamples, rliable). "
+        "The optimality gap is the mean shortfall below TD3's level (lower is better).",
+        "",
+        "| algorithm | IQM | mean | median | optimality gap |",
+        "|---|---|---|---|---|",
+    ]
+    for a in algos:
+        cells = [f"{point[a][j]:.2f} [{ci[a][0][j]:.2f}, {ci[a][1][j]:.2f}]" for j in range(4)]
+        lines.append(f"| {a} | {' | '.join(cells)} |")
+    pairs = [(a, b) for a in algos for b in algos if a != b and a.startswith("GAC")] + (
+        [("SAC", "TD3")] if {"SAC", "TD3"} <= set(algos) else [])
+    if pairs:
+        p_point, p_ci = interval(rly, {f"{a},{b}": (scores[a], scores[b]) for a, b in pairs},
+                                 metrics.probability_of_improvement, reps)
+        lines += ["", "| P(X > Y): a trial of X beats one of Y on a task | estimate [95% CI] |", "|---|---|"]
+        for a, b in pairs:
+            k = f"{a},{b}"
+            lines.append(f"| P({a} > {b}) | {float(np.squeeze(p_point[k])):.2f} "
+                         f"[{float(np.squeeze(p_ci[k][0])):.2f}, {float(np.squeeze(p_ci[k][1])):.2f}] |")
+    taus = np.linspace(0.0, 2.0, 81)
+    profiles, profile_cis = rly.create_performance_profile(scores, taus, reps=reps)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_iv, ax_pp) = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
+    names = ["IQM", "mean", "median", "optimality gap"]
+    for i, a in enumerate(algos):
+        y = np.arange(len(names)) + 0.25 * (i - (len(algos) - 1) / 2)
+        ax_iv.errorbar(point[a], y, xerr=[point[a] - ci[a][0], ci[a][1] - point[a]], fmt="o",
+                       color=COLOURS.get(a, f"C{i}"), label=a, capsize=3)
+        ax_pp.plot(taus, profiles[a], color=COLOURS.get(a, f"C{i}"), label=a)
+        ax_pp.fill_between(taus, profile_cis[a][0], profile_cis[a][1], color=COLOURS.get(a, f"C{i}"), alpha=0.2)
+    ax_iv.set_yticks(range(len(names)), names)
+    ax_iv.set_xlabel("TD3-normalised final return")
+    ax_iv.set_title("aggregates, 95% stratified-bootstrap intervals", fontsize=9)
+    ax_iv.grid(alpha=0.3)
+    ax_iv.legend(fontsize=8)
+    ax_pp.set_xlabel("TD3-normalised final return tau")
+    ax_pp.set_ylabel("fraction of trials with score > tau")
+    ax_pp.set_title("performance profiles", fontsize=9)
+    ax_pp.grid(alpha=0.3)
+    ax_pp.legend(fontsize=8)
+    fig.tight_layout()
+    png = out / "aggregate.png"
+    fig.savefig(png)
+    plt.close(fig)
+    return lines + ["", f"![across tasks]({out.name}/{png.name})", ""]
+
+
+def build(logs: Path, final_step: int, reps: int = BOOTSTRAP_REPS) -> list[str]:
+    rly, metrics = rliable()
+    envs = sorted((p for p in logs.iterdir() if p.is_dir()),
+                  key=lambda p: (TASK_ORDER + [family(p.name)]).index(family(p.name)))
+    lines = [BEGIN, ""]
+    finals: dict[str, dict] = {}
+    rows = []
+    for env_dir in envs:
+        trials = [t for d in sorted(env_dir.iterdir()) if d.is_dir() and (t := read_trial(env_dir.name, d))]
+        if not trials:
+            continue
+        section, finals[env_dir.name] = task_section(env_dir.name, trials, logs, final_step, rly, metrics, reps)
+        lines += section
+        rows += [[env_dir.name, algorithm(t), t.seed, t.eval_steps[-1], t.eval_returns[-1], final_return(t, final_step),
+                  t.eval_returns.max(), t.learning_steps_per_s, t.wall_clock_s] for t in trials]
+    if finals:
+        lines += aggregate_section(finals, logs, rly, metrics, reps)
+    with (logs / "summary.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["env", "algorithm", "seed", "last_eval_step", "last_return", "final_return", "best_return",
+                    "learning_steps_per_s", "wall_clock_s"])
+        w.writerows(rows)
+    lines += [f"Per trial: [summary.csv]({logs.name}/summary.csv).", "", END]
+    return lines
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--logs", type=Path, default=HERE / "grid1m")
+    ap.add_argument("--results", type=Path, default=HERE / "RESULTS.md")
+    ap.add_argument("--final-step", type=int, default=1_000_000)
+    ap.add_argument("--reps", type=int, default=BOOTSTRAP_REPS, help="bootstrap resamples")
+    args = ap.parse_args()
+    if not args.logs.is_dir():
+        sys.exit(f"no grid logs at {args.logs} (python results/export_logs.py <grid root> {args.logs})")
+    lines = build(args.logs, args.final_step, args.reps)
+    text = args.results.read_text() if args.results.exists() else f"# Results\n\n{BEGIN}\n{END}\n"
+    if BEGIN not in text or END not in text:
+        print(f"error: {args.results} lacks the markers {BEGIN!r} ... {END!r}", file=sys.stderr)
+        return 1
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    args.results.write_text(head + "\n".join(lines) + tail)
+    print(f"wrote {args.results}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

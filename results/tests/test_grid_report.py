@@ -1,0 +1,133 @@
+"""results/grid_report.py on synthetic grids whose answers are known.
+
+    pip install -r results/requirements.txt && python -m pytest results/tests
+"""
+
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import grid_report  # noqa: E402
+
+STEPS = 20_000
+EVERY = 5_000
+
+
+def write_trial(root: Path, env: str, name: str, returns: list[float], wall_per_step: float = 0.01,
+                done: int | None = None) -> None:
+    """A progress.csv with one episode row per 1000 steps and the given evaluations at 5k, 10k, ..."""
+    folder = root / env / name
+    folder.mkdir(parents=True)
+    (folder / "config.toml").write_text("[train]\nwarmup_steps = 1_000\n")
+    if done is not None:
+        (folder / "DONE").write_text(f"{done}\n")
+    evals = {EVERY * (i + 1): r for i, r in enumerate(returns)}
+    last = max(evals)
+    with (folder / "progress.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "wall_clock_s", "eval_return"])
+        for step in range(1000, last + 1, 1000):
+            w.writerow([step, f"{step * wall_per_step:.3f}", evals.get(step, "")])
+
+
+def results_md(tmp: Path) -> Path:
+    p = tmp / "RESULTS.md"
+    p.write_text(f"# R\n\nprose before\n\n{grid_report.BEGIN}\nold\n{grid_report.END}\n\nprose after\n")
+    return p
+
+
+def run(tmp: Path, logs: Path) -> str:
+    md = results_md(tmp)
+    sys.argv = ["grid_report.py", "--logs", str(logs), "--results", str(md), "--final-step", str(STEPS), "--reps", "300"]
+    assert grid_report.main() == 0
+    return md.read_text()
+
+
+def table_row(text: str, env: str, algo: str) -> list[str]:
+    section = text.split(f"### {env}", 1)[1].split("###", 1)[0]
+    for line in section.splitlines():
+        if line.startswith(f"| {algo} |"):
+            return [c.strip() for c in line.strip("|").split("|")]
+    raise AssertionError(f"no row for {algo} under {env}")
+
+
+@pytest.fixture
+def grid(tmp_path: Path) -> Path:
+    """Two tasks, three seeds each. On every task GAC's final return is twice TD3's seed mean
+    and SAC's half of it; one GAC trial on Walker2d has not finished (and carries an old DONE)."""
+    logs = tmp_path / "grid1m"
+    td3 = {"Hopper-v5": [900.0, 1000.0, 1100.0], "Walker2d-v5": [1800.0, 2000.0, 2200.0]}
+    for env, finals in td3.items():
+        mean = float(np.mean(finals))
+        for seed, final in enumerate(finals):
+            write_trial(logs, env, f"td3-fast-s{seed}", [100.0, 200.0, 300.0, final])
+            write_trial(logs, env, f"sac-fast-s{seed}", [50.0, 60.0, 70.0, 0.5 * mean + seed])
+            if env == "Walker2d-v5" and seed == 2:
+                write_trial(logs, env, f"gac-fast-s{seed}", [10.0, 20.0], done=10_000)
+            else:
+                write_trial(logs, env, f"gac-fast-s{seed}", [300.0, 500.0, 700.0, 2.0 * mean + seed])
+    return logs
+
+
+def test_task_table_has_the_papers_statistics(grid: Path, tmp_path: Path) -> None:
+    text = run(tmp_path, grid)
+    assert text.startswith("# R\n\nprose before\n") and text.rstrip().endswith("prose after")
+    assert "\nold\n" not in text
+    row = table_row(text, "Hopper-v5", "TD3")
+    assert row[1] == "3 (0, 1, 2)" and row[2] == "3 (0, 1, 2)"
+    assert row[3] == "1000 +- 100"  # mean +- sd (ddof 1) of 900, 1000, 1100
+    assert row[5].startswith("1000 +- 100 (20,000)")  # the seed-mean curve peaks at the last step
+    assert row[6] == "TD3 2521"
+    gac = table_row(text, "Hopper-v5", "GAC")
+    assert gac[6] == "GAC AIQN 3234 +- 122"
+    # 10 s per 1000 steps: 100 steps/s after the warm-up, 20k steps in 200 s.
+    assert gac[7] == "100.0" and gac[8] == "0.1"
+
+
+def test_unfinished_trial_is_listed_not_counted(grid: Path, tmp_path: Path) -> None:
+    text = run(tmp_path, grid)
+    row = table_row(text, "Walker2d-v5", "GAC")
+    assert row[1] == "3 (0, 1, 2)"
+    assert row[2] == "2 (0, 1)"  # its DONE file names a shorter stage; it has no evaluation at 20k
+    assert row[9] == "seed 2: 10,000: 20"
+    assert row[3] == "4000 +- 1"  # 4000 and 4001
+
+
+def test_aggregates_from_rliable(grid: Path, tmp_path: Path) -> None:
+    text = run(tmp_path, grid)
+    across = text.split("### Across tasks", 1)[1]
+    # Only the seeds that every algorithm finished on every task: GAC's seed 2 is missing.
+    assert "seeds 0, 1 (those every algorithm finished)" in across
+    lines = {line.split("|")[1].strip(): line for line in across.splitlines() if line.startswith("| ")}
+    # TD3's scale is its mean over those seeds (950 on Hopper, 1900 on Walker2d), so GAC is
+    # (2000 + seed) / 950 and (4000 + seed) / 1900, about 2.105 everywhere: its IQM is that, its
+    # optimality gap 0, and every GAC trial beats every TD3 and SAC trial.
+    gac_iqm = float(lines["GAC"].split("|")[2].split()[0])
+    assert gac_iqm == pytest.approx(2.105, abs=0.006)
+    assert lines["GAC"].split("|")[5].strip().startswith("0.00")
+    assert "| P(GAC > TD3) | 1.00 [1.00, 1.00] |" in across
+    assert "| P(GAC > SAC) | 1.00 [1.00, 1.00] |" in across
+    assert "| P(SAC > TD3) | 0.00" in across
+    # SAC is (500 + seed) / 950 and (1000 + seed) / 1900, about 0.526: a gap of about 0.474.
+    sac_gap = float(lines["SAC"].split("|")[5].split()[0])
+    assert sac_gap == pytest.approx(0.474, abs=0.006)
+    assert (grid / "aggregate.png").stat().st_size > 10_000
+    assert (grid / "Hopper-v5_curves.png").stat().st_size > 10_000
+    with (grid / "summary.csv").open() as f:
+        assert len(list(csv.DictReader(f))) == 18
+
+
+def test_no_aggregate_until_an_algorithm_finishes_everywhere(tmp_path: Path) -> None:
+    logs = tmp_path / "grid1m"
+    write_trial(logs, "Hopper-v5", "td3-fast-s0", [100.0, 200.0, 300.0, 400.0])
+    write_trial(logs, "Hopper-v5", "gac-fast-s0", [100.0, 200.0])
+    text = run(tmp_path, logs)
+    assert "Not yet: the aggregate needs" in text
+    assert "Hopper-v5: GAC 0 finished, TD3 1 finished" in text
+    assert table_row(text, "Hopper-v5", "GAC")[3] == "-"
