@@ -6,8 +6,9 @@
 //! iterations keep half of each state's candidates (`gac.keep_top_fraction = 0.5`), as
 //! `benches/reference/gac_iteration.py --keep-fraction 0.5` does, so both sides do the same actor
 //! work. `GAC_BENCH_BACKENDS=auto,faer` compares f32 kernels on the iteration instead ([`backends_interleaved`]; with
-//! `GAC_GEMM_THRESHOLD=122880000`, `auto` is the AVX-512 rule). Results and the PyTorch ratios
-//! are in BENCHMARKS.md.
+//! `GAC_GEMM_THRESHOLD=122880000`, `auto` is the AVX-512 rule); `GAC_BENCH_PRODUCTS=gac,td3,sac`
+//! splits the tasks' updates among their products instead ([`products_traced`]). Results and the
+//! PyTorch ratios are in BENCHMARKS.md.
 
 use criterion::{Criterion, Throughput};
 use gac::core::actor::{Actor, SampleScratch};
@@ -231,9 +232,86 @@ fn backends_interleaved(list: &str) {
     }
 }
 
+/// `GAC_BENCH_PRODUCTS=gac,td3,sac` (any of them): instead of criterion, `GAC_BENCH_UPDATES`
+/// updates (default 200, after one untimed) of each named algorithm at each task's sizes
+/// (`GAC_BENCH_TASKS`, as [`tasks`]), with every product timed ([`gac::nn::kernel::trace`]). Prints
+/// per task and algorithm the update's time, the products' share of it and their GFLOP/s, then
+/// the shapes that take the most time: where an update goes, product by product, which a sampling
+/// profile's call graphs were too shallow to show.
+fn products_traced(list: &str) {
+    use gac::nn::kernel::trace;
+    let algos: Vec<&str> = list.split(',').map(str::trim).collect();
+    if let Some(bad) = algos.iter().find(|a| !["gac", "td3", "sac"].contains(a)) {
+        panic!("GAC_BENCH_PRODUCTS: {bad:?} is not one of gac, td3, sac");
+    }
+    let updates: usize = std::env::var("GAC_BENCH_UPDATES").ok().and_then(|v| v.parse().ok()).unwrap_or(200);
+    let top: usize = std::env::var("GAC_BENCH_TOP").ok().and_then(|v| v.parse().ok()).unwrap_or(12);
+    let t = threads();
+    gac::nn::par::set_threads(t);
+    set_precision();
+    set_backend();
+    let wanted = std::env::var("GAC_BENCH_TASKS").ok();
+    for (task, obs, act) in TASKS {
+        if wanted.as_deref().is_some_and(|w| !w.split(',').any(|n| n.eq_ignore_ascii_case(task.name()))) {
+            continue;
+        }
+        let replay = replay_of(obs, act);
+        let cfg = Config::fast_for(task);
+        for &algo in &algos {
+            let mut agent: Box<dyn Agent> = match algo {
+                "gac" => Box::new(Gac::new(obs, act, &cfg.gac, 0, t)),
+                "td3" => Box::new(Td3::new(obs, act, &cfg.td3, 0)),
+                _ => Box::new(Sac::new(obs, act, &cfg.sac, 0)),
+            };
+            agent.update(&replay);
+            trace::start();
+            let start = std::time::Instant::now();
+            for _ in 0..updates {
+                agent.update(&replay);
+            }
+            let seconds = start.elapsed().as_secs_f64();
+            let totals = trace::finish();
+            let per_update = |s: f64| s * 1e3 / updates as f64;
+            let in_products: f64 = totals.iter().map(|p| p.seconds).sum();
+            let flops: f64 = totals.iter().map(|p| p.flops()).sum();
+            println!(
+                "{} {algo}, {t} thread(s), {:?}: {:.2} ms an update, products {:.2} ms ({:.0}%, {:.2} GFLOP at {:.1} GFLOP/s), \
+                 the rest {:.2} ms",
+                task.name(),
+                gac::nn::kernel::effective_precision(),
+                per_update(seconds),
+                per_update(in_products),
+                100.0 * in_products / seconds,
+                flops / updates as f64 / 1e9,
+                flops / in_products / 1e9,
+                per_update(seconds - in_products)
+            );
+            println!("  path       m x n x k        accumulate  calls/update  ms/update  share  GFLOP/s");
+            for p in totals.iter().take(top) {
+                println!(
+                    "  {:<9} {:>5} x {:>4} x {:>4}  {:<10}  {:>12.1}  {:>9.3}  {:>4.1}%  {:>7.1}",
+                    format!("{:?}", p.path),
+                    p.m,
+                    p.n,
+                    p.k,
+                    p.accumulate,
+                    p.calls as f64 / updates as f64,
+                    per_update(p.seconds),
+                    100.0 * p.seconds / seconds,
+                    p.flops() / p.seconds / 1e9
+                );
+            }
+        }
+    }
+}
+
 fn main() {
     if let Ok(list) = std::env::var("GAC_BENCH_BACKENDS") {
         backends_interleaved(&list);
+        return;
+    }
+    if let Ok(list) = std::env::var("GAC_BENCH_PRODUCTS") {
+        products_traced(&list);
         return;
     }
     let mut c = Criterion::default().configure_from_args();

@@ -5,6 +5,7 @@
 use std::sync::atomic::{AtomicU8, AtomicUsize, Ordering};
 
 use super::policy::{thread_count_for, work};
+use super::trace::{timed, Path};
 use crate::activation::Activation;
 use crate::mat::{retype, same_type, MatMut, MatRef};
 use crate::scalar::Scalar;
@@ -116,6 +117,12 @@ thread_local! {
 #[cfg(target_arch = "x86_64")]
 pub(crate) fn short_k_bias(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, bias: &[f32], act: Activation) {
     let (m, n, k) = (c.rows, c.cols, a.cols);
+    timed(Path::ShortK, m, n, k, false, || short_k_bias_untimed(c, a, b, bias, act))
+}
+
+#[cfg(target_arch = "x86_64")]
+fn short_k_bias_untimed(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, bias: &[f32], act: Activation) {
+    let (m, n, k) = (c.rows, c.cols, a.cols);
     SHORT_K_B.with(|buf| {
         let mut bt = buf.borrow_mut();
         crate::ensure_len(&mut bt, k * n);
@@ -221,10 +228,11 @@ pub(super) fn uses_gemm(m: usize, n: usize, k: usize) -> bool {
 }
 
 pub(crate) fn matmul_f32_kernels(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
-    if uses_gemm(c.rows, c.cols, a.cols) {
-        matmul_gemm(c, a, b, accumulate)
+    let (m, n, k) = (c.rows, c.cols, a.cols);
+    if uses_gemm(m, n, k) {
+        timed(Path::Gemm, m, n, k, accumulate, || matmul_gemm(c, a, b, accumulate))
     } else {
-        matmul_faer(c, a, b, accumulate)
+        timed(Path::Faer, m, n, k, accumulate, || matmul_faer(c, a, b, accumulate))
     }
 }
 

@@ -31,7 +31,8 @@
 //! Layout: this file holds the entry points and picks each product's path; [`policy`] the
 //! settings, the size rules and the storage decision, `cpu` the f32/f64 kernels, [`amx`] the
 //! bf16 tile kernel, `tiles` the switch between it and its test-only emulation
-//! ([`with_emulated_amx`]), `fused` the scalar head. The f32 path of a generic entry point is chosen by type (`same_type`), so
+//! ([`with_emulated_amx`]), `fused` the scalar head, [`trace`] the time of each product by shape (a profiling aid, off by
+//! default). The f32 path of a generic entry point is chosen by type (`same_type`), so
 //! [`Scalar`] carries arithmetic only.
 
 pub mod amx;
@@ -39,6 +40,7 @@ mod cpu;
 mod fused;
 pub mod policy;
 mod tiles;
+pub mod trace;
 
 pub use crate::bf16::{bf16_to_f32, f32_to_bf16, round_to_bf16};
 pub use crate::mat::{MatMut, MatOperand, MatRef};
@@ -56,6 +58,7 @@ use cpu::{matmul_f32_kernels, matmul_f64};
 #[cfg(target_arch = "x86_64")]
 use cpu::{short_k_applies, short_k_bias};
 use policy::{amx_call_threads, bf16_ready};
+use trace::{timed, Path};
 
 /// `$on_f32` with the named bindings seen as their f32 types when `$t` is f32, else `$other`
 /// with them as they are: the one way a generic entry point reaches an f32-only path.
@@ -127,8 +130,9 @@ fn matmul_ab16_widened<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRe
 
 fn matmul_ab16_f32(c: MatMut<'_, f32>, a: MatRef<'_, u16>, b: MatRef<'_, u16>, accumulate: bool) {
     if bf16_ready() && (a.cs == 1 || a.rs == 1) && b.cs == 1 {
-        let threads = amx_call_threads(c.rows, c.cols, a.cols);
-        return tiles::matmul_ab16(c, a, b, accumulate, threads);
+        let (m, n, k) = (c.rows, c.cols, a.cols);
+        let threads = amx_call_threads(m, n, k);
+        return timed(Path::Bf16Tiles, m, n, k, accumulate, || tiles::matmul_ab16(c, a, b, accumulate, threads));
     }
     matmul_ab16_widened(c, a, b, accumulate)
 }
@@ -146,8 +150,9 @@ fn widen<T: Scalar>(a: MatRef<'_, u16>) -> Vec<T> {
 
 fn matmul_a16_f32(c: MatMut<'_, f32>, a: MatRef<'_, u16>, b: MatRef<'_, f32>, accumulate: bool) {
     if bf16_ready() && (a.cs == 1 || a.rs == 1) {
-        let threads = amx_call_threads(c.rows, c.cols, a.cols);
-        return tiles::matmul_a16(c, a, b, accumulate, threads);
+        let (m, n, k) = (c.rows, c.cols, a.cols);
+        let threads = amx_call_threads(m, n, k);
+        return timed(Path::Bf16Tiles, m, n, k, accumulate, || tiles::matmul_a16(c, a, b, accumulate, threads));
     }
     matmul_a16_widened(c, a, b, accumulate)
 }
@@ -231,8 +236,9 @@ fn run_amx_with(
     bias: Option<&[f32]>,
     a_sums: Option<&mut [f32]>,
 ) {
-    let threads = amx_call_threads(c.rows, c.cols, a.cols);
-    tiles::matmul(c, a, b, accumulate, bias, a_sums, threads)
+    let (m, n, k) = (c.rows, c.cols, a.cols);
+    let threads = amx_call_threads(m, n, k);
+    timed(Path::Bf16Tiles, m, n, k, accumulate, || tiles::matmul(c, a, b, accumulate, bias, a_sums, threads))
 }
 
 /// `c = a * b + bias`, the bias (one value per column of c) added to every row: the forward of a
@@ -440,7 +446,9 @@ fn matmul_bands_a16_f32(
 ) {
     let (m, n, k) = (a.rows, b.cols, a.cols);
     if n > 0 && k > 0 && bf16_ready() && (a.cs == 1 || a.rs == 1) {
-        return tiles::matmul_bands(a.into(), b, bias, f, amx_call_threads(m, n, k));
+        return timed(Path::Bf16Tiles, m, n, k, false, || {
+            tiles::matmul_bands(a.into(), b, bias, f, amx_call_threads(m, n, k))
+        });
     }
     matmul_bands_a16_widened(scratch, a, b, bias, row_work, f)
 }
@@ -482,7 +490,9 @@ fn matmul_bands_f32(
 ) {
     let (m, n, k) = (a.rows, b.cols, a.cols);
     if n > 0 && uses_bf16(m, n, k) {
-        return tiles::matmul_bands(a.into(), b, bias, f, amx_call_threads(m, n, k));
+        return timed(Path::Bf16Tiles, m, n, k, false, || {
+            tiles::matmul_bands(a.into(), b, bias, f, amx_call_threads(m, n, k))
+        });
     }
     matmul_bands_by_parts(scratch, a, b, bias, row_work, f)
 }
