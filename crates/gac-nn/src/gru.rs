@@ -16,11 +16,12 @@
 use rand::Rng;
 
 use crate::bf16::Operand;
-use crate::kernel::{matmul, matmul_bands, matmul_bias, matmul_tn_column_sums, store_bf16, MatMut, MatRef};
+use crate::kernel::{matmul, matmul_bands, matmul_bias, matmul_tn_column_sums, MatMut, MatRef};
 use crate::mat::MatOperand;
 use crate::par;
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
+use crate::stored::RowStore;
 use crate::{ensure_len, Mode};
 
 /// `nn.GRU(input_size, hidden_size)` with one layer; sequences are laid out `[steps, rows, features]`.
@@ -52,16 +53,14 @@ pub struct GruCache<T> {
     n: Vec<T>,
     ghn: Vec<T>,
     gh: Vec<T>,
-    dgi: Vec<T>,
-    dgh: Vec<T>,
+    /// The gates' d loss / d pre-activation of the input and hidden projections, `[steps, rows,
+    /// 3H]`. A grouped backward whose products all run on AMX ([`crate::kernel::bf16_operands`])
+    /// stores them as bf16 bits (the products read nothing else of them: half the memory
+    /// traffic), and takes b_hh's gradient from per-group sums of the f32 dgh rows (`dgh_sums`,
+    /// every step but a grouped h0's, whose rows go to `dgh0_groups`).
+    dgi: RowStore<T>,
+    dgh: RowStore<T>,
     dh: Vec<T>,
-    /// A grouped backward whose products all run on AMX ([`crate::kernel::bf16_operands`])
-    /// stores dgi and dgh as bf16 bits instead (the products read nothing else of them: half the
-    /// memory traffic), and takes b_hh's gradient from per-group sums of the f32 dgh rows
-    /// (`dgh_sums`, every step but a grouped h0's, whose rows go to `dgh0_groups`).
-    a16: bool,
-    dgi16: Vec<u16>,
-    dgh16: Vec<u16>,
     dgh_sums: Vec<T>,
     /// A grouped run ([`Gru::forward_projected_shared_with`]): each row's group, how many groups
     /// (one more than the largest), the initial states per group (when given), and the
@@ -105,30 +104,19 @@ impl<T: Scalar> GruCache<T> {
     /// that backward stored it so (a grouped run whose products run in bf16; the sum of its rows
     /// is then that of [`GruCache::shared_grad`]'s, and the operand carries no sums of its own).
     pub fn projection_grad(&self) -> Operand<'_, T> {
-        let len = self.steps * self.rows * 3 * self.hidden;
-        if self.a16 {
-            Operand::Bf16 { bits: &self.dgi16[..len], block_sums: &[] }
-        } else {
-            Operand::Values(&self.dgi[..len])
-        }
+        self.dgi.operand()
     }
 
     /// [`GruCache::projection_grad`] of a run that stores it as values (every ungrouped one).
     fn projection_grad_values(&self) -> &[T] {
-        assert!(!self.a16, "GRU: this backward stored d loss / d gi as bf16 bits");
-        &self.dgi[..self.steps * self.rows * 3 * self.hidden]
+        self.dgi.values()
     }
 
     /// `dh += dgh_t W_hh` for step `t` of the backward, from dgh's bf16 bits where it stored them.
     fn add_dgh_w_hh(&mut self, t: usize, w_hh: MatRef<'_, T>) {
         let (rows, hd) = (self.rows, self.hidden);
-        let rg = t * rows * 3 * hd..(t + 1) * rows * 3 * hd;
         let dh = MatMut::row_major(&mut self.dh[..rows * hd], rows, hd);
-        if self.a16 {
-            matmul(dh, MatRef::row_major(&self.dgh16[rg], rows, 3 * hd), w_hh, true);
-        } else {
-            matmul(dh, MatRef::row_major(&self.dgh[rg], rows, 3 * hd), w_hh, true);
-        }
+        matmul(dh, self.dgh.mat(t * rows..(t + 1) * rows), w_hh, true);
     }
 
     /// The number of groups of the last grouped run: one more than its largest row group.
@@ -347,7 +335,7 @@ impl<T: Scalar> Gru<T> {
                 let prev = Prev::Groups { gh, h, group: Group::Of(&c.row_state[..rows]) };
                 match first {
                     // (The backward's dgi buffer is the fallback's scratch.)
-                    Some(p) => p.product_bands(&mut c.dgi, 12 * hd, &|range, gi| {
+                    Some(p) => p.product_bands(c.dgi.scratch_buffer(), 12 * hd, &|range, gi| {
                         let row0 = range.start;
                         gates(range, (gi, row0), prev)
                     }),
@@ -489,7 +477,7 @@ impl<T: Scalar> Gru<T> {
         self.backward_projected_with(&mut cache, dout, dh0);
         let len = cache.steps * cache.rows;
         let (i, g) = (self.input_size, 3 * self.hidden);
-        let dgi = &cache.dgi[..len * g];
+        let dgi = cache.dgi.values();
         let x = &cache.input[..len * i];
         matmul_tn_column_sums(
             MatMut::row_major(&mut self.weight_ih.grad, g, i),
@@ -552,14 +540,8 @@ impl<T: Scalar> Gru<T> {
         // products with W_hh then take one row per group.
         let h0_groups = grouped && !c.h0_zero;
         let a16 = grouped && crate::kernel::bf16_operands::<T>(&self.gate_grad_readers(steps, rows));
-        c.a16 = a16;
-        if a16 {
-            ensure_len(&mut c.dgi16, steps * rows * g);
-            ensure_len(&mut c.dgh16, steps * rows * g);
-        } else {
-            ensure_len(&mut c.dgi, steps * rows * g);
-            ensure_len(&mut c.dgh, steps * rows * g);
-        }
+        c.dgi.prepare_as(steps * rows, g, a16, 0);
+        c.dgh.prepare_as(steps * rows, g, a16, 0);
         ensure_len(&mut c.dh, bh);
         let group_sums = [(&mut c.dshared, gq * g), (&mut c.dgh0_groups, gq * g), (&mut c.dh0_groups, gq * hd)];
         for (buf, len) in group_sums.into_iter().chain(a16.then_some((&mut c.dgh_sums, gq * g))) {
@@ -576,19 +558,12 @@ impl<T: Scalar> Gru<T> {
             let first_grouped = t == 0 && h0_groups;
             let h_prev = if first_grouped { &c.h0_groups[..gq * hd] } else { &c.h[t * bh..(t + 1) * bh] };
             let dout_t = &dout[t * bh..(t + 1) * bh];
-            let (o, go) = (t * bh, t * rows * g);
+            let o = t * bh;
             let gates = [&c.r[o..o + bh], &c.z[o..o + bh], &c.n[o..o + bh], &c.ghn[o..o + bh]];
-            let dgi = par::DisjointRows::new(if a16 { &mut [][..] } else { &mut c.dgi[go..go + rows * g] }, g);
-            // The first grouped step's dgh rows go to their group's sum, not to c.dgh.
-            let dgh = par::DisjointRows::new(
-                if first_grouped || a16 { &mut [][..] } else { &mut c.dgh[go..go + rows * g] },
-                g,
-            );
-            let dgi16 = par::DisjointRows::new(if a16 { &mut c.dgi16[go..go + rows * g] } else { &mut [][..] }, g);
-            let dgh16 = par::DisjointRows::new(
-                if a16 && !first_grouped { &mut c.dgh16[go..go + rows * g] } else { &mut [][..] },
-                g,
-            );
+            // Row b of this step is row t * rows + b of dgi and dgh. The first grouped step's dgh
+            // rows go to their group's sum, not to c.dgh.
+            let (dgi, dgh) = (c.dgi.writer(), c.dgh.writer());
+            let o_rows = t * rows;
             let dh = par::DisjointRows::new(&mut c.dh[..bh], hd);
             let sums = [&mut c.dshared, &mut c.dgh0_groups].map(|v| par::DisjointRows::new(&mut v[..], g));
             let dgh_sums = par::DisjointRows::new(&mut c.dgh_sums[..if a16 { gq * g } else { 0 }], g);
@@ -613,8 +588,9 @@ impl<T: Scalar> Gru<T> {
                     (true, false) => row_state[range.start]..row_state[range.end - 1] + 1,
                 };
                 if !grouped {
-                    // SAFETY: as above.
-                    let (dgi, dgh) = unsafe { (dgi.rows(range.clone()), dgh.rows(range.clone())) };
+                    // SAFETY: as above (an ungrouped backward stores values).
+                    let rs = o_rows + range.start..o_rows + range.end;
+                    let (dgi, dgh) = unsafe { (dgi.value_rows(rs.clone()), dgh.value_rows(rs)) };
                     let h_prev = &h_prev[range.start * hd..range.end * hd];
                     return gate_grad_rows(hd, carry, [r, z, n, ghn], h_prev, dout, dgi, dgh, dh);
                 }
@@ -626,8 +602,8 @@ impl<T: Scalar> Gru<T> {
                 let dh0 = unsafe { dh_sums.rows(groups.clone()) };
                 // The f32 rows where they are not stored: the first grouped step's dgh, and with
                 // bf16 storage dgi and dgh (each row rounded into its bf16 row once computed).
-                let mut dgh_row = if first_grouped || a16 { vec![T::zero(); g] } else { Vec::new() };
-                let mut dgi_row = if a16 { vec![T::zero(); g] } else { Vec::new() };
+                let mut dgh_row = if first_grouped { vec![T::zero(); g] } else { dgh.scratch() };
+                let mut dgi_row = dgi.scratch();
                 for (i, b) in range.clone().enumerate() {
                     let s = row_state[b] - groups.start;
                     let ri = i * hd..(i + 1) * hd;
@@ -637,9 +613,10 @@ impl<T: Scalar> Gru<T> {
                         &h_prev[b * hd..(b + 1) * hd]
                     };
                     // SAFETY: as above.
-                    let dgh_b = if first_grouped || a16 { &mut dgh_row[..] } else { unsafe { dgh.rows(b..b + 1) } };
+                    let dgh_b =
+                        if first_grouped { &mut dgh_row[..] } else { unsafe { dgh.row(o_rows + b, &mut dgh_row) } };
                     // SAFETY: as above.
-                    let dgi_b = if a16 { &mut dgi_row[..] } else { unsafe { dgi.rows(b..b + 1) } };
+                    let dgi_b = unsafe { dgi.row(o_rows + b, &mut dgi_row) };
                     let gates = [&r[ri.clone()], &z[ri.clone()], &n[ri.clone()], &ghn[ri.clone()]];
                     let dh_b = &mut dh[ri.clone()];
                     gate_grad_rows(hd, carry, gates, hp, &dout[ri], dgi_b, dgh_b, dh_b);
@@ -648,14 +625,14 @@ impl<T: Scalar> Gru<T> {
                         add_into(&mut dgh0[s * g..(s + 1) * g], dgh_b);
                         add_into(&mut dh0[s * hd..(s + 1) * hd], dh_b);
                     }
-                    if a16 {
+                    if a16 && !first_grouped {
+                        add_into(&mut dgh_sums[s * g..(s + 1) * g], dgh_b);
+                    }
+                    // SAFETY: as above.
+                    unsafe { dgi.commit(o_rows + b, dgi_b) };
+                    if !first_grouped {
                         // SAFETY: as above.
-                        store_bf16(dgi_b, unsafe { dgi16.rows(b..b + 1) });
-                        if !first_grouped {
-                            // SAFETY: as above.
-                            store_bf16(dgh_b, unsafe { dgh16.rows(b..b + 1) });
-                            add_into(&mut dgh_sums[s * g..(s + 1) * g], dgh_b);
-                        }
+                        unsafe { dgh.commit(o_rows + b, dgh_b) };
                     }
                 }
             };
@@ -692,7 +669,7 @@ impl<T: Scalar> Gru<T> {
         // a grouped h0 block adds its per-group sums, first.
         let first = if c.h0_zero || h0_groups { 1 } else { 0 };
         if steps > 0 && c.h0_zero && !a16 {
-            par::add_column_sums(&mut self.bias_hh.grad, &c.dgh[..rows * g]);
+            par::add_column_sums(&mut self.bias_hh.grad, &c.dgh.values()[..rows * g]);
         }
         if steps > 0 && h0_groups {
             matmul_tn_column_sums(
@@ -709,7 +686,7 @@ impl<T: Scalar> Gru<T> {
             let n_rows = (steps - first) * rows;
             matmul(
                 MatMut::row_major(&mut self.weight_hh.grad, g, hd),
-                MatRef::row_major(&c.dgh16[first * rows * g..steps * rows * g], n_rows, g).t(),
+                c.dgh.mat(first * rows..steps * rows).t(),
                 MatRef::row_major(&c.h[first * bh..steps * bh], n_rows, hd),
                 true,
             );
@@ -721,7 +698,7 @@ impl<T: Scalar> Gru<T> {
             let n_rows = (steps - first) * rows;
             matmul_tn_column_sums(
                 MatMut::row_major(&mut self.weight_hh.grad, g, hd),
-                &c.dgh[first * rows * g..steps * rows * g],
+                &c.dgh.values()[first * rows * g..steps * rows * g],
                 n_rows,
                 MatRef::row_major(&c.h[first * bh..steps * bh], n_rows, hd),
                 true,

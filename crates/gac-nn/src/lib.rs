@@ -25,6 +25,7 @@ pub mod mlp;
 pub mod par;
 pub mod param;
 pub mod scalar;
+pub mod stored;
 
 pub use activation::{Activation, ActivationLayer};
 pub use adam::{clip_grad_norm, clip_grad_norm_joint, hard_copy, polyak_update, Adam, AdamConfig};
@@ -36,6 +37,7 @@ pub use mat::{MatMut, MatRef};
 pub use mlp::{Mlp, MlpScratch};
 pub use param::{Module, Param};
 pub use scalar::Scalar;
+pub use stored::{RowStore, RowWriter};
 
 /// Whether a forward pass keeps what the backward pass needs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -175,6 +175,13 @@ impl<T> MatOperand<'_, T> {
             MatOperand::Bf16(m) => MatOperand::Bf16(m.rows_range(start, len)),
         }
     }
+    /// The transpose, as [`MatRef::t`].
+    pub fn t(self) -> Self {
+        match self {
+            MatOperand::Values(m) => MatOperand::Values(m.t()),
+            MatOperand::Bf16(m) => MatOperand::Bf16(m.t()),
+        }
+    }
     pub fn rows(&self) -> usize {
         match self {
             MatOperand::Values(m) => m.rows,

@@ -10,6 +10,7 @@ use crate::par;
 use crate::par::DisjointRows;
 use crate::param::{prefixed, Module, Param};
 use crate::scalar::Scalar;
+use crate::stored::RowStore;
 use crate::{ensure_len, Mode};
 
 /// Rows per partial column sum of [`Mlp::scalar_head_grad_bf16`].
@@ -31,12 +32,11 @@ pub struct Mlp<T> {
     grad_a: Vec<T>,
     grad_b: Vec<T>,
     /// With bf16 operands (`backward_with_input_bands` on AMX): the first layer's d loss / d
-    /// pre-activation as bf16 bits, and its column sums per [`SUM_ROWS`] rows in f32.
-    grad16: Vec<u16>,
-    grad_sums: Vec<T>,
+    /// pre-activation as bf16 bits, with its column sums per [`SUM_ROWS`] rows in f32.
+    grad_hidden: RowStore<T>,
     /// With them, the scalar output layer's gradients summed per [`SUM_ROWS`] rows.
     out_sums: Vec<T>,
-    /// Whether the last backward stored `grad16` (else its f32 rows).
+    /// Whether the last backward stored `grad_hidden` (else the hidden gradient's f32 rows).
     grad_in_bf16: bool,
     rows: usize,
     cached: bool,
@@ -68,8 +68,7 @@ impl<T: Scalar> Mlp<T> {
             acts,
             grad_a: Vec::new(),
             grad_b: Vec::new(),
-            grad16: Vec::new(),
-            grad_sums: Vec::new(),
+            grad_hidden: RowStore::new(),
             out_sums: Vec::new(),
             grad_in_bf16: false,
             rows: 0,
@@ -207,8 +206,8 @@ impl<T: Scalar> Mlp<T> {
     }
 
     /// The scalar head's backward pass (`grad_a` holds d loss / d y) through its last layer and
-    /// the hidden activation, written as bf16 bits to `grad16`, with the f32 column sums of
-    /// each [`SUM_ROWS`] rows in `grad_sums` (the parts own whole blocks of rows, so the sums
+    /// the hidden activation, written as bf16 bits to `grad_hidden` with the f32 column sums of
+    /// each [`SUM_ROWS`] rows (the parts own whole blocks of rows, so the sums
     /// do not depend on the thread count). The last layer's own gradients as in the f32 pass.
     ///
     /// The last layer's weight gradient (`sum_r g[r] y[r]`, g its d loss / d pre-activation, y
@@ -217,40 +216,33 @@ impl<T: Scalar> Mlp<T> {
     fn scalar_head_grad_bf16(&mut self, rows: usize) {
         let (last, i) = (1, self.layers[1].in_features);
         let blocks = rows.div_ceil(SUM_ROWS);
-        ensure_len(&mut self.grad16, rows * i);
-        ensure_len(&mut self.grad_sums, blocks * i);
+        self.grad_hidden.prepare_as(rows, i, true, SUM_ROWS);
         // Per block: the last layer's weight gradient (i values) and its bias gradient (1).
         ensure_len(&mut self.out_sums, blocks * (i + 1));
         self.activation(last).backward_in_place(&self.acts[last][..rows], &mut self.grad_a[..rows]);
         let (w, y, g) = (&self.layers[last].weight.value[..i], &self.acts[0][..rows * i], &self.grad_a[..rows]);
         let act = self.activation(0);
-        let out = DisjointRows::new(&mut self.grad16[..rows * i], i);
-        let sums = DisjointRows::new(&mut self.grad_sums[..blocks * i], i);
+        let out = self.grad_hidden.writer();
         let out_sums = DisjointRows::new(&mut self.out_sums[..blocks * (i + 1)], i + 1);
         let parts = par::parts(blocks, SUM_ROWS * i);
         par::run((0..parts).map(|p| par::part_rows(blocks, parts, p)), |bs| {
             let rs = bs.start * SUM_ROWS..(bs.end * SUM_ROWS).min(rows);
             // SAFETY: the parts' blocks, and so their rows, are disjoint.
-            let (out, sums, out_sums) =
-                unsafe { (out.rows(rs.clone()), sums.rows(bs.clone()), out_sums.rows(bs.clone())) };
-            sums.fill(T::zero());
+            let out_sums = unsafe { out_sums.rows(bs.clone()) };
             out_sums.fill(T::zero());
-            let mut row = vec![T::zero(); i];
             with_elementwise!(act, a => {
-                for (r, out) in rs.clone().zip(out.chunks_exact_mut(i)) {
-                    let (y, s) = (&y[r * i..(r + 1) * i], g[r]);
-                    let block = r / SUM_ROWS - bs.start;
-                    let sum = &mut sums[block * i..][..i];
-                    let (w_sum, b_sum) = out_sums[block * (i + 1)..][..i + 1].split_at_mut(i);
-                    for ((((o, &y), &w), acc), w_acc) in
-                        row.iter_mut().zip(y).zip(w).zip(sum.iter_mut()).zip(w_sum.iter_mut())
-                    {
-                        *o = a.grad_of(y, s * w);
-                        *acc += *o;
-                        *w_acc = crate::math::mul_add(s, y, *w_acc);
-                    }
-                    b_sum[0] += s;
-                    crate::kernel::store_bf16(&row, out);
+                // SAFETY: as above; whole blocks of rows.
+                unsafe {
+                    out.write(rs, |r, row| {
+                        let (y, s) = (&y[r * i..(r + 1) * i], g[r]);
+                        let block = r / SUM_ROWS - bs.start;
+                        let (w_sum, b_sum) = out_sums[block * (i + 1)..][..i + 1].split_at_mut(i);
+                        for (((o, &y), &w), w_acc) in row.iter_mut().zip(y).zip(w).zip(w_sum.iter_mut()) {
+                            *o = a.grad_of(y, s * w);
+                            *w_acc = crate::math::mul_add(s, y, *w_acc);
+                        }
+                        b_sum[0] += s;
+                    })
                 }
             })
         });
@@ -292,13 +284,10 @@ impl<T: Scalar> Mlp<T> {
         // head): its d loss / d pre-activation feeds only its two products, so with both on
         // AMX it is stored in bf16 (half the memory traffic of the f32 rows, which are not kept).
         if let (true, 1, Some(f)) = (fused, plain, dx_bands) {
-            let i = self.layers[0].out_features;
             if crate::kernel::bf16_operands::<T>(&self.layers[0].output_grad_readers(rows)) {
                 self.scalar_head_grad_bf16(rows);
                 self.grad_in_bf16 = true;
-                let (grad16, sums) = (&self.grad16[..rows * i], &self.grad_sums[..rows.div_ceil(SUM_ROWS) * i]);
-                let dy = Operand::Bf16 { bits: grad16, block_sums: sums };
-                self.layers[0].backward_from_bands(x, dy, rows, &mut self.grad_b, f);
+                self.layers[0].backward_from_bands(x, self.grad_hidden.operand(), rows, &mut self.grad_b, f);
                 return;
             }
         }

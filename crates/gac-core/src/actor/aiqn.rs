@@ -3,11 +3,11 @@
 
 use gac_nn::bf16::Operand;
 use gac_nn::kernel::{
-    bf16_operands, bf16_to_f32, matmul, matmul_bands, matmul_bias, matmul_tn_column_sums, store_bf16, MatMut, MatRef,
+    bf16_operands, bf16_to_f32, matmul, matmul_bands, matmul_bias, matmul_tn_column_sums, MatMut, MatRef,
 };
 use gac_nn::par::{self, add_column_sums};
 use gac_nn::param::{Module, Param};
-use gac_nn::{Activation, CosineEmbedding, Gru, GruCache, Linear, Mlp, Mode, Projection, Scalar};
+use gac_nn::{Activation, CosineEmbedding, Gru, GruCache, Linear, Mlp, Mode, Projection, RowStore, Scalar};
 use rand::Rng;
 
 pub use crate::config::PrevActionEmbedding;
@@ -96,36 +96,31 @@ struct AiqnTrain<T> {
     gru_rest: GruCache<T>,
     prev: Vec<T>,
     cos_prev: Vec<T>,
-    p: Vec<T>,
+    /// The previous-action embedding's output, read by the GRU's input products, W_prev's
+    /// gradient and, for its sign, its activation's backward: bf16 bits where those all run on
+    /// AMX.
+    p: RowStore<T>,
     tau_sm: Vec<T>,
     cos_tau: Vec<T>,
     t: Vec<T>,
-    u: Vec<T>,
-    /// u as bf16 bits, where the head's products (its forward and its weight gradient), u's
-    /// only readers, run on AMX (`u16_on`); `u` is then not written.
-    u16: Vec<u16>,
-    u16_on: bool,
-    /// Likewise p, the previous-action embedding (read by the GRU's input products, W_prev's
-    /// gradient, and for its sign by its activation's backward); `p` is then not written.
-    p16: Vec<u16>,
-    p16_on: bool,
+    /// u = g * t, the head's input: bf16 bits where the head's products (its forward and its
+    /// weight gradient), u's only readers, run on AMX.
+    u: RowStore<T>,
     pred: Vec<T>,
     // backward scratch
     da: Vec<T>,
     dg: Vec<T>,
-    dt: Vec<T>,
-    /// With bf16 operands: d loss / d t as bf16 bits (only the tau embedding's weight gradient
-    /// reads it) and its f32 column sums per 32 rows (the head's bands are whole 32-row blocks).
-    dt16: Vec<u16>,
-    dt_sums: Vec<T>,
-    /// Likewise d loss / d p (the previous-action embedding), through its activation.
-    dp16: Vec<u16>,
-    dp_sums: Vec<T>,
+    /// d loss / d t: bf16 bits, with their column sums per [`BLOCK_SUM_ROWS`] rows (the head's
+    /// bands are whole blocks), where the tau embedding's weight gradient, its one reader, runs on
+    /// AMX. Its values' buffer is the tau embedding's band scratch in the forward.
+    dt: RowStore<T>,
+    /// Likewise d loss / d p, through the embedding's activation; the previous-action
+    /// embedding's band scratch in the forward.
+    dp: RowStore<T>,
     dh0: Vec<T>,
     dh1: Vec<T>,
     dstate_proj: Vec<T>,
     ds: Vec<T>,
-    dp: Vec<T>,
     dgi0_sum: Vec<T>,
     dp0: Vec<T>,
 }
@@ -409,41 +404,21 @@ impl<T: Scalar> AiqnActor<T> {
             if later > 0 {
                 readers.push((later, g, h));
             }
-            tr.p16_on = bf16_operands::<T>(&readers);
-            let p16_on = tr.p16_on;
-            let p = par::DisjointRows::new(if p16_on { &mut [][..] } else { buf(&mut tr.p, n * h) }, h);
-            let p16 = par::DisjointRows::new(if p16_on { buf(&mut tr.p16, n * h) } else { &mut [][..] }, h);
-            // (`tr.dp`, the backward's buffer of the same shape, is the fallback's scratch.)
-            self.prev_emb.forward_bands(cos_prev, n, &mut tr.dp, &|range, band| {
-                if p16_on {
-                    // SAFETY: every band or part comes with rows of its own.
-                    let p16 = unsafe { p16.rows(range) };
-                    let mut row = vec![T::zero(); h];
-                    for (band, p16) in band.chunks_exact(h).zip(p16.chunks_exact_mut(h)) {
-                        LEAKY.apply_into(band, &mut row);
-                        store_bf16(&row, p16);
-                    }
-                } else {
-                    // SAFETY: as above.
-                    LEAKY.apply_into(band, unsafe { p.rows(range) })
-                }
+            tr.p.prepare(n, h, &readers);
+            let p = tr.p.writer();
+            // (`tr.dp`'s buffer, the backward's of the same shape, is the fallback's scratch.)
+            self.prev_emb.forward_bands(cos_prev, n, tr.dp.scratch_buffer(), &|range, band| {
+                let start = range.start;
+                // SAFETY: every band or part comes with rows of its own.
+                unsafe { p.write(range, |i, row| LEAKY.apply_into(&band[(i - start) * h..][..h], row)) }
             });
             // gi = p W_prev^T here; the state's projection is added in the gates. The first of
             // these steps (h per state) takes its product band by band into the gates.
             let gi = tr.gru_rest.projection_mut(rest, rows, h);
             if later > 0 {
-                let gi = MatMut::row_major(&mut gi[rows * g..], later, g);
-                if p16_on {
-                    matmul(gi, MatRef::row_major(&tr.p16[rows * h..n * h], later, h), self.w_prev().t(), false);
-                } else {
-                    matmul(gi, MatRef::row_major(&tr.p[rows * h..n * h], later, h), self.w_prev().t(), false);
-                }
+                matmul(MatMut::row_major(&mut gi[rows * g..], later, g), tr.p.mat(rows..n), self.w_prev().t(), false);
             }
-            let first = if p16_on {
-                Projection::Product(MatRef::row_major(&tr.p16[..rows * h], rows, h).into(), self.w_prev().t())
-            } else {
-                Projection::Product(MatRef::row_major(&tr.p[..rows * h], rows, h).into(), self.w_prev().t())
-            };
+            let first = Projection::Product(tr.p.mat(0..rows), self.w_prev().t());
             self.gru.forward_projected_shared_with(
                 &mut tr.gru_rest,
                 rest,
@@ -463,44 +438,28 @@ impl<T: Scalar> AiqnActor<T> {
         // The tau embedding t (kept for the backward) and u = g * t, from each band of t while
         // it is in cache; u in bf16 where only bf16 products read it.
         let m = dims * rows;
-        tr.u16_on = bf16_operands::<T>(&self.head.input_readers(m));
-        let u16_on = tr.u16_on;
+        tr.u.prepare(m, h, &self.head.input_readers(m));
         let t = par::DisjointRows::new(buf(&mut tr.t, m * h), h);
-        let u = par::DisjointRows::new(if u16_on { &mut [][..] } else { buf(&mut tr.u, m * h) }, h);
-        let u16 = par::DisjointRows::new(if u16_on { buf(&mut tr.u16, m * h) } else { &mut [][..] }, h);
+        let u = tr.u.writer();
         let hidden = HiddenRows::new(tr.gru_first.outputs(), &tr.row_state, &tr.gru_rest, h, rest);
-        // (`tr.dt`, the backward's buffer of the same shape, is the fallback's scratch.)
-        self.tau_emb.forward_bands(cos_tau, m, &mut tr.dt, &|range, band| {
+        // (`tr.dt`'s buffer, the backward's of the same shape, is the fallback's scratch.)
+        self.tau_emb.forward_bands(cos_tau, m, tr.dt.scratch_buffer(), &|range, band| {
             // SAFETY: every band or part comes with rows of its own.
             let t = unsafe { t.rows(range.clone()) };
             t.copy_from_slice(band);
-            if u16_on {
-                // SAFETY: as above.
-                let u16 = unsafe { u16.rows(range.clone()) };
-                let mut row = vec![T::zero(); h];
-                for (i, (u16, t)) in range.zip(u16.chunks_exact_mut(h).zip(t.chunks_exact(h))) {
-                    for ((u, &gv), &tv) in row.iter_mut().zip(hidden.row(i)).zip(t) {
+            let start = range.start;
+            // SAFETY: as above.
+            unsafe {
+                u.write(range, |i, u| {
+                    for ((u, &gv), &tv) in u.iter_mut().zip(hidden.row(i)).zip(&t[(i - start) * h..][..h]) {
                         *u = gv * tv;
                     }
-                    store_bf16(&row, u16);
-                }
-            } else {
-                // SAFETY: as above.
-                let u = unsafe { u.rows(range.clone()) };
-                for (i, (u, t)) in range.zip(u.chunks_exact_mut(h).zip(t.chunks_exact(h))) {
-                    for ((u, &gv), &tv) in u.iter_mut().zip(hidden.row(i)).zip(t) {
-                        *u = gv * tv;
-                    }
-                }
+                })
             }
         });
         // The head caches its own activations (it is the one sub-network run in Train mode);
-        // its input u stays here, in `tr.u` (or `tr.u16`), for the backward.
-        let a = if u16_on {
-            self.head.forward_train_borrowed(&tr.u16[..m * h], m)
-        } else {
-            self.head.forward_train_borrowed(&tr.u[..m * h], m)
-        };
+        // its input u stays here, in `tr.u`, for the backward.
+        let a = self.head.forward_train_borrowed(tr.u.operand(), m);
         let pred = buf(&mut tr.pred, rows * dims);
         from_step_major(a, rows, dims, pred);
     }
@@ -537,63 +496,32 @@ impl<T: Scalar> AiqnActor<T> {
         // u = g * t: d loss / d u comes from the head band by band, each band turned into dg
         // and dt while it is in cache (du itself is never stored).
         // dt in bf16 when the tau embedding's weight gradient, its one reader, runs on AMX.
-        let dt16_on = bf16_operands::<T>(&self.tau_emb.weight_grad_readers(m));
+        tr.dt.prepare_summed(m, h, &self.tau_emb.weight_grad_readers(m), BLOCK_SUM_ROWS);
         let dg = par::DisjointRows::new(buf(&mut tr.dg, m * h), h);
-        let dt = par::DisjointRows::new(if dt16_on { &mut [][..] } else { buf(&mut tr.dt, m * h) }, h);
-        let dt16 = par::DisjointRows::new(if dt16_on { buf(&mut tr.dt16, m * h) } else { &mut [][..] }, h);
-        let sum_len = if dt16_on { m.div_ceil(BLOCK_SUM_ROWS) * h } else { 0 };
-        let dt_sums = par::DisjointRows::new(buf(&mut tr.dt_sums, sum_len), h);
+        let dt = tr.dt.writer();
         let t = &tr.t[..m * h];
         let hidden = HiddenRows::new(tr.gru_first.outputs(), &tr.row_state, &tr.gru_rest, h, dims - 1);
         let du_bands = |range: std::ops::Range<usize>, du: &[T]| {
-            // SAFETY: every band or part comes with rows of its own.
+            // SAFETY: every band or part comes with rows of its own (and whole blocks of them).
             let dg = unsafe { dg.rows(range.clone()) };
-            if !dt16_on {
-                // SAFETY: as above.
-                let dt = unsafe { dt.rows(range.clone()) };
-                let rows = dg.chunks_exact_mut(h).zip(dt.chunks_exact_mut(h)).zip(du.chunks_exact(h));
-                for (i, ((dg, dt), du)) in range.zip(rows) {
+            let start = range.start;
+            // SAFETY: as above.
+            unsafe {
+                dt.write(range, |i, dt| {
+                    let (dg, du) = (&mut dg[(i - start) * h..][..h], &du[(i - start) * h..][..h]);
                     for (((dg, dt), &du), (&t, &gv)) in
                         dg.iter_mut().zip(dt.iter_mut()).zip(du).zip(t[i * h..(i + 1) * h].iter().zip(hidden.row(i)))
                     {
                         *dg = du * t;
                         *dt = du * gv;
                     }
-                }
-                return;
-            }
-            let blocks = block_range(&range, m);
-            // SAFETY: as above; the band's blocks are its own (checked just above).
-            let (dt16, sums) = unsafe { (dt16.rows(range.clone()), dt_sums.rows(blocks.clone())) };
-            sums.fill(T::zero());
-            let mut row = vec![T::zero(); h];
-            let rows = dg.chunks_exact_mut(h).zip(dt16.chunks_exact_mut(h)).zip(du.chunks_exact(h));
-            for (i, ((dg, dt16), du)) in range.zip(rows) {
-                let sum = &mut sums[(i / BLOCK_SUM_ROWS - blocks.start) * h..][..h];
-                for ((((dg, dt), &du), (&t, &gv)), acc) in dg
-                    .iter_mut()
-                    .zip(row.iter_mut())
-                    .zip(du)
-                    .zip(t[i * h..(i + 1) * h].iter().zip(hidden.row(i)))
-                    .zip(sum.iter_mut())
-                {
-                    *dg = du * t;
-                    *dt = du * gv;
-                    *acc += *dt;
-                }
-                store_bf16(&row, dt16);
+                })
             }
         };
-        if tr.u16_on {
-            self.head.backward_with_input_bands(&tr.u16[..m * h], da, &du_bands);
-        } else {
-            self.head.backward_with_input_bands(&tr.u[..m * h], da, &du_bands);
-        }
-        if dt16_on {
-            let (dt16, sums) = (&tr.dt16[..m * h], &tr.dt_sums[..sum_len]);
-            self.tau_emb.backward_weights(&tr.cos_tau[..m * nc], Operand::Bf16 { bits: dt16, block_sums: sums }, m);
-        } else {
-            self.tau_emb.backward_from(&tr.cos_tau[..m * nc], &tr.dt[..m * h], m, None, false);
+        self.head.backward_with_input_bands(tr.u.operand(), da, &du_bands);
+        match tr.dt.operand() {
+            dt @ Operand::Bf16 { .. } => self.tau_emb.backward_weights(&tr.cos_tau[..m * nc], dt, m),
+            Operand::Values(dt) => self.tau_emb.backward_from(&tr.cos_tau[..m * nc], dt, m, None, false),
         }
     }
 
@@ -633,75 +561,59 @@ impl<T: Scalar> AiqnActor<T> {
         let w_prev_grad = MatMut::strided(&mut self.gru.weight_ih.grad[h..], g, h, 2 * h, 1);
         let n = rest * rows;
         let dgi_in_bf16 = matches!(tr.gru_rest.projection_grad(), Operand::Bf16 { .. });
+        // dp in bf16 (with its column sums per block) where dgi is and the embedding's weight
+        // gradient, dp's one reader, runs on AMX.
         let dp16_on = dgi_in_bf16 && bf16_operands::<T>(&self.prev_emb.weight_grad_readers(n));
-        if tr.p16_on && !dp16_on {
-            // A path that reads p as values: widened from its bf16 bits.
-            let p = buf(&mut tr.p, n * h);
-            for (v, &b) in p.iter_mut().zip(&tr.p16[..n * h]) {
-                *v = T::of(bf16_to_f32(b) as f64);
-            }
-        }
-        let p = || MatRef::row_major(&tr.p[..n * h], n, h);
+        tr.dp.prepare_as(n, h, dp16_on, BLOCK_SUM_ROWS);
         let w_prev = MatRef::row_major(&self.gru.weight_ih.value, g, 2 * h).cols_range(h, h);
         let cos_prev = &tr.cos_prev[..n * nc];
         if let Operand::Bf16 { bits: dgi, .. } = tr.gru_rest.projection_grad() {
             // dgi in bf16 (only bf16 products read it); its column sums, b_ih's share, are
             // those of the shared projection's gradient, summed per state from f32 rows.
             let dgi = MatRef::row_major(dgi, n, g);
-            if tr.p16_on {
-                matmul(w_prev_grad, dgi.t(), MatRef::row_major(&tr.p16[..n * h], n, h), true);
-            } else {
-                matmul(w_prev_grad, dgi.t(), p(), true);
-            }
+            matmul(w_prev_grad, dgi.t(), tr.p.mat(0..n), true);
             add_column_sums(&mut self.gru.bias_ih.grad, tr.gru_rest.shared_grad());
             if dp16_on {
-                // dp band by band, through the activation's backward into bf16 with its
-                // column sums per block: only the embedding's weight gradient reads it.
-                let dp16 = par::DisjointRows::new(buf(&mut tr.dp16, n * h), h);
-                let sums = par::DisjointRows::new(buf(&mut tr.dp_sums, n.div_ceil(BLOCK_SUM_ROWS) * h), h);
-                // p's values, or for its sign (all that LeakyReLU's backward reads) its bits.
-                let (pv, pv16) = if tr.p16_on { (&[][..], &tr.p16[..n * h]) } else { (&tr.p[..n * h], &[][..]) };
-                let p16_on = tr.p16_on;
-                matmul_bands(&mut tr.dp, dgi, w_prev, None, 4 * h, &|range, band| {
-                    let blocks = block_range(&range, n);
-                    // SAFETY: every band comes with rows of its own, and so (checked by
-                    // block_range) with blocks of its own.
-                    let (dp16, sums) = unsafe { (dp16.rows(range.clone()), sums.rows(blocks.clone())) };
-                    sums.fill(T::zero());
-                    let mut row = vec![T::zero(); h];
-                    for ((i, dp16), band) in range.zip(dp16.chunks_exact_mut(h)).zip(band.chunks_exact(h)) {
-                        let sum = &mut sums[(i / BLOCK_SUM_ROWS - blocks.start) * h..][..h];
-                        if p16_on {
-                            let ys = &pv16[i * h..(i + 1) * h];
-                            for (((d, &y), &g), acc) in row.iter_mut().zip(ys).zip(band).zip(sum) {
-                                *d = LEAKY.grad_of(T::of(bf16_to_f32(y) as f64), g);
-                                *acc += *d;
+                // dp band by band, through the activation's backward: p's values, or for its
+                // sign (all that LeakyReLU's backward reads) its bits.
+                let p = tr.p.operand();
+                let (dp, scratch) = tr.dp.writer_and_spare();
+                matmul_bands(scratch, dgi, w_prev, None, 4 * h, &|range, band| {
+                    let start = range.start;
+                    // SAFETY: every band comes with rows of its own, and whole blocks of them.
+                    unsafe {
+                        dp.write(range, |i, row| {
+                            let band = &band[(i - start) * h..][..h];
+                            match p {
+                                Operand::Values(p) => {
+                                    for ((d, &y), &g) in row.iter_mut().zip(&p[i * h..][..h]).zip(band) {
+                                        *d = LEAKY.grad_of(y, g);
+                                    }
+                                }
+                                Operand::Bf16 { bits, .. } => {
+                                    for ((d, &y), &g) in row.iter_mut().zip(&bits[i * h..][..h]).zip(band) {
+                                        *d = LEAKY.grad_of(T::of(bf16_to_f32(y) as f64), g);
+                                    }
+                                }
                             }
-                        } else {
-                            let ys = &pv[i * h..(i + 1) * h];
-                            for (((d, &y), &g), acc) in row.iter_mut().zip(ys).zip(band).zip(sum) {
-                                *d = LEAKY.grad_of(y, g);
-                                *acc += *d;
-                            }
-                        }
-                        store_bf16(&row, dp16);
+                        })
                     }
                 });
-                let (dp16, sums) = (&tr.dp16[..n * h], &tr.dp_sums[..n.div_ceil(BLOCK_SUM_ROWS) * h]);
-                self.prev_emb.backward_weights(cos_prev, Operand::Bf16 { bits: dp16, block_sums: sums }, n);
+                self.prev_emb.backward_weights(cos_prev, tr.dp.operand(), n);
             } else {
-                let dp = buf(&mut tr.dp, n * h);
+                let dp = tr.dp.values_mut();
                 matmul(MatMut::row_major(dp, n, h), dgi, w_prev, false);
-                LEAKY.backward_in_place(&tr.p[..n * h], dp);
+                LEAKY.backward_in_place(tr.p.widened(), dp);
                 self.prev_emb.backward_from(cos_prev, dp, n, None, false);
             }
         } else {
             let dgi = tr.gru_rest.projection_grad().values();
             let dgi = &dgi[..];
-            matmul_tn_column_sums(w_prev_grad, dgi, n, p(), true, &mut self.gru.bias_ih.grad);
-            let dp = buf(&mut tr.dp, n * h);
+            let p = tr.p.widened();
+            matmul_tn_column_sums(w_prev_grad, dgi, n, MatRef::row_major(p, n, h), true, &mut self.gru.bias_ih.grad);
+            let dp = tr.dp.values_mut();
             matmul(MatMut::row_major(dp, n, h), MatRef::row_major(dgi, n, g), w_prev, false);
-            LEAKY.backward_in_place(&tr.p[..n * h], dp);
+            LEAKY.backward_in_place(p, dp);
             self.prev_emb.backward_from(cos_prev, dp, n, None, false);
         }
     }

@@ -6,21 +6,12 @@ use gac_nn::{Activation, Scalar};
 
 pub(super) const LEAKY: Activation = Activation::LEAKY;
 
-/// Grows `v` to at least `len` (never shrinks), then returns its first `len` elements.
 /// Rows per partial column sum of a gradient stored in bf16 from a band product's callback
-/// (d loss / d t, dp): the band products hand out whole blocks of `BAND_ROWS`.
+/// (d loss / d t, dp): the band products hand out whole blocks of `BAND_ROWS`, so no band shares a
+/// block's sums with another (`RowWriter::write` checks it).
 pub(super) const BLOCK_SUM_ROWS: usize = gac_nn::kernel::BAND_ROWS;
 
-/// The blocks of [`BLOCK_SUM_ROWS`] rows of a band of `rows` rows; panics if the band splits one
-/// (which `kernel::matmul_bands` promises not to: the sums would then be another band's too).
-pub(super) fn block_range(band: &std::ops::Range<usize>, rows: usize) -> std::ops::Range<usize> {
-    assert!(
-        band.start.is_multiple_of(BLOCK_SUM_ROWS) && (band.end.is_multiple_of(BLOCK_SUM_ROWS) || band.end == rows),
-        "AIQN backward: a band of rows {band:?} splits a block of the partial sums"
-    );
-    band.start / BLOCK_SUM_ROWS..band.end.div_ceil(BLOCK_SUM_ROWS)
-}
-
+/// Grows `v` to at least `len` (never shrinks), then returns its first `len` elements.
 pub(super) fn buf<T: Copy + Default>(v: &mut Vec<T>, len: usize) -> &mut [T] {
     if v.len() < len {
         v.resize(len, T::default());

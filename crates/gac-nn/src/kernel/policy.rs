@@ -67,10 +67,12 @@ pub fn parallel_threshold() -> usize {
 
 /// Whether an operand read by products of these shapes (`m x n x k` each) is better stored in
 /// bf16 by its producer: only when every one of them runs on AMX ([`uses_bf16`]) and `T` is f32.
-/// The one storage decision of gac-nn and gac-core: the owner of a buffer asks it once, with the
-/// readers listed by the layers whose products read the buffer (`Linear::input_readers`,
-/// `Linear::output_grad_readers`, `Linear::weight_grad_readers`, `Mlp::input_readers`), then writes
-/// the buffer as values or bits and hands it on as a `bf16::Operand`.
+/// The one storage decision of gac-nn and gac-core: the owner of a buffer, a
+/// [`crate::stored::RowStore`], asks it once a pass ([`crate::stored::RowStore::prepare`]), with
+/// the readers listed by the layers whose products read the buffer (`Linear::input_readers`,
+/// `Linear::output_grad_readers`, `Linear::weight_grad_readers`, `Mlp::input_readers`), then
+/// writes the buffer through a `RowWriter`, which stores values or bits, and hands it on as a
+/// `bf16::Operand`.
 pub fn bf16_operands<T: Scalar>(shapes: &[(usize, usize, usize)]) -> bool {
     static FROM_ENV: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     let allowed = *FROM_ENV.get_or_init(|| std::env::var("GAC_BF16_OPERANDS").map_or(true, |v| v != "0"));
