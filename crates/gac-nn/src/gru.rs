@@ -61,6 +61,7 @@ pub struct GruCache<T> {
     dgi: RowStore<T>,
     dgh: RowStore<T>,
     dh: Vec<T>,
+    /// With bf16 storage: the f32 dgh rows summed per group, b_hh's gradient (see above).
     dgh_sums: Vec<T>,
     /// A grouped run ([`Gru::forward_projected_shared_with`]): each row's group, how many groups
     /// (one more than the largest), the initial states per group (when given), and the
@@ -657,7 +658,7 @@ impl<T: Scalar> Gru<T> {
                     matmul(MatMut::row_major(dh0, gq, hd), dgh0, w_hh, true);
                 }
             } else {
-                if c.h0_zero {
+                if c.h0_zero && steps > 0 {
                     // h0 = 0 is not an input then, but its gradient is still well defined.
                     c.add_dgh_w_hh(0, w_hh);
                 }

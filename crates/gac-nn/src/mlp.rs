@@ -36,7 +36,8 @@ pub struct Mlp<T> {
     grad_hidden: RowStore<T>,
     /// With them, the scalar output layer's gradients summed per [`SUM_ROWS`] rows.
     out_sums: Vec<T>,
-    /// Whether the last backward stored `grad_hidden` (else the hidden gradient's f32 rows).
+    /// Whether the last backward stored `grad_hidden` (else the hidden gradient's f32 rows; the
+    /// store is readied only for bf16, so its own form does not say).
     grad_in_bf16: bool,
     rows: usize,
     cached: bool,
@@ -207,8 +208,8 @@ impl<T: Scalar> Mlp<T> {
 
     /// The scalar head's backward pass (`grad_a` holds d loss / d y) through its last layer and
     /// the hidden activation, written as bf16 bits to `grad_hidden` with the f32 column sums of
-    /// each [`SUM_ROWS`] rows (the parts own whole blocks of rows, so the sums
-    /// do not depend on the thread count). The last layer's own gradients as in the f32 pass.
+    /// each [`SUM_ROWS`] rows (the parts own whole blocks of rows, so the sums do not depend on
+    /// the thread count). The last layer's own gradients as in the f32 pass.
     ///
     /// The last layer's weight gradient (`sum_r g[r] y[r]`, g its d loss / d pre-activation, y
     /// the hidden activations) is summed in the same pass, per block of rows and then over the

@@ -141,8 +141,8 @@ impl<T: Scalar> RowStore<T> {
     }
 
     /// The values' buffer as scratch, for a pass that neither writes nor reads this store in
-    /// between (a band product's fallback, which needs room for a whole product): what it held
-    /// is gone, and [`RowStore::prepare`] readies it again.
+    /// between (a band product's fallback, which needs room for a whole product): values it held
+    /// are gone (bits and sums are not touched), and [`RowStore::prepare`] readies it again.
     pub fn scratch_buffer(&mut self) -> &mut Vec<T> {
         &mut self.values
     }
@@ -169,10 +169,6 @@ pub struct RowWriter<'a, T> {
 }
 
 impl<T: Scalar> RowWriter<'_, T> {
-    pub fn is_bf16(&self) -> bool {
-        self.bf16
-    }
-
     /// A scratch row for [`RowWriter::row`]: `width` values when the buffer holds bits, else
     /// nothing (no allocation).
     pub fn scratch(&self) -> Vec<T> {
@@ -208,7 +204,7 @@ impl<T: Scalar> RowWriter<'_, T> {
     /// As [`RowWriter::row`].
     pub unsafe fn commit(&self, i: usize, row: &[T]) {
         if self.bf16 {
-            debug_assert_eq!(self.sum_rows, 0, "RowWriter::commit on a buffer with block sums");
+            assert_eq!(self.sum_rows, 0, "RowWriter::commit on a buffer with block sums: use write");
             // SAFETY: the caller's contract.
             store_bf16(&row[..self.width], unsafe { self.bits.rows(i..i + 1) });
         }
@@ -269,6 +265,109 @@ impl<T: Scalar> RowWriter<'_, T> {
                 *acc += v;
             }
             store_bf16(&row, bits);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bf16::{bf16_to_f32, f32_to_bf16};
+
+    fn value(i: usize, j: usize) -> f32 {
+        ((i * 31 + j * 7) % 97) as f32 / 13.0 - 3.5
+    }
+
+    /// Writes `rows` x `width` in bands of `band` rows (several threads' worth, in any order).
+    fn fill(store: &mut RowStore<f32>, rows: usize, band: usize) {
+        let w = store.writer();
+        let bands: Vec<_> = (0..rows).step_by(band).map(|s| s..(s + band).min(rows)).collect();
+        for r in bands.into_iter().rev() {
+            // SAFETY: the bands are disjoint.
+            unsafe { w.write(r, |i, row| row.iter_mut().enumerate().for_each(|(j, v)| *v = value(i, j))) }
+        }
+    }
+
+    #[test]
+    fn bits_with_block_sums_of_the_values_and_a_short_last_block() {
+        let (rows, width, block) = (70, 5, 32);
+        let mut store = RowStore::<f32>::new();
+        store.prepare_as(rows, width, true, block);
+        fill(&mut store, rows, block);
+        let Operand::Bf16 { bits, block_sums } = store.operand() else { panic!("stored as values") };
+        assert_eq!(bits.len(), rows * width);
+        for i in 0..rows {
+            for j in 0..width {
+                assert_eq!(bits[i * width + j], f32_to_bf16(value(i, j)), "row {i} col {j}");
+            }
+        }
+        // Three blocks: 32, 32 and the last 6 rows; the sums are of the values before rounding,
+        // added in row order.
+        assert_eq!(block_sums.len(), 3 * width);
+        for b in 0..3 {
+            for j in 0..width {
+                let sum = (b * block..((b + 1) * block).min(rows)).fold(0.0f32, |acc, i| acc + value(i, j));
+                assert_eq!(block_sums[b * width + j].to_bits(), sum.to_bits(), "block {b} col {j}");
+            }
+        }
+        // The values, widened from the bits.
+        let bits = bits.to_vec();
+        assert!(store.widened().iter().zip(&bits).all(|(&v, &b)| v == bf16_to_f32(b)));
+    }
+
+    #[test]
+    fn values_in_place_and_the_form_follows_each_prepare() {
+        let (rows, width) = (9, 4);
+        let mut store = RowStore::<f32>::new();
+        store.prepare_as(rows, width, false, 32);
+        fill(&mut store, rows, 4);
+        assert!(!store.is_bf16());
+        let expected: Vec<f32> = (0..rows * width).map(|k| value(k / width, k % width)).collect();
+        assert_eq!(store.values(), &expected[..]);
+        assert_eq!(store.widened(), &expected[..]);
+        assert!(matches!(store.mat(2..5), MatOperand::Values(m) if m.rows == 3 && m.data[0] == value(2, 0)));
+        // Row by row, bits: `row` hands out the scratch, `commit` rounds it in.
+        store.prepare_as(rows, width, true, 0);
+        let w = store.writer();
+        let mut scratch = w.scratch();
+        for i in 0..rows {
+            // SAFETY: one row at a time.
+            unsafe {
+                let row = w.row(i, &mut scratch);
+                row.iter_mut().enumerate().for_each(|(j, v)| *v = -value(i, j));
+                w.commit(i, row);
+            }
+        }
+        assert!(store.is_bf16());
+        let MatOperand::Bf16(m) = store.mat(1..2) else { panic!("stored as values") };
+        assert_eq!(m.data[..width], (0..width).map(|j| f32_to_bf16(-value(1, j))).collect::<Vec<_>>()[..]);
+        // And back to values: nothing of the bits shows.
+        store.prepare_as(rows, width, false, 0);
+        fill(&mut store, rows, rows);
+        assert_eq!(store.values(), &expected[..]);
+    }
+
+    #[test]
+    #[should_panic(expected = "not whole blocks")]
+    fn a_write_that_splits_a_block_of_sums_panics() {
+        let mut store = RowStore::<f32>::new();
+        store.prepare_as(64, 2, true, 32);
+        let w = store.writer();
+        // SAFETY: one range.
+        unsafe { w.write(16..48, |_, _| {}) }
+    }
+
+    #[test]
+    #[should_panic(expected = "use write")]
+    fn commit_on_a_store_with_sums_panics() {
+        let mut store = RowStore::<f32>::new();
+        store.prepare_as(4, 2, true, 2);
+        let w = store.writer();
+        let mut scratch = w.scratch();
+        // SAFETY: one row.
+        unsafe {
+            let row = w.row(0, &mut scratch);
+            w.commit(0, row);
         }
     }
 }

@@ -502,10 +502,10 @@ impl<T: Scalar> AiqnActor<T> {
         let t = &tr.t[..m * h];
         let hidden = HiddenRows::new(tr.gru_first.outputs(), &tr.row_state, &tr.gru_rest, h, dims - 1);
         let du_bands = |range: std::ops::Range<usize>, du: &[T]| {
-            // SAFETY: every band or part comes with rows of its own (and whole blocks of them).
+            // SAFETY: every band or part comes with rows of its own.
             let dg = unsafe { dg.rows(range.clone()) };
             let start = range.start;
-            // SAFETY: as above.
+            // SAFETY: as above; the head's bands are whole blocks of the sums' rows.
             unsafe {
                 dt.write(range, |i, dt| {
                     let (dg, du) = (&mut dg[(i - start) * h..][..h], &du[(i - start) * h..][..h]);
