@@ -109,7 +109,7 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
         "",
         f"| algorithm | seeds started | finished ({final_step:,} steps) | final return: mean +- sd | final IQM [95% CI] "
         "| max-average return +- sd (step) | the paper (gym v2, 5 seeds) | learning steps/s | hours per 1M steps (pace so far) "
-        "| still running (step: last return) |",
+        "| not finished (last evaluation step: return) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     finals: dict[str, dict[int, float]] = {}
