@@ -176,7 +176,9 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
 
 def aggregate_section(finals: dict[str, dict[str, dict[int, float]]], out: Path, rly, metrics, reps: int) -> list[str]:
     """Across tasks: rliable's aggregates of TD3-normalised final returns."""
-    algos = sorted({a for per_task in finals.values() for a in per_task}, key=lambda a: (ORDER + [a]).index(a))
+    # The three algorithms of the grid; variants (the `paper` preset's GAC on one task) stay in
+    # their task's table, so that one of them cannot hold the aggregate back.
+    algos = [a for a in ORDER if any(a in per_task for per_task in finals.values())]
     tasks = [env for env, per in finals.items() if "TD3" in per and all(per.get(a) for a in algos)]
     lines = ["### Across tasks", ""]
     seeds = sorted(set.intersection(*[set(finals[env][a]) for env in tasks for a in algos])) if tasks else []

@@ -72,6 +72,8 @@ def grid(tmp_path: Path) -> Path:
                 write_trial(logs, env, f"gac-fast-s{seed}", [10.0, 20.0], done=10_000)
             else:
                 write_trial(logs, env, f"gac-fast-s{seed}", [300.0, 500.0, 700.0, 2.0 * mean + seed])
+    # The `paper` preset on one task, far from finished: its own row, and no say in the aggregate.
+    write_trial(logs, "Hopper-v5", "gac-paper-s0", [100.0])
     return logs
 
 
@@ -102,6 +104,8 @@ def test_unfinished_trial_is_listed_not_counted(grid: Path, tmp_path: Path) -> N
 def test_aggregates_from_rliable(grid: Path, tmp_path: Path) -> None:
     text = run(tmp_path, grid)
     across = text.split("### Across tasks", 1)[1]
+    assert table_row(text, "Hopper-v5", "GAC paper")[2] == "0 (-)"
+    assert "GAC paper" not in across
     # Only the seeds that every algorithm finished on every task: GAC's seed 2 is missing.
     assert "seeds 0, 1 (those every algorithm finished)" in across
     lines = {line.split("|")[1].strip(): line for line in across.splitlines() if line.startswith("| ")}
@@ -120,7 +124,7 @@ def test_aggregates_from_rliable(grid: Path, tmp_path: Path) -> None:
     assert (grid / "aggregate.png").stat().st_size > 10_000
     assert (grid / "Hopper-v5_curves.png").stat().st_size > 10_000
     with (grid / "summary.csv").open() as f:
-        assert len(list(csv.DictReader(f))) == 18
+        assert len(list(csv.DictReader(f))) == 19
 
 
 def test_no_aggregate_until_an_algorithm_finishes_everywhere(tmp_path: Path) -> None:
