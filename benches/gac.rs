@@ -147,6 +147,17 @@ const TASKS: [(Task, usize, usize); 6] = [
     (Task::Swimmer, 8, 2),
 ];
 
+/// The tasks `GAC_BENCH_TASKS=hopper,walker2d` names (default all six).
+fn selected_tasks() -> Vec<(Task, usize, usize)> {
+    let wanted = std::env::var("GAC_BENCH_TASKS").ok();
+    TASKS
+        .into_iter()
+        .filter(|(task, _, _)| {
+            wanted.as_deref().is_none_or(|w| w.split(',').any(|n| n.eq_ignore_ascii_case(task.name())))
+        })
+        .collect()
+}
+
 /// One update of GAC's `fast` preset for each task (`Config::fast_for`, every candidate kept as
 /// the update decides, not the iteration benches' half), TD3 and SAC at each task's sizes:
 /// `task/<task>/{gac_fast,td3,sac}`. What a results-grid trial pays per environment step in its
@@ -157,12 +168,8 @@ fn tasks(c: &mut Criterion) {
     gac::nn::par::set_threads(t);
     set_precision();
     set_backend();
-    let wanted = std::env::var("GAC_BENCH_TASKS").ok();
     let mut group = c.benchmark_group("task");
-    for (task, obs, act) in TASKS {
-        if wanted.as_deref().is_some_and(|w| !w.split(',').any(|n| n.eq_ignore_ascii_case(task.name()))) {
-            continue;
-        }
+    for (task, obs, act) in selected_tasks() {
         let replay = replay_of(obs, act);
         let cfg = Config::fast_for(task);
         let mut agent = Gac::new(obs, act, &cfg.gac, 0, t);
@@ -250,11 +257,7 @@ fn products_traced(list: &str) {
     gac::nn::par::set_threads(t);
     set_precision();
     set_backend();
-    let wanted = std::env::var("GAC_BENCH_TASKS").ok();
-    for (task, obs, act) in TASKS {
-        if wanted.as_deref().is_some_and(|w| !w.split(',').any(|n| n.eq_ignore_ascii_case(task.name()))) {
-            continue;
-        }
+    for (task, obs, act) in selected_tasks() {
         let replay = replay_of(obs, act);
         let cfg = Config::fast_for(task);
         for &algo in &algos {
