@@ -3,7 +3,7 @@
 //! `benches/reference/amx_bench.py` times PyTorch's bf16 matmul on the same shapes.
 //!
 //! ```sh
-//! cargo bench --bench amx
+//! cargo bench --features bench --bench amx
 //! ```
 //!
 //! Shapes are M x N x K (c is M x N, inner K), in the layouts the layers use: `x W^T` is the

@@ -375,7 +375,7 @@ impl<T: Scalar> Mlp<T> {
     /// Whether the last backward stored the hidden layer's d loss / d pre-activation as bf16
     /// bits (a scalar head whose products all run in bf16), for tests of that path.
     #[doc(hidden)]
-    pub fn stores_bf16_gradient(&self) -> bool {
+    pub fn hidden_gradient_in_bits(&self) -> bool {
         self.grad_in_bf16
     }
 

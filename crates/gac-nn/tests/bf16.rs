@@ -1175,7 +1175,7 @@ fn scalar_head_backward_with_bf16_operands_gives_the_bits_of_the_f32_stored_one(
                             }
                             let mut grads = Vec::new();
                             head.visit_params(&mut |p| grads.push(p.grad.clone()));
-                            let stored = head.stores_bf16_gradient();
+                            let stored = head.hidden_gradient_in_bits();
                             (dx.iter().map(|v| v.load(Ordering::Relaxed)).collect::<Vec<u32>>(), grads, ys, stored)
                         })
                     })

@@ -137,7 +137,7 @@ pub fn status() -> Result<(), &'static str> {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use imp::{matmul, matmul_a16, matmul_ab16, matmul_bands, matmul_bands_a16};
+pub(crate) use imp::tile_product;
 
 /// `dst[i] = f32_to_bf16(src[i])`, 32 at a time on AVX-512 (the packing's conversion; subnormal
 /// inputs may become zero with the CPU's conversion, as `tdpbf16ps` treats them anyway).
@@ -155,8 +155,37 @@ pub(crate) fn store_bf16(src: &[f32], dst: &mut [u16]) {
 /// The callback of a band-mode product: `f(rows, band)`, see [`crate::kernel::matmul_bands`].
 pub(crate) type BandFn<'a> = &'a (dyn Fn(std::ops::Range<usize>, &[f32]) + Sync);
 
-#[cfg(target_arch = "x86_64")]
-#[doc(hidden)]
+/// Where a tile product's output goes ([`tile_product`]).
+pub(crate) enum TileOut<'a> {
+    /// Into a view: `c (+)= a b`, or `c = a b + bias`.
+    Store(crate::mat::MatMut<'a, f32>),
+    /// To a callback, band by band: `f(rows, band)` on the rows of `a b + bias`.
+    Bands(BandFn<'a>),
+}
+
+/// One bf16 product on the tiles, as the kernel layer hands it to [`tile_product`]. The caller
+/// checked shapes (`bias` holds the output's column count), [`available`] and that nothing is
+/// empty. bf16 bits give the bits of the f32 values they were rounded from.
+pub(crate) struct TileProduct<'a> {
+    /// Where the output goes.
+    pub out: TileOut<'a>,
+    /// Row-major, or transposed with unit row stride.
+    pub a: crate::mat::MatOperand<'a, f32>,
+    /// As bf16 bits only row-major, and then with no bands, bias or row sums.
+    pub b: crate::mat::MatOperand<'a, f32>,
+    /// `c += a b` instead of `c = a b` (not with a bias, nor with bands).
+    pub accumulate: bool,
+    /// `c = a b + bias`, the bias seeding the tiles.
+    pub bias: Option<&'a [f32]>,
+    /// `a_sums[i] +=` the sum of row i of a transposed f32 `a` (the bias gradient of `d^T x`),
+    /// taken while `a` is packed.
+    pub a_sums: Option<&'a mut [f32]>,
+    /// The thread count the kernel layer chose for this shape.
+    pub threads: usize,
+}
+
+/// Bench probes: the tile loop on operands packed up front, and the tile unit alone.
+#[cfg(all(target_arch = "x86_64", feature = "bench"))]
 pub use imp::{amx_peak, Prepacked};
 
 /// Whether the weight-gradient operands (k down the rows of a row-major matrix) are packed step
@@ -182,11 +211,12 @@ mod imp {
     use std::cell::Cell;
     use std::sync::atomic::{AtomicUsize, Ordering};
 
+    #[cfg(feature = "bench")]
     use rayon::prelude::*;
 
     use super::L2_BUDGET;
     use crate::bf16::f32_to_bf16;
-    use crate::mat::{MatMut, MatRef};
+    use crate::mat::{MatOperand, MatRef};
 
     const ARCH_GET_XCOMP_PERM: usize = 0x1022;
     const ARCH_REQ_XCOMP_PERM: usize = 0x1023;
@@ -299,6 +329,7 @@ mod imp {
     pub(super) struct Buf(Vec<Line>);
 
     impl Buf {
+        #[cfg(feature = "bench")]
         fn zeros(len: usize) -> Self {
             Buf(vec![Line([0; 32]); len.div_ceil(32)])
         }
@@ -417,79 +448,46 @@ mod imp {
         Bf16(MatRef<'a, u16>),
     }
 
-    /// `c (+)= a * b` with both operands given as bf16 bits (`a` row-major or transposed with
-    /// unit row stride, `b` row-major), on AMX: the bits of [`matmul`] on the f32 values these
-    /// bits were rounded from.
-    pub(crate) fn matmul_ab16(
-        mut c: MatMut<'_, f32>,
-        a: MatRef<'_, u16>,
-        b: MatRef<'_, u16>,
-        accumulate: bool,
-        threads: usize,
-    ) {
-        assert_eq!(b.col_stride(), 1, "matmul_ab16: b must be row-major");
-        let out =
-            Output { ptr: OutPtr(c.as_mut_ptr()), rs: c.row_stride(), cs: c.col_stride(), m: c.rows(), n: c.cols() };
-        product_b(out, None, ASrc::Bf16(a), BSrc::Bf16(b), accumulate, None, None, threads)
-    }
-
-    /// `c (+)= a * b` with `a` given as bf16 bits (row-major, or transposed with unit row
-    /// stride), on AMX; as [`matmul`] otherwise. The products' bits are those of [`matmul`] on
-    /// the f32 values these bits were rounded from.
-    pub(crate) fn matmul_a16(
-        mut c: MatMut<'_, f32>,
-        a: MatRef<'_, u16>,
-        b: MatRef<'_, f32>,
-        accumulate: bool,
-        threads: usize,
-    ) {
-        let out =
-            Output { ptr: OutPtr(c.as_mut_ptr()), rs: c.row_stride(), cs: c.col_stride(), m: c.rows(), n: c.cols() };
-        product(out, None, ASrc::Bf16(a), b, accumulate, None, None, threads)
-    }
-
-    /// `c (+)= a * b`, or `c = a * b + bias` with `bias` (then `accumulate` is false), on AMX;
-    /// the caller checked shapes (`bias` holds c's column count), [`super::available`] and that
-    /// nothing is empty. `threads` is the thread count the kernel layer chose for this shape.
-    pub(crate) fn matmul(
-        mut c: MatMut<'_, f32>,
-        a: MatRef<'_, f32>,
-        b: MatRef<'_, f32>,
-        accumulate: bool,
-        bias: Option<&[f32]>,
-        a_sums: Option<&mut [f32]>,
-        threads: usize,
-    ) {
-        let out =
-            Output { ptr: OutPtr(c.as_mut_ptr()), rs: c.row_stride(), cs: c.col_stride(), m: c.rows(), n: c.cols() };
-        product(out, None, ASrc::F32(a), b, accumulate, bias, a_sums, threads)
-    }
-
-    /// `f(rows, band)` on every band of rows of `a * b + bias` (`[m, n]`), each row once, the
-    /// product never stored whole: `band` holds the rows `rows` (row-major, `n` values a row),
-    /// in a buffer of the worker that computed them, still in its L2. Bands may run on two
-    /// threads at once and in any order; the caller checked shapes and availability.
-    pub(crate) fn matmul_bands(
-        a: MatRef<'_, f32>,
-        b: MatRef<'_, f32>,
-        bias: Option<&[f32]>,
-        f: super::BandFn<'_>,
-        threads: usize,
-    ) {
-        let out = Output { ptr: OutPtr(std::ptr::null_mut()), rs: b.cols(), cs: 1, m: a.rows(), n: b.cols() };
-        product(out, Some(f), ASrc::F32(a), b, false, bias, None, threads)
-    }
-
-    /// [`matmul_bands`] with `a` as bf16 bits (row-major, or transposed with unit row stride).
-    pub(crate) fn matmul_bands_a16(
-        a: MatRef<'_, u16>,
-        b: MatRef<'_, f32>,
-        bias: Option<&[f32]>,
-        f: super::BandFn<'_>,
-        threads: usize,
-    ) {
-        let out = Output { ptr: OutPtr(std::ptr::null_mut()), rs: b.cols(), cs: 1, m: a.rows(), n: b.cols() };
-        product(out, Some(f), ASrc::Bf16(a), b, false, bias, None, threads)
+    /// The AMX product. Bands: `f(rows, band)` on every band of rows of `a b + bias`, each row
+    /// once, the product never stored whole: `band` holds the rows `rows` (row-major, `n` values a
+    /// row) in a buffer of the worker that computed them, still in its L2; bands may run on two
+    /// threads at once and in any order.
+    pub(crate) fn tile_product(p: super::TileProduct<'_>) {
+        let super::TileProduct { out, a, b, accumulate, bias, a_sums, threads } = p;
+        let m = a.rows();
+        let a = match a {
+            MatOperand::Values(a) => ASrc::F32(a),
+            MatOperand::Bf16(a) => ASrc::Bf16(a),
+        };
+        let b = match b {
+            MatOperand::Values(b) => BSrc::F32(b),
+            MatOperand::Bf16(b) => {
+                assert_eq!(b.col_stride(), 1, "tile_product: a bf16 b must be row-major");
+                assert!(bias.is_none() && a_sums.is_none(), "tile_product: a bf16 b takes no bias or row sums");
+                BSrc::Bf16(b)
+            }
+        };
+        let n = match &b {
+            BSrc::F32(b) => b.cols(),
+            BSrc::Bf16(b) => b.cols(),
+        };
+        match out {
+            super::TileOut::Store(mut c) => {
+                let out = Output {
+                    ptr: OutPtr(c.as_mut_ptr()),
+                    rs: c.row_stride(),
+                    cs: c.col_stride(),
+                    m: c.rows(),
+                    n: c.cols(),
+                };
+                product(out, None, a, b, accumulate, bias, a_sums, threads)
+            }
+            super::TileOut::Bands(f) => {
+                assert!(matches!(b, BSrc::F32(_)), "tile_product: bands need an f32 b");
+                let out = Output { ptr: OutPtr(std::ptr::null_mut()), rs: n, cs: 1, m, n };
+                product(out, Some(f), a, b, false, bias, a_sums, threads)
+            }
+        }
     }
 
     /// Where a product's output goes: c's pointer, strides and shape.
@@ -503,20 +501,6 @@ mod imp {
 
     #[allow(clippy::too_many_arguments)]
     fn product(
-        out: Output,
-        bands: Option<super::BandFn<'_>>,
-        a: ASrc<'_>,
-        b: MatRef<'_, f32>,
-        accumulate: bool,
-        bias: Option<&[f32]>,
-        a_sums: Option<&mut [f32]>,
-        threads: usize,
-    ) {
-        product_b(out, bands, a, BSrc::F32(b), accumulate, bias, a_sums, threads)
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn product_b(
         out: Output,
         bands: Option<super::BandFn<'_>>,
         a: ASrc<'_>,
@@ -714,6 +698,7 @@ mod imp {
         }
     }
 
+    #[cfg(feature = "bench")]
     /// A product with both operands packed once, up front: the tile loops alone, for the benches'
     /// "without packing" rows.
     pub struct Prepacked {
@@ -727,6 +712,7 @@ mod imp {
         pub c: Vec<f32>,
     }
 
+    #[cfg(feature = "bench")]
     impl Prepacked {
         /// Packs `a` and `b`; panics unless [`super::available`].
         pub fn new(a: MatRef<'_, f32>, b: MatRef<'_, f32>) -> Self {
@@ -871,6 +857,7 @@ mod imp {
         }
     }
 
+    #[cfg(feature = "bench")]
     /// The CPU this thread runs on (Linux keeps it in TSC_AUX, which `rdtscp` reads).
     fn cpu() -> u32 {
         let mut aux = 0u32;
@@ -879,6 +866,7 @@ mod imp {
         aux & 0xfff
     }
 
+    #[cfg(feature = "bench")]
     /// Probe (benches only): `iters` steps of 4 `tdpbf16ps`; with `bytes > 0` each step also loads
     /// 4 tiles (4 KiB) walking a buffer of `bytes` (a multiple of 4096), and with `store` stores
     /// the 4 C tiles every 13 steps into a second buffer of the same size; `random` fills the
@@ -1767,62 +1755,6 @@ mod imp {
 
 /// Never reached off x86_64 ([`available`] says no there); keeps the dispatch code target-free.
 #[cfg(not(target_arch = "x86_64"))]
-pub(crate) fn matmul(
-    _c: crate::mat::MatMut<'_, f32>,
-    _a: crate::mat::MatRef<'_, f32>,
-    _b: crate::mat::MatRef<'_, f32>,
-    _accumulate: bool,
-    _bias: Option<&[f32]>,
-    _a_sums: Option<&mut [f32]>,
-    _threads: usize,
-) {
-    unreachable!("the AMX kernel exists only on x86_64")
-}
-
-/// Never reached off x86_64, as [`matmul`].
-#[cfg(not(target_arch = "x86_64"))]
-pub(crate) fn matmul_bands_a16(
-    _a: crate::mat::MatRef<'_, u16>,
-    _b: crate::mat::MatRef<'_, f32>,
-    _bias: Option<&[f32]>,
-    _f: BandFn<'_>,
-    _threads: usize,
-) {
-    unreachable!("the AMX kernel exists only on x86_64")
-}
-
-/// Never reached off x86_64, as [`matmul`].
-#[cfg(not(target_arch = "x86_64"))]
-pub(crate) fn matmul_ab16(
-    _c: crate::mat::MatMut<'_, f32>,
-    _a: crate::mat::MatRef<'_, u16>,
-    _b: crate::mat::MatRef<'_, u16>,
-    _accumulate: bool,
-    _threads: usize,
-) {
-    unreachable!("the AMX kernel exists only on x86_64")
-}
-
-/// Never reached off x86_64, as [`matmul`].
-#[cfg(not(target_arch = "x86_64"))]
-pub(crate) fn matmul_a16(
-    _c: crate::mat::MatMut<'_, f32>,
-    _a: crate::mat::MatRef<'_, u16>,
-    _b: crate::mat::MatRef<'_, f32>,
-    _accumulate: bool,
-    _threads: usize,
-) {
-    unreachable!("the AMX kernel exists only on x86_64")
-}
-
-/// Never reached off x86_64, as [`matmul`].
-#[cfg(not(target_arch = "x86_64"))]
-pub(crate) fn matmul_bands(
-    _a: crate::mat::MatRef<'_, f32>,
-    _b: crate::mat::MatRef<'_, f32>,
-    _bias: Option<&[f32]>,
-    _f: BandFn<'_>,
-    _threads: usize,
-) {
+pub(crate) fn tile_product(_: TileProduct<'_>) {
     unreachable!("the AMX kernel exists only on x86_64")
 }

@@ -54,6 +54,7 @@ pub use policy::*;
 use crate::activation::Activation;
 use crate::mat::{retype, same_type};
 use crate::scalar::Scalar;
+use amx::{TileOut, TileProduct};
 use cpu::{matmul_f32_kernels, matmul_f64};
 #[cfg(target_arch = "x86_64")]
 use cpu::{short_k_applies, short_k_bias};
@@ -105,14 +106,14 @@ pub fn matmul<'a, 'b, T: Scalar>(
             a,
             b,
             accumulate,
-            |c, a, b, acc| if_f32!(T, (c, b) => matmul_a16_f32(c, a, b, acc), else matmul_a16_widened(c, a, b, acc)),
+            |c, a, b, acc| if_f32!(T, (c, b) => matmul_bits_f32(c, a, Values(b), acc), else matmul_a16_widened(c, a, b, acc)),
         ),
         (Bf16(a), Bf16(b)) => matmul_checked(
             c,
             a,
             b,
             accumulate,
-            |c, a, b, acc| if_f32!(T, (c) => matmul_ab16_f32(c, a, b, acc), else matmul_ab16_widened(c, a, b, acc)),
+            |c, a, b, acc| if_f32!(T, (c) => matmul_bits_f32(c, a, Bf16(b), acc), else matmul_ab16_widened(c, a, b, acc)),
         ),
         (Values(a), Bf16(b)) => {
             check_shapes(&c, &a, &b);
@@ -128,15 +129,6 @@ fn matmul_ab16_widened<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRe
     matmul(c, a, MatRef::row_major(&wide_b, b.rows, b.cols), accumulate)
 }
 
-fn matmul_ab16_f32(c: MatMut<'_, f32>, a: MatRef<'_, u16>, b: MatRef<'_, u16>, accumulate: bool) {
-    if bf16_ready() && (a.cs == 1 || a.rs == 1) && b.cs == 1 {
-        let (m, n, k) = (c.rows, c.cols, a.cols);
-        let threads = amx_call_threads(m, n, k);
-        return timed(Path::Bf16Tiles, m, n, k, accumulate, || tiles::matmul_ab16(c, a, b, accumulate, threads));
-    }
-    matmul_ab16_widened(c, a, b, accumulate)
-}
-
 /// The portable product of a bf16 `a`: widened to `T`, then [`matmul`].
 fn matmul_a16_widened<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, u16>, b: MatRef<'_, T>, accumulate: bool) {
     let wide = widen::<T>(a);
@@ -148,13 +140,21 @@ fn widen<T: Scalar>(a: MatRef<'_, u16>) -> Vec<T> {
     (0..a.rows * a.cols).map(|i| T::of(bf16_to_f32(a.data[(i / a.cols) * a.rs + (i % a.cols) * a.cs]) as f64)).collect()
 }
 
-fn matmul_a16_f32(c: MatMut<'_, f32>, a: MatRef<'_, u16>, b: MatRef<'_, f32>, accumulate: bool) {
-    if bf16_ready() && (a.cs == 1 || a.rs == 1) {
-        let (m, n, k) = (c.rows, c.cols, a.cols);
-        let threads = amx_call_threads(m, n, k);
-        return timed(Path::Bf16Tiles, m, n, k, accumulate, || tiles::matmul_a16(c, a, b, accumulate, threads));
+/// `c (+)= a b` in f32 with `a` as bf16 bits and `b` as values or bits: on the tiles where they
+/// take the layouts (`a` row-major or transposed with unit row stride, a bf16 `b` row-major), else
+/// widened.
+fn matmul_bits_f32(c: MatMut<'_, f32>, a: MatRef<'_, u16>, b: MatOperand<'_, f32>, accumulate: bool) {
+    let b_fits = match b {
+        MatOperand::Values(_) => true,
+        MatOperand::Bf16(b) => b.cs == 1,
+    };
+    if bf16_ready() && (a.cs == 1 || a.rs == 1) && b_fits {
+        return on_tiles(TileOut::Store(c), a.into(), b, accumulate, None, None);
     }
-    matmul_a16_widened(c, a, b, accumulate)
+    match b {
+        MatOperand::Values(b) => matmul_a16_widened(c, a, b, accumulate),
+        MatOperand::Bf16(b) => matmul_ab16_widened(c, a, b, accumulate),
+    }
 }
 
 /// `dst[i] = bf16(src[i])`, round to nearest even (vectorised on AVX-512): what the packing
@@ -225,20 +225,24 @@ pub fn matmul_bf16(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, a
 }
 
 fn run_amx(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
-    run_amx_with(c, a, b, accumulate, None, None)
+    on_tiles(TileOut::Store(c), a.into(), b.into(), accumulate, None, None)
 }
 
-fn run_amx_with(
-    c: MatMut<'_, f32>,
-    a: MatRef<'_, f32>,
-    b: MatRef<'_, f32>,
+/// The product on the tiles (or their test emulation), timed as such; the caller checked that
+/// they take it.
+fn on_tiles(
+    out: TileOut<'_>,
+    a: MatOperand<'_, f32>,
+    b: MatOperand<'_, f32>,
     accumulate: bool,
     bias: Option<&[f32]>,
     a_sums: Option<&mut [f32]>,
 ) {
-    let (m, n, k) = (c.rows, c.cols, a.cols);
+    let (m, n, k) = (a.rows(), b.cols(), a.cols());
     let threads = amx_call_threads(m, n, k);
-    timed(Path::Bf16Tiles, m, n, k, accumulate, || tiles::matmul(c, a, b, accumulate, bias, a_sums, threads))
+    timed(Path::Bf16Tiles, m, n, k, accumulate, || {
+        tiles::tile_product(TileProduct { out, a, b, accumulate, bias, a_sums, threads })
+    })
 }
 
 /// `c = a * b + bias`, the bias (one value per column of c) added to every row: the forward of a
@@ -314,7 +318,7 @@ fn matmul_tn_column_sums_f32(c: MatMut<'_, f32>, d: &[f32], x: MatRef<'_, f32>, 
     // row-major a, without the sums.
     if c.rows > 1 && c.cols > 0 && x.rows > 0 && uses_bf16(c.rows, c.cols, x.rows) {
         let a = MatRef::row_major(d, x.rows, sums.len()).t();
-        return run_amx_with(c, a, x, accumulate, None, Some(sums));
+        return on_tiles(TileOut::Store(c), a.into(), x.into(), accumulate, None, Some(sums));
     }
     matmul_tn_column_sums_by_pass(c, d, x, accumulate, sums)
 }
@@ -328,7 +332,7 @@ fn matmul_bias_by_rows<T: Scalar>(c: MatMut<'_, T>, a: MatRef<'_, T>, b: MatRef<
 
 fn matmul_bias_f32(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, bias: &[f32]) {
     if uses_bf16(c.rows, c.cols, a.cols) {
-        return run_amx_with(c, a, b, false, Some(bias), None);
+        return on_tiles(TileOut::Store(c), a.into(), b.into(), false, Some(bias), None);
     }
     #[cfg(target_arch = "x86_64")]
     if short_k_applies(&c, &a) {
@@ -397,19 +401,14 @@ pub fn matmul_bands<'a, T: Scalar>(
     row_work: usize,
     f: BandFn<'_, T>,
 ) {
-    match a.into() {
-        MatOperand::Values(a) => {
-            if check_bands(&a, &b, bias) {
-                if_f32!(T, (scratch, a, b, bias, f) => matmul_bands_f32(scratch, a, b, bias, row_work, f),
-                    else matmul_bands_by_parts(scratch, a, b, bias, row_work, f))
-            }
-        }
-        MatOperand::Bf16(a) => {
-            if check_bands(&a, &b, bias) {
-                if_f32!(T, (scratch, b, bias, f) => matmul_bands_a16_f32(scratch, a, b, bias, row_work, f),
-                    else matmul_bands_a16_widened(scratch, a, b, bias, row_work, f))
-            }
-        }
+    let a = a.into();
+    let has_rows = match a {
+        MatOperand::Values(a) => check_bands(&a, &b, bias),
+        MatOperand::Bf16(a) => check_bands(&a, &b, bias),
+    };
+    if has_rows {
+        if_f32!(T, (scratch, a, b, bias, f) => matmul_bands_f32(scratch, a, b, bias, row_work, f),
+            else matmul_bands_by_parts(scratch, a, b, bias, row_work, f))
     }
 }
 
@@ -423,45 +422,46 @@ fn check_bands<T, A>(a: &MatRef<'_, A>, b: &MatRef<'_, T>, bias: Option<&[T]>) -
     a.rows > 0
 }
 
-/// The portable band product of a bf16 `a`: widened to `T`, then [`matmul_bands`].
-fn matmul_bands_a16_widened<T: Scalar>(
-    scratch: &mut Vec<T>,
-    a: MatRef<'_, u16>,
-    b: MatRef<'_, T>,
-    bias: Option<&[T]>,
-    row_work: usize,
-    f: BandFn<'_, T>,
-) {
-    let wide = widen::<T>(a);
-    matmul_bands_by_parts(scratch, MatRef::row_major(&wide, a.rows, a.cols), b, bias, row_work, f)
-}
-
-fn matmul_bands_a16_f32(
+/// [`matmul_bands`] in f32: on the tiles where the size rule (f32 `a`) or the layout (a bf16 `a`
+/// row-major or transposed with unit row stride) allows, else portable.
+fn matmul_bands_f32(
     scratch: &mut Vec<f32>,
-    a: MatRef<'_, u16>,
+    a: MatOperand<'_, f32>,
     b: MatRef<'_, f32>,
     bias: Option<&[f32]>,
     row_work: usize,
     f: BandFn<'_, f32>,
 ) {
-    let (m, n, k) = (a.rows, b.cols, a.cols);
-    if n > 0 && k > 0 && bf16_ready() && (a.cs == 1 || a.rs == 1) {
-        return timed(Path::Bf16Tiles, m, n, k, false, || {
-            tiles::matmul_bands(a.into(), b, bias, f, amx_call_threads(m, n, k))
-        });
+    let (m, n, k) = (a.rows(), b.cols, a.cols());
+    let tiles = n > 0
+        && match a {
+            MatOperand::Values(_) => uses_bf16(m, n, k),
+            MatOperand::Bf16(a) => k > 0 && bf16_ready() && (a.cs == 1 || a.rs == 1),
+        };
+    if tiles {
+        return on_tiles(TileOut::Bands(f), a, b.into(), false, bias, None);
     }
-    matmul_bands_a16_widened(scratch, a, b, bias, row_work, f)
+    matmul_bands_by_parts(scratch, a, b, bias, row_work, f)
 }
 
-/// The portable [`matmul_bands`]: the whole product into `scratch`, then `f` on parts.
+/// The portable [`matmul_bands`]: the whole product into `scratch` (a bf16 `a` widened to `T`),
+/// then `f` on parts.
 fn matmul_bands_by_parts<T: Scalar>(
     scratch: &mut Vec<T>,
-    a: MatRef<'_, T>,
+    a: MatOperand<'_, T>,
     b: MatRef<'_, T>,
     bias: Option<&[T]>,
     row_work: usize,
     f: BandFn<'_, T>,
 ) {
+    let wide;
+    let a = match a {
+        MatOperand::Values(a) => a,
+        MatOperand::Bf16(a) => {
+            wide = widen::<T>(a);
+            MatRef::row_major(&wide, a.rows, a.cols)
+        }
+    };
     let (m, n) = (a.rows, b.cols);
     if scratch.len() < m * n {
         scratch.resize(m * n, T::zero());
@@ -478,23 +478,6 @@ fn matmul_bands_by_parts<T: Scalar>(
         let r = b.start * BAND_ROWS..(b.end * BAND_ROWS).min(m);
         f(r.clone(), &c[r.start * n..r.end * n])
     });
-}
-
-fn matmul_bands_f32(
-    scratch: &mut Vec<f32>,
-    a: MatRef<'_, f32>,
-    b: MatRef<'_, f32>,
-    bias: Option<&[f32]>,
-    row_work: usize,
-    f: BandFn<'_, f32>,
-) {
-    let (m, n, k) = (a.rows, b.cols, a.cols);
-    if n > 0 && uses_bf16(m, n, k) {
-        return timed(Path::Bf16Tiles, m, n, k, false, || {
-            tiles::matmul_bands(a.into(), b, bias, f, amx_call_threads(m, n, k))
-        });
-    }
-    matmul_bands_by_parts(scratch, a, b, bias, row_work, f)
 }
 
 fn matmul_f32(c: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>, accumulate: bool) {
@@ -655,53 +638,36 @@ mod tests {
         let (m, n, k) = (300, 200, 150);
         let a: Vec<f32> = pseudo(m * k, 3).iter().map(|&x| x as f32).collect();
         let b: Vec<f32> = pseudo(k * n, 4).iter().map(|&x| x as f32).collect();
-        let mut serial = vec![0.0f32; m * n];
-        let mut parallel = vec![0.0f32; m * n];
-        // Call the kernels with explicit parallelism rather than through the global knob.
-        unsafe {
-            gemm::gemm(
-                m,
-                n,
-                k,
-                serial.as_mut_ptr(),
-                1,
-                n as isize,
-                false,
-                a.as_ptr(),
-                1,
-                k as isize,
-                b.as_ptr(),
-                1,
-                n as isize,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            );
-            gemm::gemm(
-                m,
-                n,
-                k,
-                parallel.as_mut_ptr(),
-                1,
-                n as isize,
-                false,
-                a.as_ptr(),
-                1,
-                k as isize,
-                b.as_ptr(),
-                1,
-                n as isize,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::Rayon(2),
-            );
-        }
+        // Call the kernel with explicit parallelism rather than through the global knob.
+        let run = |parallelism| {
+            let mut c = vec![0.0f32; m * n];
+            // SAFETY: c, a and b are row-major m x n, m x k and k x n, as the strides say.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    c.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    false,
+                    a.as_ptr(),
+                    1,
+                    k as isize,
+                    b.as_ptr(),
+                    1,
+                    n as isize,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    parallelism,
+                )
+            };
+            c
+        };
+        let (serial, parallel) = (run(gemm::Parallelism::None), run(gemm::Parallelism::Rayon(2)));
         assert_eq!(serial, parallel);
     }
 }
