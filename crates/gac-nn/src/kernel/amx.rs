@@ -169,7 +169,7 @@ pub(crate) enum TileOut<'a> {
 pub(crate) struct TileProduct<'a> {
     /// Where the output goes.
     pub out: TileOut<'a>,
-    /// Row-major, or transposed with unit row stride.
+    /// Values in any strides; bf16 bits row-major, or transposed with unit row stride.
     pub a: crate::mat::MatOperand<'a, f32>,
     /// As bf16 bits only row-major, and then with no bands, bias or row sums.
     pub b: crate::mat::MatOperand<'a, f32>,
@@ -1755,6 +1755,6 @@ mod imp {
 
 /// Never reached off x86_64 ([`available`] says no there); keeps the dispatch code target-free.
 #[cfg(not(target_arch = "x86_64"))]
-pub(crate) fn tile_product(_: TileProduct<'_>) {
-    unreachable!("the AMX kernel exists only on x86_64")
+pub(crate) fn tile_product(p: TileProduct<'_>) {
+    unreachable!("the AMX kernel exists only on x86_64 ({} threads asked)", p.threads)
 }
