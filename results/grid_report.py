@@ -90,6 +90,17 @@ def interval(rly, scores: dict[str, np.ndarray], func, reps: int, seed: int = 0)
     )
 
 
+def projected_hours(t: report.Trial, final_step: int) -> float:
+    """A trial's wall-clock hours for `final_step` steps: its own once it got there, else the hours
+    so far plus the steps left at its learning-phase pace (the warm-up's pace would flatter it)."""
+    if t.last_step >= final_step:
+        return t.wall_clock_s / 3600
+    rate = t.learning_steps_per_s
+    if not rate > 0:
+        return float("nan")
+    return (t.wall_clock_s + (final_step - t.last_step) / rate) / 3600
+
+
 def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly, metrics,
                  reps: int) -> tuple[list[str], dict]:
     """The task's table and curves; returns the lines and {algorithm: {seed: final return}}."""
@@ -108,7 +119,7 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
         f"### {env}",
         "",
         f"| algorithm | seeds started | finished ({final_step:,} steps) | final return: mean +- sd | final IQM [95% CI] "
-        "| max-average return +- sd (step) | the paper (gym v2, 5 seeds) | learning steps/s | hours per 1M steps (pace so far) "
+        "| max-average return +- sd (step) | the paper (gym v2, 5 seeds) | learning steps/s | hours per 1M steps (so far, the rest at the learning pace) "
         "| not finished (last evaluation step: return) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -142,7 +153,7 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
                 else f"{fmt(mean_curve[at])} ({steps[at]:,})",
             ]
         learn_sps = np.median([t.learning_steps_per_s for t in group])
-        hours = np.median([t.wall_clock_s / t.last_step * final_step / 3600 for t in group])
+        hours = np.median([projected_hours(t, final_step) for t in group])
         lines.append(
             f"| {name} | {len(group)} ({', '.join(str(t.seed) for t in group)}) "
             f"| {len(done)} ({', '.join(str(t.seed) for t in done) or '-'}) | {' | '.join(final_cells)} | {paper} "

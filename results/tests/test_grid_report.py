@@ -20,8 +20,10 @@ EVERY = 5_000
 
 
 def write_trial(root: Path, env: str, name: str, returns: list[float], wall_per_step: float = 0.01,
-                done: int | None = None) -> None:
-    """A progress.csv with one episode row per 1000 steps and the given evaluations at 5k, 10k, ..."""
+                done: int | None = None, learning_wall_per_step: float | None = None) -> None:
+    """A progress.csv with one episode row per 1000 steps and the given evaluations at 5k, 10k, ...;
+    seconds a step: `wall_per_step` in the 1000-step warm-up, `learning_wall_per_step` (default the
+    same) after it."""
     folder = root / env / name
     folder.mkdir(parents=True)
     (folder / "config.toml").write_text("[train]\nwarmup_steps = 1_000\n")
@@ -33,7 +35,9 @@ def write_trial(root: Path, env: str, name: str, returns: list[float], wall_per_
         w = csv.writer(f)
         w.writerow(["step", "wall_clock_s", "eval_return"])
         for step in range(1000, last + 1, 1000):
-            w.writerow([step, f"{step * wall_per_step:.3f}", evals.get(step, "")])
+            learning = learning_wall_per_step if learning_wall_per_step is not None else wall_per_step
+            wall = min(step, 1000) * wall_per_step + max(step - 1000, 0) * learning
+            w.writerow([step, f"{wall:.3f}", evals.get(step, "")])
 
 
 def results_md(tmp: Path) -> Path:
@@ -73,7 +77,8 @@ def grid(tmp_path: Path) -> Path:
             else:
                 write_trial(logs, env, f"gac-fast-s{seed}", [300.0, 500.0, 700.0, 2.0 * mean + seed])
     # The `paper` preset on one task, far from finished: its own row, and no say in the aggregate.
-    write_trial(logs, "Hopper-v5", "gac-paper-s0", [100.0])
+    # Its warm-up ran at 1000 steps/s and its learning at 1.
+    write_trial(logs, "Hopper-v5", "gac-paper-s0", [100.0], wall_per_step=0.001, learning_wall_per_step=1.0)
     return logs
 
 
@@ -90,6 +95,10 @@ def test_task_table_has_the_papers_statistics(grid: Path, tmp_path: Path) -> Non
     assert gac[6] == "GAC AIQN 3234 +- 122"
     # 10 s per 1000 steps: 100 steps/s after the warm-up, 20k steps in 200 s.
     assert gac[7] == "100.0" and gac[8] == "0.1"
+    # Unfinished: 4001 s for 5000 steps, then 15000 more at 1 step/s (not 4001 / 5000 * 20000 s,
+    # which the fast warm-up would flatter: 4.4 h).
+    paper = table_row(text, "Hopper-v5", "GAC paper")
+    assert paper[7] == "1.0" and paper[8] == "5.3"
 
 
 def test_unfinished_trial_is_listed_not_counted(grid: Path, tmp_path: Path) -> None:
