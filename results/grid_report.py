@@ -15,7 +15,9 @@ from an earlier, shorter stage of the grid); finished trials make the numbers, a
 that started is listed and drawn. Per task, as the paper's table: the final return (the
 evaluation at the final step; mean +- sd over seeds) and the max-average return (the maximum over
 evaluation steps of the seed-averaged curve, +- the seeds' sd at that step), the IQM of the final
-returns with a 95% stratified-bootstrap interval, and the paper's number beside them.
+returns with a 95% stratified-bootstrap interval, and the paper's number beside them; then, per
+trial, its evaluations in the second half of the budget (mean, median, 10th percentile, and how
+many fell below half its late median), which say how often a learned policy is lost again.
 
 Across tasks (rliable, Agarwal et al. 2021): final returns normalised per task by TD3's mean
 final return on that task in this grid (1 = TD3's level, 0 = a return of zero), on the tasks
@@ -101,6 +103,21 @@ def projected_hours(t: report.Trial, final_step: int) -> float:
     return (t.wall_clock_s + (final_step - t.last_step) / rate) / 3600
 
 
+def late_stability(t: Trial, final_step: int) -> list[str]:
+    """One trial's evaluations in the second half of the budget (after `final_step` / 2): how many,
+    their mean, median and 10th percentile, and how many fell below half the trial's own late
+    median. The final and max-average returns read one step each; this reads how often a policy
+    that has learned the task loses it again."""
+    window = (t.eval_steps > final_step // 2) & (t.eval_steps <= final_step)
+    late = t.eval_returns[window]
+    if not len(late):
+        return ["0", "-", "-", "-", "-"]
+    median = float(np.median(late))
+    drops = int(np.sum(late < 0.5 * median))
+    return [f"{len(late)} (to {t.eval_steps[window][-1]:,})", fmt(float(late.mean())), fmt(median),
+            fmt(float(np.percentile(late, 10))), f"{drops} ({drops / len(late):.0%})"]
+
+
 def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly, metrics,
                  reps: int) -> tuple[list[str], dict]:
     """The task's table and curves; returns the lines and {algorithm: {seed: final return}}."""
@@ -182,6 +199,17 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
     png = out / f"{env}_curves.png"
     report.save_figure(fig, ax, png)
     lines += ["", f"![{env} learning curves]({out.name}/{png.name})", ""]
+    half = final_step // 2
+    lines += [
+        f"Late training, per trial: the evaluations after {half:,} steps (finished or not).",
+        "",
+        f"| trial | evaluations after {half:,} | mean | median | 10th percentile | below half the median |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, group in groups.items():
+        for t in group:
+            lines.append(f"| {name} seed {t.seed} | {' | '.join(late_stability(t, final_step))} |")
+    lines.append("")
     return lines, finals
 
 

@@ -144,3 +144,17 @@ def test_no_aggregate_until_an_algorithm_finishes_everywhere(tmp_path: Path) -> 
     assert "Not yet: the aggregate needs" in text
     assert "Hopper-v5: GAC 0 finished, TD3 1 finished" in text
     assert table_row(text, "Hopper-v5", "GAC")[3] == "-"
+
+
+def test_late_stability_counts_the_drops(tmp_path: Path) -> None:
+    logs = tmp_path / "grid1m"
+    # After 10k (half of 20k): 1000 at 15k and 100 at 20k; the 25k evaluation is past the budget.
+    write_trial(logs, "Hopper-v5", "td3-fast-s0", [0.0, 0.0, 1000.0, 100.0, 5000.0])
+    write_trial(logs, "Hopper-v5", "gac-fast-s0", [100.0, 200.0])
+    text = run(tmp_path, logs)
+    late = text.split("Late training, per trial: the evaluations after 10,000 steps", 1)[1]
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")]
+            for line in late.splitlines() if line.startswith("| ") and "seed" in line}
+    # median 550, 10th percentile 100 + 0.1 * 900, and 100 < 275 is one drop of two.
+    assert rows["TD3 seed 0"][1:] == ["2 (to 20,000)", "550", "550", "190", "1 (50%)"]
+    assert rows["GAC seed 0"][1:] == ["0", "-", "-", "-", "-"]
