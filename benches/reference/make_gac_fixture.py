@@ -10,8 +10,11 @@ every random number each iteration draws, which the Rust test `write_gac_inputs`
     python benches/reference/make_gac_fixture.py
 
 one pair of files per case (gac_<case>_inputs and gac_<case>_update: the `fast` presets of
-Hopper, Walker2d and HalfCheetah, which differ in the target distribution and the clipping, and
-the `reference` preset, the authors' code with its quirks).
+Hopper, Walker2d and HalfCheetah, which differ in the target distribution and the clipping; the
+`reference` preset, the authors' code with its quirks, and the same with linear weights, which
+its quirk collapses to 1; and three cases of choices no preset makes: the IQN actor with
+per-state weights and a binding exp clip, each state's top third of candidates with per-state
+Boltzmann weights, and a first iteration that keeps no candidate).
 One iteration, for N states with K delayed-actor samples and U uniform candidates each:
   1. (target networks, no gradient) K samples of the delayed actor at s with the value taus (at
      s' with the reference's quirks); y_v = min over the two target critics of the mean of their
@@ -21,9 +24,10 @@ One iteration, for N states with K delayed-actor samples and U uniform candidate
      y_Q = r + gamma (1 - terminated) v'(s').
   2. Each critic: MSE towards y_Q at (s, clamp(a + critic noise, -1, 1)), its own gradient clip
      (or one over both critics' joint norm), Adam. The value network: MSE towards y_v at s, clip, Adam.
-  3. The actor: the candidates with A > 0, weights min(exp(A), 20) normalised to sum to 1 over
-     the batch (or, by the preset, exp(A / T) or A; or left raw, the loss then divided by the
-     kept candidates times D); a teacher-forced pass at the kept candidates with the actor taus (per state, in
+  3. The actor: the candidates with A > 0 (or each state's best round(f C) by A), weights
+     min(exp(A), 20) normalised to sum to 1 over the batch (or, by the preset, exp(A / T) or A;
+     normalised per state, the loss then divided by N; or left raw, the loss then divided by the
+     kept candidates times D); nothing kept: no actor step; a teacher-forced pass at the kept candidates with the actor taus (per state, in
      candidate order); the Huber quantile loss (kappa 1) sum_r w_r sum_d rho_tau(a_rd - pred_rd)
      (divisor 1 with batch-normalised weights); clip; Adam.
   4. Polyak averaging of the four targets.
@@ -33,6 +37,7 @@ and p_d = leaky(prev_emb(cos(pi i (a_{d-1} + 1) / 2))) with a_{-1} = 0 (the "sig
 the reference's is cos(pi i a_{d-1}));
 a GRU over [s, p_d] from h = 0; a_d = tanh(head(g_d * t_d)), head = Linear, leaky, Linear. When
 sampling, a_{d-1} is the sample's own previous coordinate; when training, the kept candidate's.
+The IQN actor: a_d = tanh(out(leaky(fc(leaky(state_emb(s)) * leaky(tau_emb(cos(pi i tau_d)))))))_d.
 
 Needs torch and numpy. Writes `gac_<case>_update.safetensors` (the inputs again, then after{k}.<net>.*
 for actor, q1, q2, value and target.<the same>; Adam's moments as after{k}.opt.<net>_opt.<param>
@@ -116,6 +121,30 @@ class Actor(nn.Module):
             out.append(a)
             prev = target[:, d]
         return torch.stack(out, 1)
+
+
+class IqnActor(nn.Module):
+    """a_d = tanh(out(leaky(fc(leaky(state_emb(s)) * leaky(tau_emb(cos(pi i tau_d)))))))_d: one
+    network evaluation per dimension, each with its own tau, of which output d is kept."""
+
+    def __init__(self, obs, act, hidden, fc_hidden, n_cos):
+        super().__init__()
+        self.n_cos = n_cos
+        self.state_emb = nn.Linear(obs, hidden)
+        self.tau_emb = nn.Linear(n_cos, hidden)
+        self.fc = nn.Linear(hidden, fc_hidden)
+        self.out = nn.Linear(fc_hidden, act)
+
+    def sample(self, state, tau):
+        s = F.leaky_relu(self.state_emb(state), SLOPE)
+        out = []
+        for d in range(tau.shape[1]):
+            t = F.leaky_relu(self.tau_emb(cos_features(tau[:, d], self.n_cos)), SLOPE)
+            out.append(torch.tanh(self.out(F.leaky_relu(self.fc(s * t), SLOPE)))[:, d])
+        return torch.stack(out, 1)
+
+    def teacher_forced(self, state, tau, target):
+        return self.sample(state, tau)  # no conditioning between dimensions
 
 
 def critic(inputs, hidden):
@@ -208,8 +237,20 @@ def iteration(cfg, nets, opts, b):
     lv = regress(value, opts["value"], s, y_v, clip(cfg, "value_grad_clip"))
 
     adv = (cand_q - v_s[:, None]).double()
-    assert adv.abs().min() > 1e-4, "an advantage this close to 0 would make the keep rule fragile: change the data"
-    keep = adv > 0
+    if cfg["keep_top_fraction"] == "none":
+        assert adv.abs().min() > 1e-4, "an advantage this close to 0 would make the keep rule fragile: change the data"
+        keep = adv > 0
+    else:
+        # Each state's best round(f C) candidates by advantage, whatever their sign (round half
+        # away from zero).
+        top = min(c, math.floor(cfg["keep_top_fraction"] * c + 0.5))
+        ranked = adv.sort(1, descending=True).values
+        if top == 0:
+            keep = torch.zeros_like(adv, dtype=torch.bool)
+        else:
+            if top < c:
+                assert (ranked[:, top - 1] - ranked[:, top]).min() > 1e-4, "a near tie at the cut: change the data"
+            keep = adv >= ranked[:, top - 1:top]
     stats = {"critic_loss": l1 + l2, "value_loss": lv, "kept_fraction": keep.sum().item() / (n * c),
              "actor_loss": float("nan")}
     if keep.any():  # nothing kept: no actor step (Algorithm 2's update over an empty set)
@@ -227,17 +268,30 @@ def actor_step(cfg, actor, opt, s, candidates, adv, keep, actor_taus):
     taus = torch.cat([actor_taus[i, :counts[i]] for i in range(n)], 0)
     a = adv[keep]
     kind = cfg["target"]["kind"]
-    if kind == "exp_clipped":
+    norm = cfg["weight_normalization"]
+    if cfg["reference_quirks"] and kind in ("linear", "boltzmann"):
+        # The reference normalises these over a size-1 axis: every weight is 1.
+        w = torch.ones_like(a)
+    elif kind == "exp_clipped":
         w = a.exp().clamp(max=cfg["target"]["clip"])
     elif kind == "boltzmann":
-        w = (a / cfg["target"]["temperature"]).exp()
+        # softmax(A / T) over the group the weights are normalised in (the state or the batch).
+        t = cfg["target"]["temperature"]
+        w = torch.cat([torch.softmax(adv[i][keep[i]] / t, 0) for i in range(n)]) if norm == "state" \
+            else torch.softmax(a / t, 0)
+    elif kind == "uniform":
+        w = torch.ones_like(a)
     else:
         assert kind == "linear", kind
         w = a
-    if cfg["weight_normalization"] == "batch":
+    if norm == "batch":
         w, divisor = w / w.sum(), 1.0
+    elif norm == "state":
+        # Each state's kept weights sum to one; Algorithm 2's sum divided by the batch's N states.
+        sums = torch.zeros(n, dtype=w.dtype).index_add_(0, states, w)
+        w, divisor = w / sums[states], float(n)
     else:  # "none": raw weights and the reference's plain mean over (candidate, dimension)
-        assert cfg["weight_normalization"] == "none", cfg["weight_normalization"]
+        assert norm == "none", norm
         divisor = float(w.numel() * actor_taus.shape[2])
     w = w.float()
     opt.zero_grad()
@@ -255,13 +309,14 @@ def actor_step(cfg, actor, opt, s, candidates, adv, keep, actor_taus):
 def fixture(inputs_path, out_path):
     inputs, meta = load(inputs_path)
     cfg = tomllib.loads(meta["config"])
-    assert cfg["actor"] == "aiqn" and cfg["keep_top_fraction"] == "none"
-    # The reference's quirks collapse linear and Boltzmann weights to 1 (not written here).
-    assert not cfg["reference_quirks"] or cfg["target"]["kind"] == "exp_clipped"
     obs, act = int(meta["obs_dim"]), int(meta["act_dim"])
+    if cfg["actor"] == "iqn":
+        actor = IqnActor(obs, act, cfg["actor_hidden"], cfg["iqn_hidden"], cfg["cosine_features"])
+    else:
+        assert cfg["actor"] == "aiqn", cfg["actor"]
+        actor = Actor(obs, cfg["actor_hidden"], cfg["cosine_features"], cfg["prev_action_embedding"] == "signed")
     nets = {
-        "actor": loaded(Actor(obs, cfg["actor_hidden"], cfg["cosine_features"], cfg["prev_action_embedding"] == "signed"),
-                        inputs, "init.actor"),
+        "actor": loaded(actor, inputs, "init.actor"),
         "q1": loaded(critic(obs + act, cfg["critic_hidden"]), inputs, "init.q1"),
         "q2": loaded(critic(obs + act, cfg["critic_hidden"]), inputs, "init.q2"),
         "value": loaded(critic(obs, cfg["critic_hidden"]), inputs, "init.value"),
@@ -279,13 +334,17 @@ def fixture(inputs_path, out_path):
             for p, v in net.state_dict().items():
                 out[f"after{k}.{name}.{p}"] = v.clone()
         for name, v in stats.items():
-            out[f"after{k}.{name}"] = torch.tensor([v], dtype=torch.float32)
+            if not math.isnan(v):  # no actor loss where nothing was kept (safetensors readers refuse NaN)
+                out[f"after{k}.{name}"] = torch.tensor([v], dtype=torch.float32)
         # Adam's moments under gac's checkpoint names: its first step moves a parameter by
         # lr sign(g) whatever |g| is, so the parameters alone test the gradients' signs.
         for name, opt in opts.items():
             for p, param in nets[name].named_parameters():
                 for key in ("exp_avg", "exp_avg_sq"):
-                    out[f"after{k}.opt.{name}_opt.{p}.{key}"] = opt.state[param][key].clone()
+                    # An optimiser that never stepped (nothing kept) holds no state: zero moments.
+                    state = opt.state.get(param, {})
+                    out[f"after{k}.opt.{name}_opt.{p}.{key}"] = state[key].clone() if key in state \
+                        else torch.zeros_like(param.detach())
         print(f"{meta['case']}, iteration {k}: " + ", ".join(f"{name} {v:.6g}" for name, v in stats.items()))
         k += 1
     # gac's checksum covers the inputs file only.

@@ -22,7 +22,7 @@
 use std::path::PathBuf;
 
 use gac_core::agent::Agent;
-use gac_core::config::{Config, GacConfig, TargetDistribution, Task};
+use gac_core::config::{ActorKind, Config, GacConfig, TargetDistribution, Task, WeightNormalization};
 use gac_core::gac::Gac;
 use gac_core::replay::{Batch, ReplayBuffer};
 use gac_core::rng::{normal, stream, Purpose};
@@ -45,7 +45,25 @@ const ITERATIONS: u64 = 2;
 /// of the two iterations or both (actor 0.04, critics 1, value 0.2), and Walker2d's temperature
 /// is 0.2 rather than 1 (at 1 its weights would equal Hopper's exp(A), which the clip at 20 never
 /// reaches here). Three action dimensions, so that the AIQN's recurrence runs past its second step.
-const CASES: [(&str, u64); 4] = [("hopper", 9), ("walker2d", 9), ("halfcheetah", 9), ("reference", 9)];
+///
+/// Four more cases reach the choices that no preset makes: `iqn`, the IQN actor with each
+/// state's weights normalised to one (Table 1's per-state distribution, the loss divided by N)
+/// and exp(A) clipped at 1.05, so that the clip binds; `top`, each state's best third of the
+/// candidates by advantage (`keep_top_fraction`, negative advantages included) with per-state
+/// Boltzmann weights at temperature 0.1; `reference_linear`, the reference preset with linear
+/// weights, which its quirk collapses to 1; `empty`, the Hopper preset at a seed whose first
+/// iteration keeps no candidate (every advantage negative) and whose second keeps 40%, so that
+/// the actor skips a step (its loss NaN, its optimiser untouched) and then takes Adam's first.
+const CASES: [(&str, u64); 8] = [
+    ("hopper", 9),
+    ("walker2d", 9),
+    ("halfcheetah", 9),
+    ("reference", 9),
+    ("iqn", 5),
+    ("top", 9),
+    ("reference_linear", 9),
+    ("empty", 10),
+];
 
 fn fixture_path(case: &str, what: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("tests/fixtures/gac_{case}_{what}.safetensors"))
@@ -55,8 +73,8 @@ fn fixture_path(case: &str, what: &str) -> PathBuf {
 /// two: the sampler's blocks, and a short last one.
 fn config(case: &str) -> GacConfig {
     let mut c = match case {
-        "reference" => Config::reference().gac,
-        "hopper" => Config::fast_for(Task::Hopper).gac,
+        "reference" | "reference_linear" => Config::reference().gac,
+        "hopper" | "iqn" | "top" | "empty" => Config::fast_for(Task::Hopper).gac,
         "walker2d" => Config::fast_for(Task::Walker2d).gac,
         "halfcheetah" => Config::fast_for(Task::HalfCheetah).gac,
         other => panic!("no case {other}"),
@@ -64,7 +82,7 @@ fn config(case: &str) -> GacConfig {
     c.actor_hidden = 8;
     c.cosine_features = 6;
     c.critic_hidden = vec![8, 8];
-    c.samples = if case == "reference" { 4 } else { 3 };
+    c.samples = if case.starts_with("reference") { 4 } else { 3 };
     c.uniform_samples = 3;
     c.batch_size = 5;
     c.sampler_block = 2;
@@ -79,6 +97,18 @@ fn config(case: &str) -> GacConfig {
             c.value_grad_clip = Some(0.2);
         }
         "walker2d" => c.target = TargetDistribution::Boltzmann { temperature: 0.2 },
+        "iqn" => {
+            c.actor = ActorKind::Iqn;
+            c.iqn_hidden = 5;
+            c.weight_normalization = WeightNormalization::State;
+            c.target = TargetDistribution::ExpClipped { clip: 1.05 };
+        }
+        "top" => {
+            c.keep_top_fraction = Some(0.34);
+            c.weight_normalization = WeightNormalization::State;
+            c.target = TargetDistribution::Boltzmann { temperature: 0.1 };
+        }
+        "reference_linear" => c.target = TargetDistribution::Linear,
         _ => {}
     }
     c
@@ -171,13 +201,18 @@ fn close(what: &str, got: f64, want: f64) {
 /// `k` steps, by the fixture's Adam moments (exp_avg_k = 0.9 exp_avg_{k-1} + 0.1 g_k). There Adam's
 /// step, lr g / (|g| + eps) on the first, turns the last bits of a gradient that cancels to ~1e-8
 /// into a move of up to lr, so two implementations part by more than rounding; the test compares
-/// those elements to within lr k (their sign is all a step of them can tell).
+/// those elements to within lr k (their sign is all a step of them can tell). An iteration
+/// before the optimiser's first step (all second moments 0) moved nothing and flags nothing.
 fn near_zero_gradient(f: &TensorFile, net: &str, param: &str, k: u64, len: usize) -> Vec<bool> {
     let mut near = vec![false; len];
     let mut before = vec![0.0f64; len];
     for j in 1..=k {
         let name = format!("after{j}.opt.{net}_opt.{param}.exp_avg");
         let m = f.get::<f32>(&name, None).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let second = f.get::<f32>(&format!("{name}_sq"), None).unwrap();
+        if second.iter().all(|&v| v == 0.0) {
+            continue; // the optimiser has not stepped yet (no candidate kept): nothing moved
+        }
         for (i, &m) in m.iter().enumerate() {
             let g = (f64::from(m) - 0.9 * before[i]) / 0.1;
             near[i] |= g.abs() < 10.0 * 1e-8;
@@ -214,14 +249,14 @@ fn assert_params(f: &TensorFile, name: &str, k: u64, lr: f64, net: &dyn Module<f
     (tensors, loose)
 }
 
-fn two_iterations_match_pytorch(case: &str, seed: u64) {
+fn two_iterations_match_pytorch(case: &str, seed: u64, threads: usize) {
     let path = fixture_path(case, "update");
     let f = TensorFile::open(&path)
         .unwrap_or_else(|e| panic!("{e}: run write_gac_inputs, then benches/reference/make_gac_fixture.py"));
     let cfg = config(case);
     assert_eq!(f.meta("config"), Some(toml::to_string(&cfg).unwrap().as_str()), "the fixture's config is this test's");
     assert_eq!(f.meta("seed"), Some(seed.to_string().as_str()));
-    let mut agent = Gac::new(OBS, ACT, &cfg, seed, 1);
+    let mut agent = Gac::new(OBS, ACT, &cfg, seed, threads);
     // The starting networks are gac's own initialisation: the fixture's copy must be the same.
     let nets = |a: &Gac| -> Vec<(&'static str, Box<dyn Module<f32>>)> {
         vec![
@@ -249,7 +284,8 @@ fn two_iterations_match_pytorch(case: &str, seed: u64) {
             loose += near_zero;
             net.visit_params(&mut |p| elements += p.value.len());
         }
-        assert_eq!(compared, 2 * (14 + 3 * 6), "every parameter of the eight networks");
+        let actor_tensors = if cfg.actor == ActorKind::Iqn { 8 } else { 14 };
+        assert_eq!(compared, 2 * (actor_tensors + 3 * 6), "every parameter of the eight networks");
         assert!(loose * 10 <= elements, "{loose} of {elements} elements had near-zero gradients: change the data");
         // Adam's moments (exp_avg is 0.1 g after one step): the gradients' sizes.
         let mut w = TensorWriter::new();
@@ -267,30 +303,44 @@ fn two_iterations_match_pytorch(case: &str, seed: u64) {
             }
             moments += 1;
         }
-        assert_eq!(moments, 2 * (14 + 3 * 6), "both moments of every trained parameter");
+        assert_eq!(moments, 2 * (actor_tensors + 3 * 6), "both moments of every trained parameter");
         for stat in ["critic_loss", "value_loss", "kept_fraction", "actor_loss"] {
-            let want = f64::from(f.get::<f32>(&format!("after{k}.{stat}"), Some(&[1])).unwrap()[0]);
-            close(&format!("iteration {k}: {stat}"), stats.get(stat).unwrap(), want);
+            let got = stats.get(stat).unwrap();
+            let name = format!("after{k}.{stat}");
+            if f.shape(&name).is_none() {
+                // Nothing kept: the fixture has no actor loss, gac's is NaN, and no step was taken.
+                assert!(stat == "actor_loss" && got.is_nan(), "iteration {k}: {stat}: gac {got}, none in the fixture");
+            } else {
+                close(&format!("iteration {k}: {stat}"), got, f64::from(f.get::<f32>(&name, Some(&[1])).unwrap()[0]));
+            }
         }
     }
 }
 
-#[test]
-fn two_hopper_fast_iterations_match_pytorch() {
-    two_iterations_match_pytorch(CASES[0].0, CASES[0].1);
+/// One test per case, so that a failure names its case.
+macro_rules! cases {
+    ($($test:ident: $index:expr),* $(,)?) => {$(
+        #[test]
+        fn $test() {
+            two_iterations_match_pytorch(CASES[$index].0, CASES[$index].1, 1);
+        }
+    )*};
 }
 
-#[test]
-fn two_walker2d_fast_iterations_match_pytorch() {
-    two_iterations_match_pytorch(CASES[1].0, CASES[1].1);
+cases! {
+    two_hopper_fast_iterations_match_pytorch: 0,
+    two_walker2d_fast_iterations_match_pytorch: 1,
+    two_halfcheetah_fast_iterations_match_pytorch: 2,
+    two_reference_iterations_match_pytorch: 3,
+    two_iqn_iterations_match_pytorch: 4,
+    two_top_fraction_iterations_match_pytorch: 5,
+    two_reference_linear_iterations_match_pytorch: 6,
+    two_empty_keep_set_iterations_match_pytorch: 7,
 }
 
+/// The update's answer does not depend on the thread count (the sampler's blocks and the
+/// products' row splits are fixed): the Hopper case on two threads against the same fixture.
 #[test]
-fn two_halfcheetah_fast_iterations_match_pytorch() {
-    two_iterations_match_pytorch(CASES[2].0, CASES[2].1);
-}
-
-#[test]
-fn two_reference_iterations_match_pytorch() {
-    two_iterations_match_pytorch(CASES[3].0, CASES[3].1);
+fn two_hopper_fast_iterations_on_two_threads_match_pytorch() {
+    two_iterations_match_pytorch(CASES[0].0, CASES[0].1, 2);
 }
