@@ -23,6 +23,9 @@ use gac_core::td3::Td3;
 use gac_nn::io::{TensorFile, TensorWriter};
 use gac_nn::{Mlp, Module};
 
+mod reference;
+use reference::assert_moments;
+
 fn fixture(name: &str) -> TensorFile {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name);
     TensorFile::open(&path).unwrap_or_else(|e| panic!("{e}: run benches/reference/make_baseline_fixtures.py"))
@@ -64,27 +67,6 @@ fn assert_params(f: &TensorFile, prefix: &str, net: &Mlp<f32>) {
     });
 }
 
-/// Adam's moments in gac's checkpoint of `agent` against every `after<k>.opt.*` of the fixture
-/// (PyTorch's, under the checkpoint's names); returns how many tensors were compared.
-fn assert_moments(f: &TensorFile, k: usize, agent: &dyn Agent) -> usize {
-    let mut w = TensorWriter::new();
-    agent.write_checkpoint("", &mut w);
-    let checkpoint = TensorFile::from_bytes("gac's checkpoint".into(), w.to_bytes().unwrap()).unwrap();
-    let prefix = format!("after{k}.");
-    let mut compared = 0;
-    for name in f.names().filter(|n| n.starts_with(&format!("{prefix}opt."))) {
-        let key = &name[prefix.len()..];
-        let want = f.get::<f32>(name, None).unwrap();
-        let got = checkpoint.get::<f32>(key, f.shape(name)).unwrap_or_else(|e| panic!("{key}: {e}"));
-        for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
-            let (g, w) = (f64::from(g), f64::from(w));
-            assert!((g - w).abs() <= 1e-7 + 1e-3 * w.abs(), "{key}[{i}] after update {k}: gac {g}, PyTorch {w}");
-        }
-        compared += 1;
-    }
-    compared
-}
-
 #[test]
 fn td3_updates_match_pytorch() {
     let f = fixture("td3_update.safetensors");
@@ -112,7 +94,7 @@ fn td3_updates_match_pytorch() {
             assert_params(&f, &format!("{after}.target"), td3.critic_target(i));
         }
         // Both critics' moments, and from update 2 the actor's (6 parameters a network, 2 moments each).
-        assert_eq!(assert_moments(&f, k, &td3), if k == 1 { 24 } else { 36 });
+        assert_eq!(assert_moments(&f, k as u64, &td3, "", "opt.", 1e-7), if k == 1 { 24 } else { 36 });
         if k == 1 {
             let mut w = TensorWriter::new();
             td3.write_checkpoint("", &mut w);
@@ -168,6 +150,6 @@ fn sac_updates_match_pytorch() {
         }
         close("alpha after the update", sac.alpha(), scalar(&f, &format!("{after}.alpha")));
         // The actor's and both critics' moments (6 parameters each, 2 moments) and the temperature's.
-        assert_eq!(assert_moments(&f, k, &sac), 38);
+        assert_eq!(assert_moments(&f, k as u64, &sac, "", "opt.", 1e-7), 38);
     }
 }

@@ -30,6 +30,9 @@ use gac_nn::io::{TensorFile, TensorWriter};
 use gac_nn::Module;
 use rand::{RngExt, SeedableRng};
 
+mod reference;
+use reference::assert_moments;
+
 const OBS: usize = 3;
 const ACT: usize = 3;
 const ITERATIONS: u64 = 2;
@@ -288,21 +291,7 @@ fn two_iterations_match_pytorch(case: &str, seed: u64, threads: usize) {
         assert_eq!(compared, 2 * (actor_tensors + 3 * 6), "every parameter of the eight networks");
         assert!(loose * 10 <= elements, "{loose} of {elements} elements had near-zero gradients: change the data");
         // Adam's moments (exp_avg is 0.1 g after one step): the gradients' sizes.
-        let mut w = TensorWriter::new();
-        agent.write_checkpoint("gac", &mut w);
-        let checkpoint = TensorFile::from_bytes("gac's checkpoint".into(), w.to_bytes().unwrap()).unwrap();
-        let prefix = format!("after{k}.opt.");
-        let mut moments = 0;
-        for name in f.names().filter(|n| n.starts_with(&prefix)) {
-            let key = format!("gac.{}", &name[prefix.len()..]);
-            let want = f.get::<f32>(name, None).unwrap();
-            let got = checkpoint.get::<f32>(&key, f.shape(name)).unwrap_or_else(|e| panic!("{key}: {e}"));
-            for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
-                let (g, w) = (f64::from(g), f64::from(w));
-                assert!((g - w).abs() <= 1e-9 + 1e-3 * w.abs(), "{key}[{i}]: gac {g}, PyTorch {w}");
-            }
-            moments += 1;
-        }
+        let moments = assert_moments(&f, k, &agent, "gac", "gac.", 1e-9);
         assert_eq!(moments, 2 * (actor_tensors + 3 * 6), "both moments of every trained parameter");
         for stat in ["critic_loss", "value_loss", "kept_fraction", "actor_loss"] {
             let got = stats.get(stat).unwrap();
