@@ -79,10 +79,12 @@ QUIET_STEPS_PER_S = {
         "Swimmer": {"GAC": 49, "TD3": 95, "SAC": 107},
     },
     "Zen 3 (AVX2)": {
-        # GAC's later rate (52.5k-58k steps); its first steps ran 19.4, as the others' estimates.
+        # Measured on Hopper, Walker2d and HalfCheetah (GAC on Hopper at its later rate, 52.5k-58k
+        # steps; its first steps ran 19.4, as Walker2d's and HalfCheetah's early rates here); the
+        # other tasks estimated from the update bench.
         "Hopper": {"GAC": 30.4, "TD3": 61, "SAC": 68},
-        "Walker2d": {"GAC": 9.6, "TD3": 60, "SAC": 64},
-        "HalfCheetah": {"GAC": 9.5, "TD3": 56, "SAC": 64},
+        "Walker2d": {"GAC": 12.5, "TD3": 68.5, "SAC": 69.3},
+        "HalfCheetah": {"GAC": 14.1, "TD3": 63.2, "SAC": 80.4},
         "Ant": {"GAC": 6.8, "TD3": 47, "SAC": 62},
         "Humanoid": {"GAC": 4.0, "TD3": 28, "SAC": 31},
         "Swimmer": {"GAC": 30, "TD3": 60, "SAC": 67},
