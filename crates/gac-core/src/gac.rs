@@ -2,7 +2,7 @@
 //! Algorithm 2 (appendix B), and reads beside it step by step.
 
 use gac_nn::io::{TensorFile, TensorWriter};
-use gac_nn::param::Module;
+use gac_nn::param::{prefixed, Module};
 use gac_nn::{
     clip_grad_norm, clip_grad_norm_joint, hard_copy, polyak_update, Activation, Adam, AdamConfig, Mlp, Mode, NnError,
 };
@@ -436,7 +436,7 @@ impl Agent for Gac {
     }
 
     fn write_checkpoint(&self, prefix: &str, w: &mut TensorWriter) {
-        let p = |name: &str| format!("{prefix}.{name}");
+        let p = |name: &str| prefixed(prefix, name);
         w.add_module(&p("actor"), &self.actor).add_adam(&p("actor_opt"), &self.actor_opt, &self.actor);
         w.add_module(&p("actor_target"), &self.actor_target);
         for (name, net, target, opt) in [
@@ -453,7 +453,7 @@ impl Agent for Gac {
     }
 
     fn read_checkpoint(&mut self, prefix: &str, f: &TensorFile) -> Result<(), NnError> {
-        let p = |name: &str| format!("{prefix}.{name}");
+        let p = |name: &str| prefixed(prefix, name);
         f.load_module(&p("actor"), &mut self.actor)?;
         f.load_adam(&p("actor_opt"), &mut self.actor_opt, &self.actor)?;
         f.load_module(&p("actor_target"), &mut self.actor_target)?;

@@ -137,6 +137,24 @@ fn resuming_from_a_checkpoint_continues_bit_identically() {
     let _ = std::fs::remove_file(&path);
 }
 
+/// Under an empty prefix the checkpoint's names start at the networks, as TD3's and SAC's do
+/// (not with a dot), and read back.
+#[test]
+fn checkpoint_under_an_empty_prefix() {
+    let cfg = small_config();
+    let mut agent = Gac::new(4, 2, &cfg, 3, 1);
+    agent.update(&random_replay(4, 2, 2));
+    let mut w = TensorWriter::new();
+    agent.write_checkpoint("", &mut w);
+    let f = TensorFile::from_bytes("checkpoint".into(), w.to_bytes().unwrap()).unwrap();
+    assert!(f.names().all(|n| !n.starts_with('.')), "{:?}", f.names().find(|n| n.starts_with('.')));
+    assert!(f.names().any(|n| n.starts_with("actor_opt.")) && f.meta("iteration") == Some("1"));
+    let mut resumed = Gac::new(4, 2, &cfg, 3, 1);
+    resumed.read_checkpoint("", &f).unwrap();
+    assert_eq!(resumed.iterations(), 1);
+    assert!(all_values(&agent) == all_values(&resumed));
+}
+
 /// The actor loss as a function of the actor's parameters: candidate weights (from fixed
 /// advantages) times the Huber quantile loss of the AIQN's teacher-forced predictions.
 #[test]
