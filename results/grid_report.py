@@ -27,11 +27,14 @@ in the late table and summary.csv, and each is compared with its restart at ever
 step both reached: the two agree to the last bit only on the same binary and instruction set
 (the line names both runs' commits; the LOST note says where the lost one ran).
 
-Across tasks (rliable, Agarwal et al. 2021): final returns normalised per task by TD3's mean
-final return on that task in this grid (1 = TD3's level, 0 = a return of zero), on the tasks
-where every algorithm has finished trials and the seeds that all of them finished; IQM, mean,
-median and optimality gap (below 1) with 95% stratified-bootstrap intervals, performance profiles,
-and the probability that one algorithm's trial beats another's. Last, what is left of the planned
+Across tasks (rliable, Agarwal et al. 2021): final returns normalised per task from a random
+policy (0: the mean return of the episodes the trials' warm-ups played with uniform random
+actions) to the paper's GAC AIQN (1: its max-average return on gym v2, a fixed reference), on the
+tasks where every algorithm has finished trials, each algorithm with as many runs on every task
+(its lowest finished seeds; the others are named as waiting); IQM, mean, median and optimality
+gap (below 1) with 95% stratified-bootstrap intervals, performance profiles, and the probability
+that one algorithm's trial beats another's. Trials that started but have no evaluation yet are
+listed, and trials with a non-finite evaluation are named as diverged and kept out of the numbers. Last, what is left of the planned
 grid (issue 19's tasks, the three algorithms, seeds 0-2) and the core-hours it needs.
 
 Needs results/requirements.txt (rliable with the arch and pandas it works with).
@@ -49,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 import report
-from report import Trial, fmt, read_trial
+from report import TRIAL_DIR, Trial, fmt, read_trial, read_warmup
 
 HERE = Path(__file__).resolve().parent
 BEGIN = "<!-- BEGIN GENERATED GRID (results/grid_report.py) -->"
@@ -59,11 +62,12 @@ COLOURS = {"GAC": "tab:red", "TD3": "tab:blue", "SAC": "tab:green"}
 # Resamples of every bootstrap; `--reps` changes it (rliable's probability of improvement takes
 # about 1 s per 200 resamples and pair of algorithms on a 2-core machine).
 BOOTSTRAP_REPS = 10_000
-# The paper's table (max average return over 1M steps, 5 seeds, gym v2): GAC AIQN (mean, sd) and
-# TD3 as the paper ran it (no sd given). The paper has no SAC.
+# The paper's table ("the maximal attained value across training", 1M steps, 5 seeds, gym v2), as
+# (mean, sd): GAC AIQN and TD3 as the paper ran it. The paper has no SAC.
 PAPER_GAC = {"Hopper": (3234, 122), "Walker2d": (4357, 160), "HalfCheetah": (9300, 515), "Ant": (5064, 208),
              "Humanoid": (4056, 878), "Swimmer": (238, 3)}
-PAPER_TD3 = {"Hopper": 2521, "Walker2d": 3824, "HalfCheetah": 9681, "Ant": 5508, "Humanoid": 184, "Swimmer": 60}
+PAPER_TD3 = {"Hopper": (2521, 1429), "Walker2d": (3824, 995), "HalfCheetah": (9681, 908), "Ant": (5508, 191),
+             "Humanoid": (184, 67), "Swimmer": (60, 20)}
 # The late table's last column: the mean of a trial's last evaluations (the final return is one).
 LAST_EVALUATIONS = 10
 # Steps per second of one trial on one quiet thread (f32), per machine the grid has run on, from
@@ -90,6 +94,13 @@ QUIET_STEPS_PER_S = {
         "Swimmer": {"GAC": 30, "TD3": 60, "SAC": 67},
     },
 }
+# The cells of QUIET_STEPS_PER_S that were measured (the hopper example's learning phase, trials
+# paused); the others are estimates from the update bench, and "What is left" marks them.
+MEASURED = {
+    "Zen 4 (AVX-512)": {("Hopper", "GAC"), ("Hopper", "TD3"), ("Hopper", "SAC"), ("Walker2d", "GAC"),
+                        ("Humanoid", "GAC")},
+    "Zen 3 (AVX2)": {(task, algo) for task in ("Hopper", "Walker2d", "HalfCheetah") for algo in ("GAC", "TD3", "SAC")},
+}
 # Issue 19's grid: the first stage's tasks, then the second's; every algorithm on seeds 0-2.
 STAGES = [["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5"], ["Ant-v5", "Humanoid-v5", "Swimmer-v5"]]
 PLAN_SEEDS = [0, 1, 2]
@@ -107,11 +118,15 @@ def rliable():
     return rly, metrics
 
 
-def algorithm(t: Trial) -> str:
+def algorithm_name(algo: str, preset: str) -> str:
     """The row name: the algorithm, with GAC's preset family when it is not the per-task `fast`."""
-    if t.algo != "gac":
-        return t.algo.upper()
-    return "GAC" if t.preset == "fast" else f"GAC {t.preset}"
+    if algo != "gac":
+        return algo.upper()
+    return "GAC" if preset == "fast" else f"GAC {preset}"
+
+
+def algorithm(t: Trial) -> str:
+    return algorithm_name(t.algo, t.preset)
 
 
 def family(env: str) -> str:
@@ -121,6 +136,48 @@ def family(env: str) -> str:
 def final_return(t: Trial, final_step: int) -> float | None:
     hit = np.nonzero(t.eval_steps == final_step)[0]
     return float(t.eval_returns[hit[0]]) if len(hit) else None
+
+
+def first_non_finite(t: Trial, final_step: int) -> int | None:
+    """The first evaluation step within the budget whose return is not finite (a diverged trial)."""
+    bad = np.nonzero(~np.isfinite(t.eval_returns) & (t.eval_steps <= final_step))[0]
+    return int(t.eval_steps[bad[0]]) if len(bad) else None
+
+
+@dataclass
+class Unevaluated:
+    """A trial that has started (its progress.csv has rows) but not reached its first evaluation."""
+
+    name: str
+    algorithm: str
+    seed: int
+    last_step: int
+
+
+def unevaluated(env: str, folders: list[Path]) -> list[Unevaluated]:
+    out = []
+    for d in folders:
+        m = TRIAL_DIR.match(d.name)
+        csv_path = d / "progress.csv"
+        if not m or not csv_path.exists() or read_trial(env, d) is not None:
+            continue
+        with csv_path.open() as f:
+            steps = [int(row["step"]) for row in csv.DictReader(f)]
+        if steps:
+            out.append(Unevaluated(d.name, algorithm_name(m["algo"], m["preset"]), int(m["seed"]), steps[-1]))
+    return out
+
+
+def warmup_returns(folder: Path) -> list[float]:
+    """The returns of the episodes a trial's warm-up played out whole (uniform random actions, the
+    episode over by the warm-up's last step): what a random policy scores on the task."""
+    csv_path = folder / "progress.csv"
+    if not csv_path.exists():
+        return []
+    warmup = read_warmup(folder / "config.toml")
+    with csv_path.open() as f:
+        return [float(row["episode_return"]) for row in csv.DictReader(f)
+                if row.get("episode_return") and int(row["step"]) <= warmup]
 
 
 def interval(rly, scores: dict[str, np.ndarray], func, reps: int, seed: int = 0):
@@ -210,10 +267,13 @@ def compare_restart(restart: Trial | None, lost: LostRun) -> str:
 
 
 def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly, metrics,
-                 reps: int, lost: dict[str, list[LostRun]] | None = None) -> tuple[list[str], dict]:
+                 reps: int, lost: dict[str, list[LostRun]] | None = None,
+                 waiting_eval: list[Unevaluated] | None = None) -> tuple[list[str], dict]:
     """The task's table and curves; returns the lines and {algorithm: {seed: final return}}.
-    `lost` holds the lost earlier runs of trials, by trial folder name."""
+    `lost` holds the lost earlier runs of trials, by trial folder name; `waiting_eval` the trials
+    that started but have no evaluation yet."""
     lost = lost or {}
+    waiting_eval = waiting_eval or []
     current = {t.path.name: t for t in trials}
     # Trials whose only runs were lost still started: they are listed, and they lack a final return.
     lost_only = {name: runs[-1] for name, runs in lost.items() if name not in current}
@@ -229,33 +289,41 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
         groups.setdefault(algorithm(t), []).append(t)
     for run in lost_only.values():
         groups.setdefault(algorithm(run.trial), [])
+    for u in waiting_eval:
+        groups.setdefault(u.algorithm, [])
     task = family(env)
     lines = [
         f"### {env}",
         "",
         f"| algorithm | seeds started | finished ({final_step:,} steps) | final return: mean +- sd | final IQM [95% CI] "
-        "| max-average return +- sd (step) | the paper (gym v2, 5 seeds) | learning steps/s | hours per 1M steps (so far, the rest at the learning pace) "
+        "| max-average return +- sd (step) | the paper (gym v2, 5 seeds: max-average) | learning steps/s (median of its trials, as they ran) "
+        "| hours per 1M steps (so far, the rest at the learning pace) "
         "| not finished (last evaluation step: return) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     finals: dict[str, dict[int, float]] = {}
+    interpolated: list[str] = []
+    small: list[str] = []
     fig, ax = plt.subplots(figsize=(8, 4.8), dpi=110)
     colours = {}
     for i, (name, group) in enumerate(groups.items()):
         colour = colours[name] = COLOURS.get(name, f"C{i + 3}")
-        done = [t for t in group if final_return(t, final_step) is not None]
-        running = [t for t in group if t not in done]
+        diverged = {t.seed: step for t in group if (step := first_non_finite(t, final_step)) is not None}
+        done = [t for t in group if final_return(t, final_step) is not None and t.seed not in diverged]
+        running = [t for t in group if t not in done and t.seed not in diverged]
         waiting = sorted((r for r in lost_only.values() if algorithm(r.trial) == name), key=lambda r: r.trial.seed)
-        seeds = sorted({t.seed for t in group} | {r.trial.seed for r in waiting})
+        no_eval = sorted((u for u in waiting_eval if u.algorithm == name), key=lambda u: u.seed)
+        seeds = sorted({t.seed for t in group} | {r.trial.seed for r in waiting} | {u.seed for u in no_eval})
         finals[name] = {t.seed: final_return(t, final_step) for t in done}
         paper = "-"
         if name == "GAC" and task in PAPER_GAC:
             paper = f"GAC AIQN {PAPER_GAC[task][0]} +- {PAPER_GAC[task][1]}"
         elif name == "TD3" and task in PAPER_TD3:
-            paper = f"TD3 {PAPER_TD3[task]}"
+            paper = f"TD3 {PAPER_TD3[task][0]} +- {PAPER_TD3[task][1]}"
         final_cells = ["-", "-", "-"]
         if done:
-            steps, curves, _ = report.common_curve(done)
+            steps, curves, filled = report.common_curve(done)
+            interpolated += [f"{name} {f}" for f in filled]
             keep = steps <= final_step
             steps, curves = steps[keep], curves[:, keep]
             final = np.array([final_return(t, final_step) for t in done])
@@ -264,6 +332,10 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
             sd = lambda x: fmt(float(np.std(x, ddof=1))) if len(x) > 1 else "-"  # noqa: E731
             point, ci = interval(rly, {name: final[:, None]}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps)
             ci_text = f"[{fmt(ci[name][0][0])}, {fmt(ci[name][1][0])}]" if len(final) > 1 else "(one seed)"
+            if len(final) == 2:
+                ci_text += " (2 seeds: their range)"
+            if len(final) < 4:
+                small.append(name)
             final_cells = [
                 f"{fmt(final.mean())} +- {sd(final)}" if len(final) > 1 else f"{fmt(final[0])} (one seed)",
                 f"{fmt(point[name][0])} {ci_text}",
@@ -274,7 +346,10 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
         hours = np.median([projected_hours(t, final_step) for t in group]) if group else float("nan")
         unfinished = [f"seed {t.seed}: {t.eval_steps[-1]:,}: {fmt(float(t.eval_returns[-1]))}" for t in running] + [
             f"seed {r.trial.seed}: lost at {r.trial.last_step:,} ({fmt(float(r.trial.eval_returns[-1]))}), "
-            "not restarted yet" for r in waiting]
+            "not restarted yet" for r in waiting] + [
+            f"seed {u.seed}: no evaluation yet (at step {u.last_step:,})" for u in no_eval] + [
+            f"seed {seed}: non-finite evaluation at step {step:,} (diverged; left out of the statistics)"
+            for seed, step in sorted(diverged.items())]
         lines.append(
             f"| {name} | {len(seeds)} ({', '.join(map(str, seeds))}) "
             f"| {len(done)} ({', '.join(str(t.seed) for t in done) or '-'}) | {' | '.join(final_cells)} | {paper} "
@@ -309,7 +384,22 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
                  "thin: each trial", fontsize=8)
     png = out / f"{env}_curves.png"
     report.save_figure(fig, ax, png)
-    lines += ["", f"![{env} learning curves]({out.name}/{png.name})", ""]
+    lines += [
+        "",
+        "Final return: the evaluation at the last step (10 episodes). Max-average: the largest value of the "
+        "seed-averaged curve of the finished trials, with the seeds' sd at that step (the paper's \"maximal "
+        "attained value across training\" read the same way; both are biased upwards by the maximum over "
+        "evaluations; the paper's are gym v2's, 5 seeds, with 64 candidates a state (256 on Walker2d and "
+        "HalfCheetah) against the `fast` presets' 16 and smaller networks: \"The 1M-step grid\" above). IQM: the mean of the middle half of the seeds' final returns"
+        + (f"; with fewer than 4 seeds ({', '.join(small)}) it trims nothing and is their mean" if small else "")
+        + ". Learning steps/s and hours are the trials' own, on whatever machine and load they ran; the quiet "
+        "rates are under \"What the 1M-step grid costs\"."
+        + (f" Interpolated evaluations (a CSV row missing inside a trial's range): {', '.join(interpolated)}."
+           if interpolated else ""),
+        "",
+        f"![{env} learning curves]({out.name}/{png.name})",
+        "",
+    ]
     if lost:
         lines += ["Lost runs (their checkpoints went with a machine; dotted in the figure; each trial counts once, "
                   "as a trial that started, and restarts from step 0):", ""]
@@ -340,35 +430,59 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
     return lines, finals
 
 
-def aggregate_section(finals: dict[str, dict[str, dict[int, float]]], out: Path, rly, metrics, reps: int) -> list[str]:
-    """Across tasks: rliable's aggregates of TD3-normalised final returns."""
+def aggregate_section(finals: dict[str, dict[str, dict[int, float]]], out: Path, rly, metrics, reps: int,
+                      random_scores: dict[str, float] | None = None) -> list[str]:
+    """Across tasks: rliable's aggregates of final returns normalised per task from a random
+    policy's score (0) to the paper's GAC (1)."""
+    random_scores = random_scores or {}
     # The three algorithms of the grid; variants (the `paper` preset's GAC on one task) stay in
     # their task's table, so that one of them cannot hold the aggregate back.
     algos = [a for a in ORDER if any(a in per_task for per_task in finals.values())]
-    tasks = [env for env, per in finals.items() if "TD3" in per and all(per.get(a) for a in algos)]
     lines = ["### Across tasks", ""]
-    seeds = sorted(set.intersection(*[set(finals[env][a]) for env in tasks for a in algos])) if tasks else []
-    if "TD3" not in algos or not tasks or not seeds:
+    tasks = [env for env, per in finals.items() if family(env) in PAPER_GAC and all(per.get(a) for a in algos)]
+    left_out_tasks = [f"{env} (no finished trial of {', '.join(a for a in algos if not per.get(a))})"
+                      for env, per in finals.items() if env not in tasks]
+    if "TD3" not in algos or not tasks:
         return lines + [
-            "Not yet: the aggregate needs a task on which every algorithm (TD3 among them) has finished trials "
-            "with the same seeds. The tasks so far: "
+            "Not yet: the aggregate needs a task on which every algorithm (TD3 among them) has finished trials. "
+            "The tasks so far: "
             + "; ".join(f"{env}: " + ", ".join(f"{a} {len(per.get(a, {}))} finished" for a in algos)
                         for env, per in finals.items()) + ".",
             "",
         ]
-    scale = {env: float(np.mean([finals[env]["TD3"][s] for s in seeds])) for env in tasks}
-    scores = {a: np.array([[finals[env][a][s] / scale[env] for env in tasks] for s in seeds]) for a in algos}
-
+    # rliable's score matrices are runs x tasks, bootstrapped within each task, so an algorithm's
+    # runs need not be the same seeds on every task, but it needs as many on each: its n lowest
+    # finished seeds on each, n the fewest it has finished on any task. The rest wait, named.
+    runs = {a: min(len(finals[env][a]) for env in tasks) for a in algos}
+    chosen = {a: {env: sorted(finals[env][a])[:runs[a]] for env in tasks} for a in algos}
+    waiting = [f"{a} seed {seed} on {env}" for a in algos for env in tasks
+               for seed in sorted(finals[env][a]) if seed not in chosen[a][env]]
+    lo = {env: random_scores.get(env, 0.0) for env in tasks}
+    hi = {env: float(PAPER_GAC[family(env)][0]) for env in tasks}
+    for env in tasks:
+        assert hi[env] > lo[env], f"{env}: the paper's GAC ({hi[env]}) is not above the random score ({lo[env]})"
+    scores = {a: np.array([[(finals[env][a][chosen[a][env][i]] - lo[env]) / (hi[env] - lo[env]) for env in tasks]
+                           for i in range(runs[a])]) for a in algos}
     def aggregates(x):
         return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x), metrics.aggregate_median(x),
                          metrics.aggregate_optimality_gap(x, 1.0)])
 
     point, ci = interval(rly, scores, aggregates, reps)
+    random_text = ", ".join(f"{env} {fmt(lo[env])}" + ("" if env in random_scores else " (no warm-up episodes: 0)")
+                            for env in tasks)
+    few = [a for a in algos if runs[a] < 3]
     lines += [
-        f"Final returns at the last step, divided by TD3's mean final return on the same task (so TD3's mean is 1 "
-        f"on every task); tasks: {', '.join(tasks)}; seeds {', '.join(map(str, seeds))} (those every algorithm "
-        f"finished). 95% stratified-bootstrap intervals over seeds ({reps:,} resamples, rliable). "
-        "The optimality gap is the mean shortfall below TD3's level (lower is better).",
+        "Final returns at the last step, normalised per task: 0 is a random policy (the mean return of the "
+        f"episodes the trials' warm-ups played with uniform random actions: {random_text}), 1 the paper's GAC "
+        "AIQN (its max-average return on gym v2, a fixed reference, so no trial's noise sets the scale; "
+        "1 is the paper's claim, and the optimality gap the mean shortfall below it, lower is better). "
+        f"Tasks: {', '.join(tasks)}"
+        + (f"; left out: {'; '.join(left_out_tasks)}" if left_out_tasks else "")
+        + ". Runs per task: " + ", ".join(f"{a} {runs[a]}" for a in algos)
+        + (f"; finished trials waiting for as many on the other tasks: {', '.join(waiting)}" if waiting else "")
+        + f". 95% stratified-bootstrap intervals over runs ({reps:,} resamples, rliable)."
+        + (f" With fewer than 3 runs a task ({', '.join(few)}) the intervals are little more than the runs' "
+           "own range: provisional." if few else ""),
         "",
         "| algorithm | IQM | mean | median | optimality gap |",
         "|---|---|---|---|---|",
@@ -386,8 +500,10 @@ def aggregate_section(finals: dict[str, dict[str, dict[int, float]]], out: Path,
             k = f"{a},{b}"
             lines.append(f"| P({a} > {b}) | {float(np.squeeze(p_point[k])):.2f} "
                          f"[{float(np.squeeze(p_ci[k][0])):.2f}, {float(np.squeeze(p_ci[k][1])):.2f}] |")
-    taus = np.linspace(0.0, 2.0, 81)
-    profiles, profile_cis = rly.create_performance_profile(scores, taus, reps=reps)
+    top = max(1.5, float(np.ceil(max(float(x.max()) for x in scores.values()) * 10) / 10))
+    taus = np.linspace(0.0, top, 81)
+    # rliable's create_performance_profile takes no generator: the same bootstrap, seeded.
+    profiles, profile_cis = interval(rly, scores, lambda x: rly.score_distributions(x, taus), reps)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -402,11 +518,11 @@ def aggregate_section(finals: dict[str, dict[str, dict[int, float]]], out: Path,
         ax_pp.plot(taus, profiles[a], color=COLOURS.get(a, f"C{i}"), label=a)
         ax_pp.fill_between(taus, profile_cis[a][0], profile_cis[a][1], color=COLOURS.get(a, f"C{i}"), alpha=0.2)
     ax_iv.set_yticks(range(len(names)), names)
-    ax_iv.set_xlabel("TD3-normalised final return")
+    ax_iv.set_xlabel("normalised final return (0 random, 1 the paper's GAC)")
     ax_iv.set_title("aggregates, 95% stratified-bootstrap intervals", fontsize=9)
     ax_iv.grid(alpha=0.3)
     ax_iv.legend(fontsize=8)
-    ax_pp.set_xlabel("TD3-normalised final return tau")
+    ax_pp.set_xlabel("normalised final return tau (0 random, 1 the paper's GAC)")
     ax_pp.set_ylabel("fraction of trials with score > tau")
     ax_pp.set_title("performance profiles", fontsize=9)
     ax_pp.grid(alpha=0.3)
@@ -419,12 +535,14 @@ def aggregate_section(finals: dict[str, dict[str, dict[int, float]]], out: Path,
 
 
 def left_section(trials_by_env: dict[str, list[Trial]], final_step: int,
-                 lost_by_env: dict[str, dict[str, list[LostRun]]] | None = None) -> list[str]:
+                 lost_by_env: dict[str, dict[str, list[LostRun]]] | None = None,
+                 unevaluated_by_env: dict[str, list[Unevaluated]] | None = None) -> list[str]:
     """The planned grid (STAGES x ORDER x PLAN_SEEDS) against the trials in the logs: per task, how
     many trials have finished, started or not, and the core-hours their remaining steps need at
     each machine's quiet one-thread rates (a started trial is priced from its last logged step; one
     whose only run was lost has started, and is priced from step 0)."""
     lost_by_env = lost_by_env or {}
+    unevaluated_by_env = unevaluated_by_env or {}
     machines = list(QUIET_STEPS_PER_S)
     lines = [
         "### What is left",
@@ -432,7 +550,8 @@ def left_section(trials_by_env: dict[str, list[Trial]], final_step: int,
         f"The grid of issue 19: GAC, TD3 and SAC on seeds {', '.join(map(str, PLAN_SEEDS))} of every task, "
         f"{final_step:,} steps each. Core-hours at the quiet one-thread rates of \"What the 1M-step grid costs\" "
         f"(f32; on {' and on '.join(machines)}), so the wall time at two trials at a time is about half the total, "
-        "and more on a busy machine.",
+        "and more on a busy machine. A cell marked * prices some of its trials at an estimated rate (from the "
+        "update bench) rather than a measured one.",
         "",
         "| stage | task | finished | started, not finished | not started | "
         + " | ".join(f"core-hours left, {m} (GAC, TD3, SAC)" for m in machines) + " |",
@@ -444,6 +563,7 @@ def left_section(trials_by_env: dict[str, list[Trial]], final_step: int,
         for env in envs:
             started = {(algorithm(t), t.seed): t for t in trials_by_env.get(env, [])}
             lost_only = {(algorithm(runs[-1].trial), runs[-1].trial.seed) for runs in lost_by_env.get(env, {}).values()}
+            no_eval = {(u.algorithm, u.seed): u.last_step for u in unevaluated_by_env.get(env, [])}
             counts = {"finished": 0, "started": 0, "not started": 0}
             per_algo = {m: [] for m in machines}
             for algo in ORDER:
@@ -453,14 +573,19 @@ def left_section(trials_by_env: dict[str, list[Trial]], final_step: int,
                     if t is not None and final_return(t, final_step) is not None:
                         counts["finished"] += 1
                         continue
-                    counts["started" if t is not None or (algo, seed) in lost_only else "not started"] += 1
-                    steps_left.append(final_step - (min(t.last_step, final_step) if t is not None else 0))
+                    began = t is not None or (algo, seed) in lost_only or (algo, seed) in no_eval
+                    counts["started" if began else "not started"] += 1
+                    done_steps = t.last_step if t is not None else no_eval.get((algo, seed), 0)
+                    steps_left.append(final_step - min(done_steps, final_step))
                 for m in machines:
                     per_algo[m].append(sum(steps_left) / QUIET_STEPS_PER_S[m][family(env)][algo] / 3600)
             cells = []
             for m in machines:
                 stage_hours[m] += sum(per_algo[m])
-                cells.append(f"{sum(per_algo[m]):.1f} ({', '.join(f'{h:.1f}' for h in per_algo[m])})")
+                marks = ["*" if h > 0 and (family(env), algo) not in MEASURED[m] else ""
+                         for h, algo in zip(per_algo[m], ORDER)]
+                cells.append(f"{sum(per_algo[m]):.1f}{'*' if any(marks) else ''} "
+                             f"({', '.join(f'{h:.1f}{mark}' for h, mark in zip(per_algo[m], marks))})")
             lines.append(f"| {stage} | {env} | {counts['finished']} | {counts['started']} | {counts['not started']} | "
                          + " | ".join(cells) + " |")
         for m in machines:
@@ -481,24 +606,32 @@ def build(logs: Path, final_step: int, reps: int = BOOTSTRAP_REPS) -> list[str]:
     finals: dict[str, dict] = {}
     trials_by_env: dict[str, list[Trial]] = {}
     lost_by_env: dict[str, dict[str, list[LostRun]]] = {}
+    unevaluated_by_env: dict[str, list[Unevaluated]] = {}
+    random_scores: dict[str, float] = {}
     rows = []
     for env_dir in envs:
         folders = [d for d in sorted(env_dir.iterdir()) if d.is_dir()]
         trials = [t for d in folders if (t := read_trial(env_dir.name, d))]
         lost = {d.name: runs for d in folders if (runs := lost_runs(env_dir.name, d))}
-        if not trials and not lost:
+        waiting_eval = unevaluated(env_dir.name, folders)
+        if not trials and not lost and not waiting_eval:
             continue
         trials_by_env[env_dir.name] = trials
         lost_by_env[env_dir.name] = lost
-        section, finals[env_dir.name] = task_section(env_dir.name, trials, logs, final_step, rly, metrics, reps, lost)
+        unevaluated_by_env[env_dir.name] = waiting_eval
+        played = [r for d in folders for run in [d, *sorted(d.glob("lost-*"))] for r in warmup_returns(run)]
+        if played:
+            random_scores[env_dir.name] = float(np.mean(played))
+        section, finals[env_dir.name] = task_section(env_dir.name, trials, logs, final_step, rly, metrics, reps, lost,
+                                                     waiting_eval)
         lines += section
         runs = [(t, "current") for t in trials] + [(r.trial, f"lost-{r.number}") for rs in lost.values() for r in rs]
         rows += [[env_dir.name, algorithm(t), t.seed, run, t.eval_steps[-1], t.eval_returns[-1],
                   final_return(t, final_step), t.eval_returns.max(), t.learning_steps_per_s, t.wall_clock_s]
                  for t, run in runs]
     if finals:
-        lines += aggregate_section(finals, logs, rly, metrics, reps)
-    lines += left_section(trials_by_env, final_step, lost_by_env)
+        lines += aggregate_section(finals, logs, rly, metrics, reps, random_scores)
+    lines += left_section(trials_by_env, final_step, lost_by_env, unevaluated_by_env)
     with (logs / "summary.csv").open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["env", "algorithm", "seed", "run", "last_eval_step", "last_return", "final_return", "best_return",

@@ -20,10 +20,12 @@ EVERY = 5_000
 
 
 def write_trial(root: Path, env: str, name: str, returns: list[float], wall_per_step: float = 0.01,
-                done: int | None = None, learning_wall_per_step: float | None = None) -> None:
+                done: int | None = None, learning_wall_per_step: float | None = None,
+                random_return: float | None = None) -> None:
     """A progress.csv with one episode row per 1000 steps and the given evaluations at 5k, 10k, ...;
     seconds a step: `wall_per_step` in the 1000-step warm-up, `learning_wall_per_step` (default the
-    same) after it."""
+    same) after it; the warm-up's episode (the row at 1000) returned `random_return` (none logged
+    if None)."""
     folder = root / env / name
     folder.mkdir(parents=True)
     (folder / "config.toml").write_text("[train]\nwarmup_steps = 1_000\n")
@@ -33,11 +35,12 @@ def write_trial(root: Path, env: str, name: str, returns: list[float], wall_per_
     last = max(evals)
     with (folder / "progress.csv").open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["step", "wall_clock_s", "eval_return"])
+        w.writerow(["step", "wall_clock_s", "episode_return", "eval_return"])
         for step in range(1000, last + 1, 1000):
             learning = learning_wall_per_step if learning_wall_per_step is not None else wall_per_step
             wall = min(step, 1000) * wall_per_step + max(step - 1000, 0) * learning
-            w.writerow([step, f"{wall:.3f}", evals.get(step, "")])
+            episode = 100.0 * step if step > 1000 else ("" if random_return is None else random_return)
+            w.writerow([step, f"{wall:.3f}", episode, evals.get(step, "")])
 
 
 def results_md(tmp: Path) -> Path:
@@ -61,6 +64,12 @@ def table_row(text: str, env: str, algo: str) -> list[str]:
     raise AssertionError(f"no row for {algo} under {env}")
 
 
+# The random-action episodes of the warm-ups: TD3's and SAC's trials of a task return these
+# two (their mean is the task's random score: 34 on Hopper, whose paper GAC is 3234, and 357 on
+# Walker2d, 4357), GAC's the mean of them, and every later episode 100 x its step (not a warm-up's).
+RANDOM = {"Hopper-v5": (24.0, 44.0), "Walker2d-v5": (347.0, 367.0)}
+
+
 @pytest.fixture
 def grid(tmp_path: Path) -> Path:
     """Two tasks, three seeds each. On every task GAC's final return is twice TD3's seed mean
@@ -69,13 +78,15 @@ def grid(tmp_path: Path) -> Path:
     td3 = {"Hopper-v5": [900.0, 1000.0, 1100.0], "Walker2d-v5": [1800.0, 2000.0, 2200.0]}
     for env, finals in td3.items():
         mean = float(np.mean(finals))
+        low, high = RANDOM[env]
         for seed, final in enumerate(finals):
-            write_trial(logs, env, f"td3-fast-s{seed}", [100.0, 200.0, 300.0, final])
-            write_trial(logs, env, f"sac-fast-s{seed}", [50.0, 60.0, 70.0, 0.5 * mean + seed])
+            write_trial(logs, env, f"td3-fast-s{seed}", [100.0, 200.0, 300.0, final], random_return=low)
+            write_trial(logs, env, f"sac-fast-s{seed}", [50.0, 60.0, 70.0, 0.5 * mean + seed], random_return=high)
             if env == "Walker2d-v5" and seed == 2:
-                write_trial(logs, env, f"gac-fast-s{seed}", [10.0, 20.0], done=10_000)
+                write_trial(logs, env, f"gac-fast-s{seed}", [10.0, 20.0], done=10_000, random_return=(low + high) / 2)
             else:
-                write_trial(logs, env, f"gac-fast-s{seed}", [300.0, 500.0, 700.0, 2.0 * mean + seed])
+                write_trial(logs, env, f"gac-fast-s{seed}", [300.0, 500.0, 700.0, 2.0 * mean + seed],
+                            random_return=(low + high) / 2)
     # The `paper` preset on one task, far from finished: its own row, and no say in the aggregate.
     # Its warm-up ran at 1000 steps/s and its learning at 1.
     write_trial(logs, "Hopper-v5", "gac-paper-s0", [100.0], wall_per_step=0.001, learning_wall_per_step=1.0)
@@ -90,7 +101,7 @@ def test_task_table_has_the_papers_statistics(grid: Path, tmp_path: Path) -> Non
     assert row[1] == "3 (0, 1, 2)" and row[2] == "3 (0, 1, 2)"
     assert row[3] == "1000 +- 100"  # mean +- sd (ddof 1) of 900, 1000, 1100
     assert row[5].startswith("1000 +- 100 (20,000)")  # the seed-mean curve peaks at the last step
-    assert row[6] == "TD3 2521"
+    assert row[6] == "TD3 2521 +- 1429"
     gac = table_row(text, "Hopper-v5", "GAC")
     assert gac[6] == "GAC AIQN 3234 +- 122"
     # 10 s per 1000 steps: 100 steps/s after the warm-up, 20k steps in 200 s.
@@ -115,21 +126,26 @@ def test_aggregates_from_rliable(grid: Path, tmp_path: Path) -> None:
     across = text.split("### Across tasks", 1)[1]
     assert table_row(text, "Hopper-v5", "GAC paper")[2] == "0 (-)"
     assert "GAC paper" not in across
-    # Only the seeds that every algorithm finished on every task: GAC's seed 2 is missing.
-    assert "seeds 0, 1 (those every algorithm finished)" in across
+    # The random scores are the warm-up episodes' mean, the scale's top the paper's GAC.
+    assert "uniform random actions: Hopper-v5 34, Walker2d-v5 357)" in across
+    # GAC finished 2 seeds on Walker2d, so 2 runs a task: its seed 2 on Hopper waits, named.
+    assert "Runs per task: GAC 2, TD3 3, SAC 3; finished trials waiting for as many on the other tasks: " \
+           "GAC seed 2 on Hopper-v5." in across
+    assert "With fewer than 3 runs a task (GAC)" in across
     lines = {line.split("|")[1].strip(): line for line in across.splitlines() if line.startswith("| ")}
-    # TD3's scale is its mean over those seeds (950 on Hopper, 1900 on Walker2d), so GAC is
-    # (2000 + seed) / 950 and (4000 + seed) / 1900, about 2.105 everywhere: its IQM is that, its
-    # optimality gap 0, and every GAC trial beats every TD3 and SAC trial.
-    gac_iqm = float(lines["GAC"].split("|")[2].split()[0])
-    assert gac_iqm == pytest.approx(2.105, abs=0.006)
-    assert lines["GAC"].split("|")[5].strip().startswith("0.00")
+    # GAC is 2000 + seed on Hopper and 4000 + seed on Walker2d: (x - 34) / 3200 and (x - 357) / 4000.
+    gac = np.array([[(2000 + s - 34) / 3200, (4000 + s - 357) / 4000] for s in (0, 1)])
+    iqm = float(np.sort(gac.ravel())[1:3].mean())  # 4 scores: the middle two
+    assert float(lines["GAC"].split("|")[2].split()[0]) == pytest.approx(iqm, abs=0.006)
+    gap = float(np.mean(1 - gac))
+    assert float(lines["GAC"].split("|")[5].split()[0]) == pytest.approx(gap, abs=0.006)
+    # TD3's own seeds, all three: (900 - 34) / 3200 etc.
+    td3 = np.array([[(h - 34) / 3200, (w - 357) / 4000] for h, w in zip((900, 1000, 1100), (1800, 2000, 2200))])
+    assert float(lines["TD3"].split("|")[3].split()[0]) == pytest.approx(td3.mean(), abs=0.006)
+    # The probability of improvement compares trials within a task, which no normalisation changes.
     assert "| P(GAC > TD3) | 1.00 [1.00, 1.00] |" in across
     assert "| P(GAC > SAC) | 1.00 [1.00, 1.00] |" in across
     assert "| P(SAC > TD3) | 0.00" in across
-    # SAC is (500 + seed) / 950 and (1000 + seed) / 1900, about 0.526: a gap of about 0.474.
-    sac_gap = float(lines["SAC"].split("|")[5].split()[0])
-    assert sac_gap == pytest.approx(0.474, abs=0.006)
     assert (grid / "aggregate.png").stat().st_size > 10_000
     assert (grid / "Hopper-v5_curves.png").stat().st_size > 10_000
     with (grid / "summary.csv").open() as f:
@@ -186,9 +202,13 @@ def test_what_is_left_prices_the_remaining_steps_at_the_quiet_rates(tmp_path: Pa
         assert cells[column] == f"{gac + td3 + sac:.1f} ({gac:.1f}, {td3:.1f}, {sac:.1f})", machine
         # A task with no logs at all: every trial still to run.
         walker = sum(3 * STEPS / r / 3600 for r in rates["Walker2d"].values())
-        assert left_row(text, "Walker2d-v5")[column].startswith(f"{walker:.1f} (")
+        assert left_row(text, "Walker2d-v5")[column].replace("*", "").startswith(f"{walker:.1f} (")
         assert f"Core-hours left on {machine}: stage 1: " in text
     assert left_row(text, "Walker2d-v5")[2:5] == ["0", "0", "9"]
+    # Rates estimated, not measured, are marked: Walker2d's TD3 and SAC on the Zen 4; none on the Zen 3.
+    zen4, zen3 = (list(grid_report.QUIET_STEPS_PER_S).index(m) + 5 for m in ("Zen 4 (AVX-512)", "Zen 3 (AVX2)"))
+    assert left_row(text, "Walker2d-v5")[zen4].count("*") == 3  # the total and two of three
+    assert "*" not in left_row(text, "Walker2d-v5")[zen3] and "*" not in left_row(text, "Hopper-v5")[zen4]
     assert left_row(text, "Swimmer-v5")[0] == "2"
 
 
@@ -236,3 +256,30 @@ def test_a_lost_run_not_yet_restarted_is_a_trial_that_started(tmp_path: Path) ->
     rate = grid_report.QUIET_STEPS_PER_S["Zen 3 (AVX2)"]["Hopper"]
     assert cells[6].endswith(f"({3 * STEPS / rate['GAC'] / 3600:.1f}, {3 * STEPS / rate['TD3'] / 3600:.1f}, "
                              f"{2 * STEPS / rate['SAC'] / 3600:.1f})")
+
+
+def test_a_trial_without_an_evaluation_yet_is_listed_and_priced_from_its_step(tmp_path: Path) -> None:
+    logs = tmp_path / "grid1m"
+    write_trial(logs, "Hopper-v5", "td3-fast-s0", [0.0, 0.0, 0.0, 3000.0])
+    folder = logs / "Hopper-v5" / "gac-fast-s1"
+    folder.mkdir(parents=True)
+    (folder / "progress.csv").write_text("step,wall_clock_s,episode_return,eval_return\n1000,1.0,5.0,\n3000,9.0,7.0,\n")
+    text = run(tmp_path, logs)
+    row = table_row(text, "Hopper-v5", "GAC")
+    assert row[1] == "1 (1)" and row[2] == "0 (-)"
+    assert row[-1] == "seed 1: no evaluation yet (at step 3,000)"
+    cells = left_row(text, "Hopper-v5")
+    assert cells[2:5] == ["1", "1", "7"]
+    rate = grid_report.QUIET_STEPS_PER_S["Zen 3 (AVX2)"]["Hopper"]
+    hours = (3 * STEPS - 3000) / rate["GAC"] / 3600 + 2 * STEPS / rate["TD3"] / 3600 + 3 * STEPS / rate["SAC"] / 3600
+    assert cells[6].startswith(f"{hours:.1f} (")
+
+
+def test_a_diverged_trial_is_named_and_left_out_of_the_statistics(tmp_path: Path) -> None:
+    logs = tmp_path / "grid1m"
+    write_trial(logs, "Hopper-v5", "td3-fast-s0", [0.0, 0.0, 0.0, 3000.0])
+    write_trial(logs, "Hopper-v5", "td3-fast-s1", [0.0, float("nan"), 0.0, 1000.0])
+    text = run(tmp_path, logs)
+    row = table_row(text, "Hopper-v5", "TD3")
+    assert row[1] == "2 (0, 1)" and row[2] == "1 (0)" and row[3] == "3000 (one seed)"
+    assert row[-1] == "seed 1: non-finite evaluation at step 10,000 (diverged; left out of the statistics)"
