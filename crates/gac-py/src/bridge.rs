@@ -33,6 +33,9 @@ pub struct GymEnv {
     action_shape: Vec<usize>,
     /// Before the first reset and after an episode ended.
     needs_reset: bool,
+    /// The action space's dtype where actions are cast to it before `step` (an env object whose
+    /// space is not float64: its own `action_space.contains` checks would refuse float64).
+    action_dtype: Option<Py<PyAny>>,
 }
 
 impl std::fmt::Debug for GymEnv {
@@ -204,8 +207,16 @@ impl GymEnv {
 
     /// Wraps an existing Python environment object (a gymnasium `Env`, possibly wrapped); the
     /// id is its `spec.id`, or its class name.
+    /// Its actions reach `step` in the action space's dtype, as SB3 hands them over (the envs
+    /// made by id get float64, as they always have: a cast would change their numbers).
     pub fn from_python(env: Py<PyAny>) -> Result<Self, EnvError> {
-        Self::from_python_with_id(env, None)
+        let mut made = Self::from_python_with_id(env, None)?;
+        made.action_dtype = with_python("gymnasium env", |py| {
+            let dtype = made.env.bind(py).getattr("action_space")?.getattr("dtype")?;
+            let float64 = py.import("numpy")?.getattr("dtype")?.call1(("float64",))?;
+            Ok((!dtype.eq(&float64)?).then(|| dtype.unbind()))
+        })?;
+        Ok(made)
     }
 
     fn from_python_with_id(env: Py<PyAny>, id: Option<String>) -> Result<Self, EnvError> {
@@ -250,7 +261,16 @@ impl GymEnv {
                 "{id}: its action space {action_space:?} is unbounded; gac maps actions onto finite bounds"
             )));
         }
-        Ok(Self { env, numpy, id, observation_space, action_space, action_shape, needs_reset: true })
+        Ok(Self {
+            env,
+            numpy,
+            id,
+            observation_space,
+            action_space,
+            action_shape,
+            needs_reset: true,
+            action_dtype: None,
+        })
     }
 
     /// The Python environment object.
@@ -411,6 +431,9 @@ impl Env for GymEnv {
             let mut a = PyArray1::from_slice(py, action).into_any();
             if shape.len() != 1 {
                 a = a.call_method1(pyo3::intern!(py, "reshape"), (PyTuple::new(py, shape)?,))?;
+            }
+            if let Some(dtype) = &self.action_dtype {
+                a = a.call_method1(pyo3::intern!(py, "astype"), (dtype.bind(py),))?;
             }
             let out = self.env.bind(py).call_method1(pyo3::intern!(py, "step"), (a,))?;
             step_of(self.numpy.bind(py), out)

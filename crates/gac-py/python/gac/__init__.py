@@ -10,10 +10,56 @@ Optimization", NeurIPS 2019), TD3 and SAC, trained in Rust on gymnasium environm
     gac.run(env="Hopper-v5", steps=100_000, out="runs/hopper")   # the example's whole program
 
 The work happens in the Rust extension module ``gac._gac``; this package only re-exports it.
-Environments come from gymnasium in this Python (``pip install "gac-py[mujoco]"``),
+Environments come from gymnasium in this Python (``pip install "gymnasium[mujoco]>=1.4,<2"``, the wheel's
+``mujoco`` extra),
 except the pure-Rust ones (``Pendulum-v1``, the bandits), which need no Python packages at all.
 """
 
+from typing import Literal, TypedDict
+
 from ._gac import GAC, SAC, TD3, __version__, run
 
-__all__ = ["GAC", "TD3", "SAC", "run", "__version__"]
+
+class EvalReport(TypedDict):
+    """What ``run``'s callback gets after each evaluation."""
+
+    step: int
+    eval_return: float
+    returns: list[float]
+    lengths: list[int]
+
+
+class RunReport(TypedDict):
+    """What ``run`` returns."""
+
+    outcome: Literal["finished", "interrupted"]
+    step: int
+    out: str
+    eval_return: float | None
+    evaluations: list[tuple[int, float]]
+
+
+def _sb3_env(obs_low, obs_high, act_low, act_high, env_id):
+    """What a gac model's ``get_env()`` gives Stable-Baselines3's callbacks: a one-env
+    ``DummyVecEnv`` with the training env's spaces. The training env itself lives in Rust, so
+    this one only stands in for it: reading its spaces works, stepping it raises."""
+    import gymnasium
+    import numpy as np
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    class TrainingEnvStandIn(gymnasium.Env):
+        observation_space = gymnasium.spaces.Box(np.array(obs_low, np.float32), np.array(obs_high, np.float32))
+        action_space = gymnasium.spaces.Box(np.array(act_low, np.float32), np.array(act_high, np.float32))
+
+        def _refuse(self, *args, **kwargs):
+            raise RuntimeError(
+                f"this env stands in for the training env of a gac model on {env_id}, which lives in Rust: "
+                "it has the spaces but cannot be reset or stepped"
+            )
+
+        reset = step = _refuse
+
+    return DummyVecEnv([TrainingEnvStandIn])
+
+
+__all__ = ["GAC", "TD3", "SAC", "run", "EvalReport", "RunReport", "__version__"]

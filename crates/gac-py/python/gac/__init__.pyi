@@ -16,7 +16,12 @@ _Callback = Callable[[dict[str, Any]], bool | None] | Any
 class _Agent:
     algorithm: ClassVar[str]
     def __init__(
-        self, env: _Env, preset: str = "fast", seed: int = 0, env_kwargs: dict[str, Any] | None = None, **overrides: Any
+        self,
+        env: _Env,
+        preset: str = "fast",
+        seed: int | None = 0,
+        env_kwargs: dict[str, Any] | None = None,
+        **overrides: Any,
     ) -> None:
         """Builds the agent and its training and evaluation envs.
 
@@ -25,7 +30,7 @@ class _Agent:
         copy.deepcopy(env), is made for evaluation so that evaluating never disturbs training).
         preset: "fast", "paper" (both per task for the six tasks of the paper's table, from the env's
         id), "reference", or "paper-walker2d" and the like. seed: drives networks, exploration,
-        replay and env resets.
+        replay and env resets; None draws one (from the clock), kept in config["train"]["seed"].
         env_kwargs: gymnasium.make(env, **env_kwargs) for an id (ctrl_cost_weight=0.1, ...), for
         the training and the evaluation env; stored in the config (train.env_kwargs) and in saved
         models, so load() makes the same env. An env object, a pure-Rust id or a None value with
@@ -37,15 +42,19 @@ class _Agent:
         """
     def learn(
         self,
-        total_timesteps: int,
+        total_timesteps: int | float,
         callback: "_Callback | list[_Callback] | None" = None,
-        progress_bar: bool = False,
+        log_interval: int | None = None,
+        tb_log_name: str | None = None,
         reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
         callback_every: int = 1,
         tensorboard_log: _Path | None = None,
         best_model_path: _Path | None = None,
     ) -> "_Agent":
-        """Trains for total_timesteps more environment steps and returns self.
+        """Trains for total_timesteps more environment steps (an int, or a whole float such as
+        1e5) and returns self. The positional order is SB3's; log_interval is accepted and ignored
+        (gac logs every episode), tb_log_name names a subfolder of tensorboard_log for this call.
 
         callback: called every callback_every steps (counted from this call's start) and after
         every evaluation (once when both fall on one step). A callable gets a dict: num_timesteps,
@@ -54,8 +63,11 @@ class _Agent:
         else None) and model (also under "self", as in SB3's locals). A Stable-Baselines3
         BaseCallback gets init_callback(model) and on_training_start(locals, globals), then
         update_locals(dict) and on_step() at each call, and on_training_end() after a run that
-        was not interrupted; callbacks that read self.logger or self.training_env need SB3's
-        own model and fail here. A list is called in order. A False return (any false value but
+        was not interrupted. For them the model has SB3's get_env() (a stand-in VecEnv with the
+        training env's spaces, which cannot be stepped: the training env lives in Rust),
+        get_vec_normalize_env() (None) and a logger that writes nowhere (stable_baselines3's
+        Logger with no output formats); CheckpointCallback and EvalCallback work, a callback
+        that steps self.training_env does not. A list is called in order. A False return (any false value but
         None) stops training after that step, and learn returns normally. The model is free
         during the call: it may predict, evaluate or save (a CheckpointCallback's pattern).
         An exception in the callback stops training and propagates, the model consistent.
@@ -75,7 +87,8 @@ class _Agent:
 
         Calls continue one another. The GIL is released while Rust updates the agent (only the
         env's steps take it). Ctrl-C: the first press stops at the end of the episode, the second
-        after the current step; the model stays consistent and KeyboardInterrupt is raised.
+        after the current step; the model stays consistent and KeyboardInterrupt is raised (also
+        when the call reached total_timesteps before the episode ended).
 
         Errors name the env, the step and the cause: ValueError when the env returns something
         that breaks its contract (NaN or inf, a wrong shape or dtype, a malformed result),
@@ -94,8 +107,9 @@ class _Agent:
         (act_dim,) or a batch (n, obs_dim) -> (n, act_dim), float32 within the env's action
         bounds, so stable_baselines3's evaluate_policy(model, env) works on a gac model. state
         and episode_start are accepted and ignored (no recurrent policies). deterministic=False
-        (SB3's default) samples the policy; True gives its point action (GAC: the per-dimension
-        median; SAC: tanh of the mean; TD3: the actor's output either way). Wrong shapes and
+        (SB3's default) samples the policy; True gives its evaluation action (GAC: the config's
+        gac.eval_policy, by default the per-dimension median, random only with "sample" or
+        "best_of_n"; SAC: tanh of the mean; TD3: the actor's output either way). Wrong shapes and
         non-finite values raise ValueError."""
     def record_video(
         self, video_folder: _Path, n_episodes: int = 1, name_prefix: str | None = None
@@ -115,6 +129,16 @@ class _Agent:
         damaged file (ValueError naming it). weights_only=True leaves out the replay buffer and
         the episode in progress: a small file for sharing a policy, loaded the same way
         (training from it starts with an empty replay buffer)."""
+    def get_env(self) -> Any:
+        """SB3's get_env(), for its callbacks: a one-env DummyVecEnv with the training env's
+        spaces that stands in for it (the training env lives in Rust; stepping the stand-in
+        raises); None without stable_baselines3."""
+    def get_vec_normalize_env(self) -> None:
+        """SB3's get_vec_normalize_env(): None."""
+    @property
+    def logger(self) -> Any:
+        """A stable_baselines3 Logger with no output formats, for SB3's callbacks; None
+        without stable_baselines3."""
     @property
     def num_timesteps(self) -> int: ...
     @property

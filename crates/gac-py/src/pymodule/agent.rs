@@ -15,14 +15,16 @@ use std::sync::{Mutex, MutexGuard};
 use gac_core::agent::Agent;
 use gac_core::checkpoint::{self, Checkpoint};
 use gac_core::config::{Algorithm, Config};
-use gac_core::env::{Env, EnvError};
+use gac_core::env::{BoxSpace, Env, EnvError};
 use gac_core::gac::Gac;
 use gac_core::sac::Sac;
 use gac_core::td3::Td3;
 use gac_core::trainer::{Event, TrainError, Trainer};
 use indicatif::{ProgressBar, ProgressDrawTarget};
 use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
-use pyo3::exceptions::{PyFileNotFoundError, PyKeyboardInterrupt, PyOSError, PyRuntimeError, PyValueError};
+use pyo3::exceptions::{
+    PyFileNotFoundError, PyKeyboardInterrupt, PyOSError, PyRuntimeError, PyTypeError, PyValueError,
+};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
 
@@ -164,6 +166,11 @@ impl Model {
 
     fn dims(&self) -> (usize, usize) {
         each!(&self.trainer, t => (t.agent.obs_dim(), t.agent.act_dim()))
+    }
+
+    /// The training env's observation and action spaces.
+    fn spaces(&self) -> (BoxSpace, BoxSpace) {
+        each!(&self.trainer, t => (t.env().observation_space().clone(), t.env().action_space().clone()))
     }
 
     fn save(&self, path: &Path, contents: checkpoint::Contents) -> Result<(), String> {
@@ -520,6 +527,51 @@ fn callback_locals<'py>(
     Ok(locals)
 }
 
+/// `learn`'s step count: an int, or a float with a whole value (SB3's call sites pass `1e5`).
+fn whole_steps(total: &Bound<'_, PyAny>) -> PyResult<u64> {
+    if let Ok(n) = total.extract::<u64>() {
+        return Ok(n);
+    }
+    match total.extract::<f64>() {
+        Ok(x) if x.is_finite() && x >= 0.0 && x.fract() == 0.0 && x <= u64::MAX as f64 => Ok(x as u64),
+        _ => Err(PyTypeError::new_err(format!(
+            "learn: total_timesteps must be a non-negative whole number of steps, got {}",
+            total.repr().map(|r| r.to_string()).unwrap_or_else(|_| "?".into())
+        ))),
+    }
+}
+
+/// A seed for `seed=None` (SB3's "draw one"): from the clock and the process, recorded in the
+/// model's config (`config["train"]["seed"]`), so the run can be repeated.
+fn fresh_seed() -> u64 {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+    let mut x = (nanos as u64) ^ (u64::from(std::process::id()) << 32);
+    // splitmix64's finaliser: neighbouring clocks give unrelated seeds.
+    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    x ^ (x >> 31)
+}
+
+/// `get_env()`'s stand-in (`gac._sb3_env`), or None without stable_baselines3.
+fn sb3_env(py: Python<'_>, obs: &BoxSpace, act: &BoxSpace, id: &str) -> PyResult<Py<PyAny>> {
+    if py.import("stable_baselines3.common.vec_env").is_err() {
+        return Ok(py.None());
+    }
+    let make = py.import("gac")?.getattr("_sb3_env")?;
+    Ok(make.call1((obs.low.clone(), obs.high.clone(), act.low.clone(), act.high.clone(), id))?.unbind())
+}
+
+/// An SB3 Logger that writes nowhere, or None without stable_baselines3.
+fn sb3_logger(py: Python<'_>) -> PyResult<Py<PyAny>> {
+    let Ok(module) = py.import("stable_baselines3.common.logger") else {
+        return Ok(py.None());
+    };
+    let kwargs = PyDict::new(py);
+    kwargs.set_item("folder", py.None())?;
+    kwargs.set_item("output_formats", pyo3::types::PyList::empty(py))?;
+    Ok(module.getattr("Logger")?.call((), Some(&kwargs))?.unbind())
+}
+
 /// `learn` for every class: trains without the GIL in stretches between the callbacks' calls
 /// (taken with the GIL and the model's lock free, so that a callback may `predict`, `save` or
 /// `evaluate`), then raises what stopped it.
@@ -618,11 +670,17 @@ fn learn_py(
         }
     };
     run.bar.abandon();
+    // A first press asks for a stop at the episode's end; if the call's last step came first,
+    // the press is still the user's: raise it rather than return as if nothing was pressed.
+    let pressed = guard.presses() > 0;
     drop(guard);
     if let Some(e) = poller.pending.take() {
         return Err(e);
     }
-    let result = outcome?;
+    let result = match outcome? {
+        Ok(Learned::Done) if pressed => Ok(Learned::Interrupted),
+        other => other,
+    };
     if matches!(result, Ok(Learned::Done)) {
         for cb in &callbacks {
             cb.end(py)?;
@@ -712,15 +770,16 @@ macro_rules! agent_class {
             /// `gymnasium.make(env, **env_kwargs)` (an id only), kept in the config and in saved
             /// models, so `load` makes the same env.
             #[new]
-            #[pyo3(signature = (env, preset = "fast", seed = 0, env_kwargs = None, **overrides))]
+            #[pyo3(signature = (env, preset = "fast", seed = Some(0), env_kwargs = None, **overrides))]
             fn new(
                 py: Python<'_>,
                 env: &Bound<'_, PyAny>,
                 preset: &str,
-                seed: u64,
+                seed: Option<u64>,
                 env_kwargs: Option<&Bound<'_, PyDict>>,
                 overrides: Option<&Bound<'_, PyDict>>,
             ) -> PyResult<Self> {
+                let seed = seed.unwrap_or_else(fresh_seed);
                 Ok(Self { inner: Mutex::new(Model::new(py, $algo, env, preset, seed, env_kwargs, overrides)?) })
             }
 
@@ -735,6 +794,9 @@ macro_rules! agent_class {
             /// `on_step()` per call, and `on_training_end()`; a list of either is called in
             /// order. False from any stops training there (learn returns normally); the model's
             /// lock is free during the call, so it may `predict`, `evaluate` or `save`.
+            /// `total_timesteps` may be a whole float (`1e5`). `log_interval` is accepted for SB3's
+            /// call sites and ignored (gac logs every episode); `tb_log_name` names a subfolder of
+            /// `tensorboard_log` for this call's event file, as SB3's run name does.
             /// `reset_num_timesteps` is accepted for SB3's call sites and changes nothing:
             /// `num_timesteps` is the agent's own step count, which drives its warm-up and
             /// evaluation schedule and its checkpoints, so both values train `total_timesteps`
@@ -748,20 +810,28 @@ macro_rules! agent_class {
             /// the policy is saved there without the replay buffer (SB3's EvalCallback's best
             /// model; `load` it to `predict`).
             #[pyo3(signature = (
-                total_timesteps, callback = None, progress_bar = false, reset_num_timesteps = true, callback_every = 1,
-                tensorboard_log = None, best_model_path = None
+                total_timesteps, callback = None, log_interval = None, tb_log_name = None, reset_num_timesteps = true,
+                progress_bar = false, callback_every = 1, tensorboard_log = None, best_model_path = None
             ))]
+            #[allow(clippy::too_many_arguments)]
             fn learn<'py>(
                 slf: Bound<'py, Self>,
-                total_timesteps: u64,
+                total_timesteps: &Bound<'py, PyAny>,
                 callback: Option<Bound<'py, PyAny>>,
-                progress_bar: bool,
+                log_interval: Option<&Bound<'py, PyAny>>,
+                tb_log_name: Option<String>,
                 reset_num_timesteps: bool,
+                progress_bar: bool,
                 callback_every: u64,
                 tensorboard_log: Option<PathBuf>,
                 best_model_path: Option<PathBuf>,
             ) -> PyResult<Bound<'py, Self>> {
-                let _ = reset_num_timesteps;
+                let _ = (reset_num_timesteps, log_interval);
+                let total_timesteps = whole_steps(total_timesteps)?;
+                let tensorboard_log = match (tensorboard_log, tb_log_name) {
+                    (Some(dir), Some(name)) => Some(dir.join(name)),
+                    (dir, _) => dir,
+                };
                 let none = slf.py().None().into_bound(slf.py());
                 let callback = callback.unwrap_or(none);
                 learn_py(
@@ -783,9 +853,10 @@ macro_rules! agent_class {
             /// `evaluate_policy(model, env)` works on a gac model. `state` and `episode_start`
             /// are accepted and ignored (gac's policies are not recurrent); the second value is
             /// always None. `deterministic` (SB3's default, False): a sample of the policy
-            /// (GAC's quantile actor, SAC's squashed Gaussian); True: its point action (GAC: the
-            /// per-dimension median, SAC: tanh of the mean); TD3's actor gives its output either
-            /// way, as in SB3. A wrong shape or a non-finite value is a ValueError.
+            /// (GAC's quantile actor, SAC's squashed Gaussian); True: its evaluation action (GAC:
+            /// the config's `gac.eval_policy`, by default the per-dimension median, random only
+            /// with `sample` or `best_of_n`; SAC: tanh of the mean); TD3's actor gives its output
+            /// either way, as in SB3. A wrong shape or a non-finite value is a ValueError.
             #[pyo3(signature = (observation, state = None, episode_start = None, deterministic = false))]
             fn predict<'py>(
                 &self,
@@ -884,6 +955,28 @@ macro_rules! agent_class {
             }
 
             /// Environment steps trained so far.
+            /// Stable-Baselines3's `get_env()`, which its callbacks read: a one-env `DummyVecEnv`
+            /// with the training env's spaces that stands in for it (gac's training env lives in
+            /// Rust; stepping the stand-in raises, saying so); None without stable_baselines3.
+            fn get_env(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+                let (obs, act) = py.detach(|| lock(&self.inner).spaces());
+                sb3_env(py, &obs, &act, &py.detach(|| lock(&self.inner).env_id()))
+            }
+
+            /// Stable-Baselines3's `get_vec_normalize_env()` (EvalCallback asks): None, as gac
+            /// normalises no observations.
+            fn get_vec_normalize_env(&self, py: Python<'_>) -> Py<PyAny> {
+                py.None()
+            }
+
+            /// A Stable-Baselines3 `Logger` with no output formats, for its callbacks (what
+            /// they record goes nowhere; gac's own metrics go to `learn`'s `tensorboard_log`);
+            /// None where stable_baselines3 is not installed.
+            #[getter]
+            fn logger(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+                sb3_logger(py)
+            }
+
             #[getter]
             fn num_timesteps(&self, py: Python<'_>) -> u64 {
                 py.detach(|| lock(&self.inner).step())

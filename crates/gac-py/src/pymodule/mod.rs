@@ -21,9 +21,9 @@ use serde_json::Value;
 
 use crate::GymEnv;
 
-/// What to install when gymnasium or its MuJoCo environments are missing (the pins of
-/// `provision::REQUIREMENTS`, which the example's venv uses).
-pub(crate) const INSTALL: &str = "pip install \"gac-py[mujoco]\"";
+/// What to install when gymnasium or its MuJoCo environments are missing: the wheel's `mujoco`
+/// extra (pyproject.toml), named as packages, since the wheel itself is not on PyPI.
+pub(crate) const INSTALL: &str = "pip install \"gymnasium[mujoco]>=1.4,<2\" \"mujoco>=4.0,<5\"";
 
 #[pymodule]
 #[pyo3(name = "_gac")]
@@ -128,6 +128,15 @@ pub(crate) fn envs_for(
         return Err(PyValueError::new_err(
             "env_kwargs go with an env id (gymnasium.make(id, **env_kwargs)); an env object is already made",
         ));
+    }
+    if env.hasattr("num_envs")? {
+        // SB3's VecEnv and gymnasium's VectorEnv: batched spaces and a reset without a seed.
+        let kind = env.get_type().name().map(|n| n.to_string()).unwrap_or_default();
+        return Err(PyTypeError::new_err(format!(
+            "env is a vectorised env ({kind} with num_envs = {}); gac trains on one environment: pass a single \
+             gymnasium.Env or its id",
+            env.getattr("num_envs")?
+        )));
     }
     if !env.hasattr("step")? || !env.hasattr("action_space")? {
         let kind = env.get_type().name().map(|n| n.to_string()).unwrap_or_default();

@@ -100,7 +100,7 @@ def test_config_overrides_and_their_errors():
 
 def test_missing_gymnasium_is_an_import_error_naming_the_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "gymnasium", None)
-    with pytest.raises(ImportError, match=r'pip install "gac-py\[mujoco\]"'):
+    with pytest.raises(ImportError, match=r'pip install "gymnasium\[mujoco\]>=1.4,<2" "mujoco>=4.0,<5"'):
         gac.GAC("Hopper-v5")
     # The pure-Rust envs need no Python packages.
     assert gac.GAC("Pendulum-v1", **SMALL).predict(np.zeros(3), deterministic=True)[0].shape == (1,)
@@ -198,3 +198,57 @@ def test_a_weights_only_save_leaves_the_replay_out_and_predicts_the_same(cls, tm
     assert policy.num_timesteps == 1500
     policy.learn(100)  # trains on, from an empty replay buffer
     assert policy.num_timesteps == 1600
+
+
+def test_learn_takes_stable_baselines3s_arguments(tmp_path):
+    model = gac.TD3("Pendulum-v1", seed=3, **SMALL)
+    # SB3's positional order (callback, log_interval, tb_log_name) and a whole float.
+    model.learn(150.0, None, 4, "first", tensorboard_log=tmp_path)
+    assert model.num_timesteps == 150 and len(list((tmp_path / "first").iterdir())) == 1
+    with pytest.raises(TypeError, match="whole number"):
+        model.learn(2.5)
+    with pytest.raises(TypeError, match="whole number"):
+        model.learn(-1.0)
+
+
+def test_seed_none_draws_a_seed_and_records_it():
+    a, b = (gac.TD3("Pendulum-v1", seed=None, **SMALL) for _ in range(2))
+    seeds = a.config["train"]["seed"], b.config["train"]["seed"]
+    assert seeds[0] != seeds[1]
+    again = gac.TD3("Pendulum-v1", seed=seeds[0], **SMALL)
+    obs = np.zeros(3, dtype=np.float32)
+    assert np.array_equal(a.predict(obs, deterministic=True)[0], again.predict(obs, deterministic=True)[0])
+
+
+def test_a_vectorised_env_is_refused_clearly():
+    vec = gym.vector.SyncVectorEnv([lambda: gym.make("Pendulum-v1")] * 2)
+    with pytest.raises(TypeError, match="vectorised env .*num_envs = 2.*one environment"):
+        gac.GAC(vec)
+
+
+def test_the_stubs_report_types_exist_at_runtime():
+    assert set(gac.RunReport.__annotations__) == {"outcome", "step", "out", "eval_return", "evaluations"}
+    assert set(gac.EvalReport.__annotations__) == {"step", "eval_return", "returns", "lengths"}
+
+
+class StrictEnv(gym.Env):
+    """A custom env that checks its actions as many do: float32, within the space."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        assert self.action_space.contains(action), (action, getattr(action, "dtype", None))
+        self.t += 1
+        return np.full(2, 0.1, np.float32), float(-abs(action[0])), False, self.t >= 20, {}
+
+
+def test_actions_reach_an_env_object_in_its_action_spaces_dtype():
+    model = gac.TD3(StrictEnv(), seed=0, warmup_steps=30, eval_every=0, threads=1)
+    model.learn(60)
+    assert model.num_timesteps == 60

@@ -87,7 +87,8 @@ class BaseCallbackLike:
         self.events, self.stop_after_calls = [], stop_after_calls
 
     def init_callback(self, model):
-        self.model = model
+        # What SB3's BaseCallback.init_callback reads of a model.
+        self.model, self.training_env, self.logger = model, model.get_env(), model.logger
         self.events.append("init")
 
     def on_training_start(self, locals_, globals_):
@@ -134,6 +135,22 @@ def test_stable_baselines3s_own_callbacks_run(tmp_path):
     saved = sorted(p.name for p in tmp_path.iterdir())
     assert saved == ["gac_100_steps.zip", "gac_200_steps.zip"], saved
     assert gac.TD3.load(tmp_path / "gac_200_steps.zip").num_timesteps == 200
+    # EvalCallback: SB3's evaluate_policy on its own env, its logger's records, the best model.
+    import gymnasium as gym
+
+    best = tmp_path / "best"
+    evaluator = callbacks.EvalCallback(gym.make("Pendulum-v1"), eval_freq=2, n_eval_episodes=1,
+                                       best_model_save_path=str(best), verbose=0)
+    model.learn(200, callback=evaluator, callback_every=50)
+    assert evaluator.n_calls == 4 and np.isfinite(evaluator.last_mean_reward)
+    # SB3 saves it as model.save(best / "best_model"); gac writes the path as given.
+    assert gac.TD3.load(best / "best_model").num_timesteps in (250, 300, 350, 400)
+    # get_env() stands in for the training env: its spaces, and no steps.
+    stand_in = model.get_env()
+    assert stand_in.num_envs == 1 and stand_in.observation_space.shape == (3,)
+    assert np.allclose(stand_in.action_space.high, 2.0)
+    with pytest.raises(RuntimeError, match="lives in Rust"):
+        stand_in.reset()
 
 
 def test_learn_writes_the_runners_tensorboard_scalars_and_keeps_the_best_model(tmp_path):

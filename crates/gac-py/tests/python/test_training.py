@@ -63,6 +63,20 @@ def test_ctrl_c_stops_learn_cleanly_and_learn_continues(presses):
     assert model.num_timesteps == step + 10
 
 
+def test_a_press_that_learn_runs_past_still_raises():
+    # One press asks for a stop at the episode's end (step 200); the call ends at 180 first.
+    def press_at_150(locals_):
+        if locals_["num_timesteps"] == 150:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    model = gac.TD3("Pendulum-v1", warmup_steps=100, eval_every=0, threads=1)
+    with pytest.raises(KeyboardInterrupt, match="learn stopped at step 180"):
+        model.learn(180, callback=press_at_150, callback_every=150)
+    assert model.num_timesteps == 180
+    model.learn(20)  # and nothing is left pending
+    assert model.num_timesteps == 200
+
+
 def test_gac_fast_balances_inverted_pendulum():
     # The bridge test's set-up (tests/bridge.rs): GAC fast reaches 1000 at about 10k steps.
     model = gac.GAC("InvertedPendulum-v5", seed=1, warmup_steps=1000, eval_every=0, replay_capacity=100_000)
