@@ -15,28 +15,8 @@ Environments come from gymnasium in this Python (``pip install "gymnasium[mujoco
 except the pure-Rust ones (``Pendulum-v1``, the bandits), which need no Python packages at all.
 """
 
-from typing import Literal, TypedDict
-
 from ._gac import GAC, SAC, TD3, __version__, run
-
-
-class EvalReport(TypedDict):
-    """What ``run``'s callback gets after each evaluation."""
-
-    step: int
-    eval_return: float
-    returns: list[float]
-    lengths: list[int]
-
-
-class RunReport(TypedDict):
-    """What ``run`` returns."""
-
-    outcome: Literal["finished", "interrupted"]
-    step: int
-    out: str
-    eval_return: float | None
-    evaluations: list[tuple[int, float]]
+from ._types import EvalReport, RunReport
 
 
 def _sb3_env(obs_low, obs_high, act_low, act_high, env_id):

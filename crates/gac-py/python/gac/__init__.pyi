@@ -1,10 +1,12 @@
 """Type stubs of the public API (the implementation is the Rust module ``gac._gac``)."""
 
 import os
-from typing import Any, Callable, ClassVar, Literal, TypedDict
+from typing import Any, Callable, ClassVar, Literal
 
 import numpy as np
 import numpy.typing as npt
+
+from ._types import EvalReport as EvalReport, RunReport as RunReport
 
 __version__: str
 
@@ -168,19 +170,6 @@ class SAC(_Agent):
     """SAC (Haarnoja et al. 2018) with the learned entropy temperature, SB3's defaults, the same API."""
     @staticmethod
     def load(path: _Path, env: _Env | None = None) -> "SAC": ...
-
-class EvalReport(TypedDict):
-    step: int
-    eval_return: float
-    returns: list[float]
-    lengths: list[int]
-
-class RunReport(TypedDict):
-    outcome: Literal["finished", "interrupted"]
-    step: int
-    out: str
-    eval_return: float | None
-    evaluations: list[tuple[int, float]]
 
 def run(
     env: str | None = None,
