@@ -358,6 +358,11 @@ pub struct TrainConfig {
     /// and the evaluation env get them. Empty: the env's defaults (the pure-Rust envs take none).
     #[serde(skip_serializing_if = "toml::Table::is_empty")]
     pub env_kwargs: toml::Table,
+    /// How to make the env again where an id cannot: empty for an env made by id (with
+    /// `env_kwargs`); for an env object, its gymnasium spec as JSON (`EnvSpec.to_json()`, wrappers
+    /// included), or `"unrecorded"` where it has none that can be saved (then a load needs the env).
+    #[serde(skip_serializing_if = "String::is_empty")]
+    pub env_spec: String,
 }
 
 impl TrainConfig {
@@ -387,6 +392,7 @@ impl Default for TrainConfig {
             threads: 0,
             precision: Precision::F32,
             env_kwargs: toml::Table::new(),
+            env_spec: String::new(),
         }
     }
 }

@@ -118,7 +118,8 @@ class _Agent:
     ) -> dict[str, list[Any]]:
         """Records n_episodes evaluation episodes (the evaluations' seeds, deterministic policy) as
         MP4 in video_folder, <name_prefix>-episode-<i>.mp4 (default prefix step<num_timesteps>),
-        with gymnasium's RecordVideo on a new env of this model's id and env_kwargs. Offscreen
+        with gymnasium's RecordVideo on a new env of this model's id and env_kwargs (so a model
+        built on an env object, whose wrappers that env would lack, raises RuntimeError). Offscreen
         (MUJOCO_GL=egl unless set); needs moviepy (ValueError without it, or for a pure-Rust
         env). Returns {"returns", "lengths", "files"}; changes no training state."""
     def evaluate(self, n_episodes: int = 10) -> float:
@@ -159,7 +160,9 @@ class GAC(_Agent):
     @staticmethod
     def load(path: _Path, env: _Env | None = None) -> "GAC":
         """Loads save()'s file or an example run's checkpoint.safetensors; env None makes the
-        checkpoint's env again by its id."""
+        checkpoint's env again: by its id and env_kwargs, or, for a model built on an env object,
+        from the gymnasium spec recorded then (config["train"]["env_spec"], wrappers included);
+        an object gymnasium cannot make again (an unregistered class) needs env= (ValueError)."""
 
 class TD3(_Agent):
     """TD3 (Fujimoto et al. 2018), the paper's baseline, with the same API as GAC."""

@@ -90,8 +90,9 @@ impl Model {
         crate::overrides::apply(&mut config, &super::overrides_from(overrides)?).map_err(config_error)?;
         config.train.env_kwargs = super::env_kwargs_from(env_kwargs)?;
         config.validate().map_err(config_error)?;
-        let (env, eval_env) = super::envs_for(py, env, &config.train.env_kwargs)?;
-        Self::build(config, env, eval_env, None)
+        let (made, eval_env) = super::envs_for(py, env, &config.train.env_kwargs)?;
+        config.train.env_spec = super::env_spec_of(py, env);
+        Self::build(config, made, eval_env, None)
     }
 
     /// A new trainer for `config`, or the one `ckpt` holds.
@@ -137,7 +138,7 @@ impl Model {
             let message = format!("{} has no checksum (written before gac had them); loaded unchecked", path.display());
             PyErr::warn(py, &py.get_type::<pyo3::exceptions::PyUserWarning>(), &std::ffi::CString::new(message)?, 1)?;
         }
-        let config = ckpt.config().clone();
+        let mut config = ckpt.config().clone();
         if config.algorithm != algorithm {
             let (have, want) = (algo_name(config.algorithm).to_uppercase(), algo_name(algorithm).to_uppercase());
             return Err(PyValueError::new_err(format!(
@@ -147,13 +148,18 @@ impl Model {
         }
         let env_id = ckpt.env_id().map_err(config_error)?.to_string();
         // An env object given here is used as it was made; an id gets the stored arguments.
+        // An env object made at construction comes back from its recorded spec (wrappers and all).
         let kwargs = &config.train.env_kwargs;
-        let (env, eval_env) = match env {
+        let (made, eval_env) = match env {
             Some(env) if env.is_instance_of::<pyo3::types::PyString>() => super::envs_for(py, env, kwargs)?,
             Some(env) => super::envs_for(py, env, &toml::Table::new())?,
+            None if !config.train.env_spec.is_empty() => super::envs_from_spec(py, &config.train.env_spec, &env_id)?,
             None => (super::env_by_id(py, &env_id, kwargs)?, super::env_by_id(py, &env_id, kwargs)?),
         };
-        Self::build(config, env, eval_env, Some(&ckpt))
+        if let Some(env) = env {
+            config.train.env_spec = super::env_spec_of(py, env);
+        }
+        Self::build(config, made, eval_env, Some(&ckpt))
     }
 
     fn step(&self) -> u64 {
@@ -211,6 +217,15 @@ impl Model {
         prefix: &str,
         episodes: usize,
     ) -> Result<gac_core::trainer::EvalResult, String> {
+        if !self.config.train.env_spec.is_empty() {
+            // RecordVideo wraps a new env made by id: an env object's wrappers would be lost.
+            return Err(format!(
+                "the videos come from a new env made by its id ({}), and this model was built on an env object, whose \
+                 wrappers and arguments that env would lack; wrap your env in gymnasium.wrappers.RecordVideo and \
+                 step it with predict() instead",
+                self.env_id()
+            ));
+        }
         let (id, kwargs) = (self.env_id(), &self.config.train.env_kwargs);
         each!(&mut self.trainer, t => crate::runner::record_evaluation(t, &id, kwargs, folder, prefix, episodes))
     }
@@ -727,8 +742,8 @@ fn checkpoint_bytes<'py>(py: Python<'py>, model: &Mutex<Model>) -> PyResult<Boun
     Ok(PyBytes::new(py, &bytes))
 }
 
-/// Unpickles a model: `(algorithm, checkpoint bytes)` from `__reduce__`, its env made again from
-/// the stored env id.
+/// Unpickles a model: `(algorithm, checkpoint bytes)` from `__reduce__`, its env made again as
+/// `load` without an env makes it.
 #[pyfunction]
 #[pyo3(name = "_from_checkpoint_bytes")]
 pub(crate) fn from_checkpoint_bytes(py: Python<'_>, algorithm: &str, data: &[u8]) -> PyResult<Py<PyAny>> {
@@ -937,8 +952,10 @@ macro_rules! agent_class {
             }
 
             /// Loads a model saved with `save` (or an example run's `checkpoint.safetensors`).
-            /// `env`: None makes the checkpoint's env again by its id; otherwise an id or an env
-            /// object as in the constructor, which must have the same id.
+            /// `env`: None makes the checkpoint's env again (by its id and `env_kwargs`, or for a
+            /// model built on an env object from the gymnasium spec recorded then, wrappers
+            /// included; an object gymnasium cannot make again is a ValueError asking for `env`);
+            /// otherwise an id or an env object as in the constructor, which must have the same id.
             #[staticmethod]
             #[pyo3(signature = (path, env = None))]
             fn load(py: Python<'_>, path: PathBuf, env: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {

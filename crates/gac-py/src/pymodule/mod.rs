@@ -169,6 +169,49 @@ pub(crate) fn envs_for(
     Ok((train, wrap_env(second.unbind())?))
 }
 
+/// What `train.env_spec` records of an env: nothing for an id; for an object, its gymnasium spec
+/// as JSON where it has one that gymnasium can make again (a registered env, wrappers that record
+/// their arguments), else `UNRECORDED`.
+pub(crate) fn env_spec_of(py: Python<'_>, env: &Bound<'_, PyAny>) -> String {
+    if env.is_instance_of::<PyString>() {
+        return String::new();
+    }
+    let json = (|| -> PyResult<Option<String>> {
+        let spec = env.getattr("spec")?;
+        if spec.is_none() {
+            return Ok(None);
+        }
+        let json: String = spec.call_method0("to_json")?.extract()?;
+        // The spec must make an env again: a wrapper without recorded arguments makes none.
+        let registration = import_gymnasium(py)?.getattr("envs")?.getattr("registration")?;
+        let again = registration.getattr("EnvSpec")?.call_method1("from_json", (&json,))?;
+        import_gymnasium(py)?.call_method1("make", (again,))?.call_method0("close")?;
+        Ok(Some(json))
+    })();
+    json.ok().flatten().unwrap_or_else(|| UNRECORDED.to_string())
+}
+
+/// `train.env_spec` of an env object that gymnasium cannot make again from a spec.
+pub(crate) const UNRECORDED: &str = "unrecorded";
+
+/// The training and evaluation envs a checkpoint's `train.env_spec` names (not empty).
+pub(crate) fn envs_from_spec(py: Python<'_>, spec: &str, env_id: &str) -> PyResult<(Box<dyn Env>, Box<dyn Env>)> {
+    if spec == UNRECORDED {
+        return Err(PyValueError::new_err(format!(
+            "this model was trained on a gymnasium env object ({env_id}) that gymnasium cannot make again from a \
+             spec (no registration, or a wrapper that does not record its arguments): pass the env, load(path, \
+             env=...)"
+        )));
+    }
+    let gymnasium = import_gymnasium(py)?;
+    let registration = gymnasium.getattr("envs")?.getattr("registration")?;
+    let make = || -> PyResult<Box<dyn Env>> {
+        let spec = registration.getattr("EnvSpec")?.call_method1("from_json", (spec,))?;
+        wrap_env(gymnasium.call_method1("make", (spec,))?.unbind())
+    };
+    Ok((make()?, make()?))
+}
+
 /// A Python value as JSON, for config overrides: None, bools, ints, floats, strings, lists,
 /// tuples, dicts with str keys, and numpy scalars.
 pub(crate) fn to_json(v: &Bound<'_, PyAny>) -> PyResult<Value> {

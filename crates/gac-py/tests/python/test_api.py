@@ -42,6 +42,24 @@ def test_actions_are_mapped_onto_asymmetric_bounds_of_a_wrapped_env_object():
     assert actions.max() - actions.min() > 0.01, "a random actor should not be constant"
     model.learn(300)
     assert model.num_timesteps == 300
+    # Loaded or unpickled without an env, it comes back on the same wrapped env (its recorded
+    # spec), not on a bare Pendulum-v1 (gac's pure-Rust one, whose actions lie in [-2, 2]).
+    again = pickle.loads(pickle.dumps(model))
+    assert "RescaleAction" in again.config["train"]["env_spec"]
+    np.testing.assert_array_equal(again.predict(np.ones(3), deterministic=True)[0],
+                                  model.predict(np.ones(3), deterministic=True)[0])
+    again.learn(10)
+    wide = again.predict(np.random.default_rng(2).normal(size=(64, 3)) * 5, deterministic=True)[0]
+    assert np.all(wide >= 0.0) and np.all(wide <= 5.0) and wide.max() > 2.0
+
+
+def test_a_model_of_an_unregistered_env_object_asks_for_the_env_on_load(tmp_path):
+    model = gac.TD3(StrictEnv(), seed=0, warmup_steps=30, eval_every=0, threads=1)
+    assert model.config["train"]["env_spec"] == "unrecorded"
+    model.save(tmp_path / "strict.safetensors")
+    with pytest.raises(ValueError, match=r"cannot make again .*load\(path, env=\.\.\.\)"):
+        gac.TD3.load(tmp_path / "strict.safetensors")
+    assert gac.TD3.load(tmp_path / "strict.safetensors", env=StrictEnv()).num_timesteps == 0
 
 
 @pytest.mark.parametrize(

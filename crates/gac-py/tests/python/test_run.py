@@ -253,3 +253,9 @@ def test_record_video_of_a_model_replays_its_evaluation(tmp_path):
     assert model.num_timesteps == 150
     with pytest.raises(ValueError, match="do not render"):
         gac.TD3("Pendulum-v1", threads=1).record_video(tmp_path / "p")
+    # A model of an env object: a new env by id would lack its wrappers, so no video.
+    import gymnasium as gym
+
+    wrapped = gym.wrappers.RescaleAction(gym.make("InvertedPendulum-v5"), min_action=-1.0, max_action=1.0)
+    with pytest.raises(RuntimeError, match="built on an env object"):
+        gac.TD3(wrapped, threads=1).record_video(tmp_path / "w")
