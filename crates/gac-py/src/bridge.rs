@@ -207,14 +207,19 @@ impl GymEnv {
 
     /// Wraps an existing Python environment object (a gymnasium `Env`, possibly wrapped); the
     /// id is its `spec.id`, or its class name.
-    /// Its actions reach `step` in the action space's dtype, as SB3 hands them over (the envs
-    /// made by id get float64, as they always have: a cast would change their numbers).
+    /// A user's env (one not of gymnasium's own classes) gets its actions in the action space's
+    /// dtype, as SB3 hands them over, so that its own `action_space.contains` checks pass;
+    /// gymnasium's envs get float64, as they do when made by id, so that an env object and its
+    /// id give the same numbers.
     pub fn from_python(env: Py<PyAny>) -> Result<Self, EnvError> {
         let mut made = Self::from_python_with_id(env, None)?;
         made.action_dtype = with_python("gymnasium env", |py| {
-            let dtype = made.env.bind(py).getattr("action_space")?.getattr("dtype")?;
+            let e = made.env.bind(py);
+            let module: String = e.getattr("unwrapped")?.get_type().getattr("__module__")?.extract()?;
+            let dtype = e.getattr("action_space")?.getattr("dtype")?;
             let float64 = py.import("numpy")?.getattr("dtype")?.call1(("float64",))?;
-            Ok((!dtype.eq(&float64)?).then(|| dtype.unbind()))
+            let own = module.starts_with("gymnasium.envs.");
+            Ok((!own && !dtype.eq(&float64)?).then(|| dtype.unbind()))
         })?;
         Ok(made)
     }
