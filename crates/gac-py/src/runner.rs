@@ -208,7 +208,12 @@ pub trait Frontend {
     fn on_eval(&mut self, _step: u64, _result: &EvalResult) -> Interrupt {
         Interrupt::None
     }
-    fn progress_bar(&self) -> bool;
+    /// Where the progress bar draws (hidden for none).
+    fn progress_target(&self) -> ProgressDrawTarget;
+    /// A line for the user (evaluations, warnings, the summary), where the bar draws.
+    fn say(&self, line: &str) {
+        eprintln!("{line}");
+    }
     /// Once the run's output folder exists, before training.
     fn on_start(&mut self, _out: &Path, _env_id: &str, _config: &Config) {}
 }
@@ -430,8 +435,8 @@ impl Frontend for Cli {
         }
     }
 
-    fn progress_bar(&self) -> bool {
-        true
+    fn progress_target(&self) -> ProgressDrawTarget {
+        ProgressDrawTarget::stderr_with_hz(4)
     }
 }
 
@@ -626,18 +631,16 @@ fn train<A: Agent>(
     // The highest level seen: the Python front end reports a key press once.
     let mut interrupt = Interrupt::None;
 
-    let target =
-        if frontend.progress_bar() { ProgressDrawTarget::stderr_with_hz(4) } else { ProgressDrawTarget::hidden() };
-    let bar = ProgressBar::with_draw_target(Some(plan.until), target);
+    let bar = ProgressBar::with_draw_target(Some(plan.until), frontend.progress_target());
     bar.set_style(progress_style());
     bar.set_position(start_step);
     bar.reset_eta();
     bar.set_message(log.last_eval.map_or("-".to_string(), |r| format!("{r:.1}")));
     if start_step > 0 {
-        bar.suspend(|| eprintln!("gac: resumed {} at step {start_step}", ckpt_path.display()));
+        bar.suspend(|| frontend.say(&format!("gac: resumed {} at step {start_step}", ckpt_path.display())));
     }
     if let Some(warning) = instruction_set_changed {
-        bar.suspend(|| eprintln!("gac: warning: {warning}"));
+        bar.suspend(|| frontend.say(&format!("gac: warning: {warning}")));
     }
 
     let state_path = plan.out.join(LOG_STATE);
@@ -690,16 +693,16 @@ fn train<A: Agent>(
                         error.get_or_insert(e);
                     }
                     bar.suspend(|| {
-                        eprintln!(
+                        frontend.say(&format!(
                             "step {step:>9}: evaluation return {:9.2} (min {:.1}, max {:.1}, {} episodes)",
                             result.mean_return,
                             result.returns.iter().copied().fold(f64::INFINITY, f64::min),
                             result.returns.iter().copied().fold(f64::NEG_INFINITY, f64::max),
                             result.returns.len()
-                        )
+                        ))
                     });
                     if let Err(e) = log.plot(&curve_path, &title) {
-                        bar.suspend(|| eprintln!("gac: warning: drawing {}: {e}", curve_path.display()));
+                        bar.suspend(|| frontend.say(&format!("gac: warning: drawing {}: {e}", curve_path.display())));
                     }
                     interrupt = interrupt.max(frontend.on_eval(*step, result));
                     stop.get_or_insert(Stop::Evaluated);
@@ -746,8 +749,10 @@ fn train<A: Agent>(
     bar.abandon();
     if plan.video > 0 {
         match status {
-            None => record_videos(plan, &mut trainer, fresh_agent)?,
-            Some(_) => eprintln!("gac: no videos recorded (interrupted); `--resume --video N` records them once done"),
+            None => record_videos(plan, &mut trainer, fresh_agent, frontend)?,
+            Some(_) => {
+                frontend.say("gac: no videos recorded (interrupted); `--resume --video N` records them once done")
+            }
         }
     }
     let summary = format!(
@@ -761,11 +766,12 @@ fn train<A: Agent>(
     );
     match status {
         Some(_) => {
-            eprintln!("gac: interrupted at {summary}\ncontinue with: --resume --out {}", plan.out.display());
+            frontend
+                .say(&format!("gac: interrupted at {summary}\ncontinue with: --resume --out {}", plan.out.display()));
             Ok(Outcome::Interrupted { step: trainer.step() })
         }
         None => {
-            eprintln!("gac: done: {summary}");
+            frontend.say(&format!("gac: done: {summary}"));
             Ok(Outcome::Finished { step: trainer.step() })
         }
     }
@@ -795,7 +801,12 @@ pub(crate) fn record_evaluation<A: Agent>(
 }
 
 /// Records `plan.video` evaluation episodes of the trainer's policy and of best.safetensors'.
-fn record_videos<A: Agent>(plan: &Plan, trainer: &mut Trainer<A>, fresh_agent: &dyn Fn() -> A) -> Result<(), String> {
+fn record_videos<A: Agent>(
+    plan: &Plan,
+    trainer: &mut Trainer<A>,
+    fresh_agent: &dyn Fn() -> A,
+    frontend: &dyn Frontend,
+) -> Result<(), String> {
     let kwargs = &plan.config.train.env_kwargs;
     let record = |trainer: &mut Trainer<A>, which: &str| -> Result<(), String> {
         let folder = plan.out.join(VIDEOS).join(which);
@@ -803,13 +814,13 @@ fn record_videos<A: Agent>(plan: &Plan, trainer: &mut Trainer<A>, fresh_agent: &
         let result = record_evaluation(trainer, &plan.env_id, kwargs, &folder, &prefix, plan.video)
             .map_err(|e| format!("--video: {e}"))?;
         let returns: Vec<String> = result.returns.iter().map(|r| format!("{r:.1}")).collect();
-        eprintln!(
+        frontend.say(&format!(
             "gac: recorded {} episodes of the {which} policy (step {}, returns {}) to {}/{prefix}-episode-*.mp4",
             plan.video,
             trainer.step(),
             returns.join(", "),
             folder.display()
-        );
+        ));
         Ok(())
     };
     record(trainer, "latest")?;

@@ -62,13 +62,18 @@ class _Agent:
         every evaluation (once when both fall on one step). A callable gets a dict: num_timesteps,
         total_timesteps, episode_return and episode_length of the latest finished training
         episode (None before one), eval_return (the mean return of an evaluation at this step,
-        else None) and model (also under "self", as in SB3's locals). A Stable-Baselines3
+        else None), SB3's dones and infos for one env (dones: a bool array of shape (1,), whether
+        a training episode ended since the previous call, at that step when callback_every is 1;
+        infos: [{"episode": {"r", "l", "t"}}] then, as SB3's Monitor writes it, else [{}]) and
+        model (also under "self", as in SB3's locals). A Stable-Baselines3
         BaseCallback gets init_callback(model) and on_training_start(locals, globals), then
         update_locals(dict) and on_step() at each call, and on_training_end() after a run that
         was not interrupted. For them the model has SB3's get_env() (a stand-in VecEnv with the
         training env's spaces, which cannot be stepped: the training env lives in Rust),
         get_vec_normalize_env() (None) and a logger that writes nowhere (stable_baselines3's
-        Logger with no output formats); CheckpointCallback and EvalCallback work, a callback
+        Logger with no output formats); CheckpointCallback, EvalCallback and
+        StopTrainingOnMaxEpisodes (exact at callback_every=1) work. SB3's rewards, new_obs and
+        actions are not given; a callback
         that steps self.training_env does not. A list is called in order. A False return (any false value but
         None) stops training after that step, and learn returns normally. The model is free
         during the call: it may predict, evaluate or save (a CheckpointCallback's pattern).
@@ -81,6 +86,10 @@ class _Agent:
         best_model_path: after each evaluation above every earlier one of this object's, the
         policy is saved there without the replay buffer (SB3's EvalCallback best model; load()
         it to predict).
+
+        progress_bar: a bar of steps, steps/s, the last evaluation and the time left, on stderr.
+        Where sys.stderr is not a terminal (Jupyter, IDE consoles, a redirected log) it is drawn
+        through sys.stderr as carriage-return lines, once a second, as tqdm's text bar is.
 
         reset_num_timesteps: accepted for SB3's call sites and ignored. num_timesteps is the
         agent's own step count (it drives the warm-up, the evaluation schedule and checkpoints),
@@ -211,6 +220,9 @@ def run(
     precision: the products' operands, "f32" (the config's default) or "bf16" (AMX tiles; f32 with
     a notice where the CPU has none, which runtime.toml records); with resume=True it must match
     the checkpoint's.
+
+    progress_bar: the example's bar. Its lines (evaluations, warnings, the summary) and, where
+    sys.stderr is not a terminal (Jupyter), the bar too are written through sys.stderr.
 
     tensorboard: also write TensorBoard event files to <out>/tensorboard (on by default, as the
     example does; `tensorboard --logdir <out>/tensorboard`), with CleanRL's names:

@@ -20,7 +20,7 @@ use gac_core::gac::Gac;
 use gac_core::sac::Sac;
 use gac_core::td3::Td3;
 use gac_core::trainer::{Event, TrainError, Trainer};
-use indicatif::{ProgressBar, ProgressDrawTarget};
+use indicatif::ProgressBar;
 use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::exceptions::{
     PyFileNotFoundError, PyKeyboardInterrupt, PyOSError, PyRuntimeError, PyTypeError, PyValueError,
@@ -253,6 +253,10 @@ struct LearnRun {
     interrupted: bool,
     /// The latest finished training episode `(return, length)`.
     last_episode: Option<(f64, u64)>,
+    /// Whether a training episode ended during the last stretch (SB3's `dones`).
+    episode_ended: bool,
+    /// When the call started, for the episodes' `t` in `infos` (SB3's Monitor wrapper's).
+    started: std::time::Instant,
     /// The mean return of an evaluation at the stretch's last step.
     evaluated: Option<f64>,
     /// `tensorboard_log`: the event file and the episode's update statistics so far.
@@ -308,7 +312,19 @@ fn learn_until<A: Agent>(
     evaluations: &mut Vec<(u64, f64)>,
 ) -> Result<Learned, TrainError> {
     run.evaluated = None;
-    let LearnRun { bar, start, stop_at_eval, level, interrupted, last_episode, evaluated, tensorboard } = run;
+    run.episode_ended = false;
+    let LearnRun {
+        bar,
+        start,
+        stop_at_eval,
+        level,
+        interrupted,
+        last_episode,
+        episode_ended,
+        evaluated,
+        tensorboard,
+        ..
+    } = run;
     let result = trainer.run(until, &mut |ev| {
         match ev {
             Event::Update { step, stats, .. } => {
@@ -321,6 +337,7 @@ fn learn_until<A: Agent>(
             Event::EpisodeEnd { step, ret, length, .. } => {
                 bar.set_position(step - *start);
                 *last_episode = Some((*ret, *length));
+                *episode_ended = true;
                 if let Some(tb) = tensorboard.as_mut() {
                     tb.episode(*step, *ret, *length);
                 }
@@ -523,7 +540,9 @@ impl Callback {
     }
 }
 
-/// The dict a callback sees (SB3 calls these `locals`).
+/// The dict a callback sees (SB3 calls these `locals`). `dones` and `infos` are SB3's for one env:
+/// whether an episode ended since the previous call (at its step when `callback_every` is 1), and
+/// then its Monitor-style `{"episode": {"r", "l", "t"}}`.
 fn callback_locals<'py>(
     py: Python<'py>,
     model: &Bound<'py, PyAny>,
@@ -539,6 +558,16 @@ fn callback_locals<'py>(
     locals.set_item("episode_return", run.last_episode.map(|e| e.0))?;
     locals.set_item("episode_length", run.last_episode.map(|e| e.1))?;
     locals.set_item("eval_return", run.evaluated)?;
+    locals.set_item("dones", PyArray1::from_slice(py, &[run.episode_ended]))?;
+    let info = PyDict::new(py);
+    if let (true, Some((ret, length))) = (run.episode_ended, run.last_episode) {
+        let episode = PyDict::new(py);
+        episode.set_item("r", ret)?;
+        episode.set_item("l", length)?;
+        episode.set_item("t", (run.started.elapsed().as_secs_f64() * 1e6).round() / 1e6)?;
+        info.set_item("episode", episode)?;
+    }
+    locals.set_item("infos", pyo3::types::PyList::new(py, [info])?)?;
     Ok(locals)
 }
 
@@ -607,8 +636,7 @@ fn learn_py(
     let callbacks = Callback::from_python(callback)?;
     let start = py.detach(|| lock(model).step());
     let until = start.saturating_add(total_timesteps);
-    let target = if progress_bar { ProgressDrawTarget::stderr_with_hz(4) } else { ProgressDrawTarget::hidden() };
-    let bar = ProgressBar::with_draw_target(Some(total_timesteps), target);
+    let bar = ProgressBar::with_draw_target(Some(total_timesteps), super::progress::target(py, progress_bar));
     bar.set_style(crate::runner::progress_style());
     let tensorboard = match tensorboard_log {
         None => None,
@@ -629,6 +657,8 @@ fn learn_py(
         tensorboard,
         interrupted: false,
         last_episode: None,
+        episode_ended: false,
+        started: std::time::Instant::now(),
         evaluated: None,
     };
     let locals = callback_locals(py, model_obj, start, total_timesteps, &run)?;
@@ -804,7 +834,9 @@ macro_rules! agent_class {
             /// call's start) and after every evaluation, once when both fall on a step; a
             /// callable gets a dict (`num_timesteps`, `total_timesteps`, `episode_return` and
             /// `episode_length` of the latest finished episode or None, `eval_return` of an
-            /// evaluation at this step or None, `model`), a Stable-Baselines3 `BaseCallback`
+            /// evaluation at this step or None, SB3's `dones` and `infos` for one env: whether
+            /// an episode ended since the previous call and its Monitor-style `episode` dict,
+            /// `model`), a Stable-Baselines3 `BaseCallback`
             /// gets `init_callback(model)`, `on_training_start`, then `update_locals(dict)` and
             /// `on_step()` per call, and `on_training_end()`; a list of either is called in
             /// order. False from any stops training there (learn returns normally); the model's

@@ -11,6 +11,7 @@
 
 mod agent;
 mod interrupt;
+mod progress;
 mod run;
 
 use gac_core::env::{Checked, Env, EnvError};

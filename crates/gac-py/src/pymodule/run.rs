@@ -77,8 +77,12 @@ impl Frontend for PythonFrontend {
         }
     }
 
-    fn progress_bar(&self) -> bool {
-        self.progress_bar
+    fn progress_target(&self) -> indicatif::ProgressDrawTarget {
+        Python::attach(|py| super::progress::target(py, self.progress_bar))
+    }
+
+    fn say(&self, line: &str) {
+        Python::attach(|py| super::progress::say(py, line));
     }
 
     fn on_start(&mut self, out: &Path, _env_id: &str, _config: &Config) {

@@ -270,3 +270,30 @@ def test_actions_reach_an_env_object_in_its_action_spaces_dtype():
     model = gac.TD3(StrictEnv(), seed=0, warmup_steps=30, eval_every=0, threads=1)
     model.learn(60)
     assert model.num_timesteps == 60
+
+
+def test_the_progress_bar_writes_through_sys_stderr_when_it_is_not_a_terminal(monkeypatch):
+    # Jupyter's sys.stderr is such an object: a bar drawn on fd 2 would never reach the notebook.
+    import io
+
+    captured = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", captured)
+    gac.TD3("Pendulum-v1", seed=1, warmup_steps=100, eval_every=0, threads=1).learn(300, progress_bar=True)
+    text = captured.getvalue()
+    assert "\r" in text and "300/300 steps" in text, text[-300:]
+    quiet = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", quiet)
+    gac.TD3("Pendulum-v1", seed=1, warmup_steps=100, eval_every=0, threads=1).learn(300)
+    assert quiet.getvalue() == ""
+
+
+def test_runs_lines_and_bar_go_to_sys_stderr(monkeypatch, tmp_path):
+    import io
+
+    captured = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", captured)
+    gac.run(env="Pendulum-v1", algo="td3", seed=1, steps=400, warmup=100, eval_every=200, eval_episodes=1,
+            threads=1, out=tmp_path / "run", progress_bar=True)
+    text = captured.getvalue()
+    assert "step       200: evaluation return" in text and "gac: done: 400 steps" in text
+    assert "400/400 steps" in text, text[-300:]

@@ -178,3 +178,33 @@ def test_learn_writes_the_runners_tensorboard_scalars_and_keeps_the_best_model(t
     assert best.num_timesteps == runner_best.num_timesteps == best_step
     np.testing.assert_array_equal(best.predict(OBS[:, :3], deterministic=True)[0],
                                   runner_best.predict(OBS[:, :3], deterministic=True)[0])
+
+
+def test_dones_and_infos_mark_each_episode_end_as_sb3s_monitor_does():
+    seen = []
+    gac.TD3("InvertedPendulum-v5", seed=7, **dict(SMALL, eval_every=0)).learn(
+        400, callback=lambda l: seen.append((l["num_timesteps"], l["dones"].copy(), l["infos"])), callback_every=1
+    )
+    assert [s for s, _, _ in seen] == list(range(1, 401))
+    assert all(d.shape == (1,) and d.dtype == np.bool_ for _, d, _ in seen)
+    ends = [(s, info[0]["episode"]) for s, d, info in seen if d[0]]
+    assert all("episode" not in info[0] for _, d, info in seen if not d[0])
+    # InvertedPendulum's random episodes are short: several end in 400 steps, and each episode's
+    # length is the steps since the previous end.
+    assert len(ends) >= 3
+    previous = 0
+    for step, episode in ends:
+        assert episode["l"] == step - previous and np.isfinite(episode["r"]) and episode["t"] >= 0
+        previous = step
+
+
+def test_stable_baselines3s_stop_on_max_episodes_stops_at_that_episodes_end():
+    callbacks = pytest.importorskip("stable_baselines3.common.callbacks")
+    lengths = []
+    gac.SAC("InvertedPendulum-v5", seed=8, **dict(SMALL, eval_every=0)).learn(
+        500, callback=lambda l: lengths.append(l["infos"][0]["episode"]["l"]) if l["dones"][0] else None
+    )
+    assert len(lengths) >= 4
+    model = gac.SAC("InvertedPendulum-v5", seed=8, **dict(SMALL, eval_every=0))
+    model.learn(500, callback=callbacks.StopTrainingOnMaxEpisodes(max_episodes=3))
+    assert model.num_timesteps == sum(lengths[:3])
