@@ -501,7 +501,15 @@ pub struct RecordingEnv {
 }
 
 impl RecordingEnv {
-    pub fn make(id: &str, kwargs: &toml::Table, folder: &Path, name_prefix: &str) -> Result<Self, EnvError> {
+    /// By `id` and `kwargs`, or where `spec` is not empty by gymnasium's spec JSON (an env
+    /// object's, wrappers included: `train.env_spec`).
+    pub fn make(
+        id: &str,
+        kwargs: &toml::Table,
+        spec: &str,
+        folder: &Path,
+        name_prefix: &str,
+    ) -> Result<Self, EnvError> {
         if gac_core::envs::KNOWN_IDS.contains(&id) {
             return Err(EnvError::InvalidConfig(format!(
                 "{id} is one of gac's pure-Rust envs, which do not render: videos need a gymnasium env"
@@ -517,7 +525,16 @@ impl RecordingEnv {
             let gym = py.import("gymnasium")?;
             let kwargs = kwargs_dict(py, kwargs)?;
             kwargs.set_item("render_mode", "rgb_array")?;
-            let env = gym.call_method("make", (id,), Some(&kwargs))?;
+            let env = if spec.is_empty() {
+                gym.call_method("make", (id,), Some(&kwargs))?
+            } else {
+                let spec = gym
+                    .getattr("envs")?
+                    .getattr("registration")?
+                    .getattr("EnvSpec")?
+                    .call_method1("from_json", (spec,))?;
+                gym.call_method("make", (spec,), Some(&kwargs))?
+            };
             let record = PyDict::new(py);
             record.set_item("video_folder", folder)?;
             record.set_item("name_prefix", name_prefix)?;

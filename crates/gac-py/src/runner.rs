@@ -787,11 +787,12 @@ pub(crate) fn record_evaluation<A: Agent>(
     trainer: &mut Trainer<A>,
     env_id: &str,
     kwargs: &toml::Table,
+    spec: &str,
     folder: &Path,
     prefix: &str,
     episodes: usize,
 ) -> Result<EvalResult, String> {
-    let mut env = crate::bridge::RecordingEnv::make(env_id, kwargs, folder, prefix).map_err(|e| e.to_string())?;
+    let mut env = crate::bridge::RecordingEnv::make(env_id, kwargs, spec, folder, prefix).map_err(|e| e.to_string())?;
     let result = trainer.evaluate_on(&mut env, episodes).map_err(|e| e.to_string());
     // Closing writes the last episode's file, so it comes before any error is returned.
     let closed = env.close().map_err(|e| e.to_string());
@@ -811,7 +812,7 @@ fn record_videos<A: Agent>(
     let record = |trainer: &mut Trainer<A>, which: &str| -> Result<(), String> {
         let folder = plan.out.join(VIDEOS).join(which);
         let prefix = format!("step{}", trainer.step());
-        let result = record_evaluation(trainer, &plan.env_id, kwargs, &folder, &prefix, plan.video)
+        let result = record_evaluation(trainer, &plan.env_id, kwargs, "", &folder, &prefix, plan.video)
             .map_err(|e| format!("--video: {e}"))?;
         let returns: Vec<String> = result.returns.iter().map(|r| format!("{r:.1}")).collect();
         frontend.say(&format!(

@@ -127,8 +127,9 @@ class _Agent:
     ) -> dict[str, list[Any]]:
         """Records n_episodes evaluation episodes (the evaluations' seeds, deterministic policy) as
         MP4 in video_folder, <name_prefix>-episode-<i>.mp4 (default prefix step<num_timesteps>),
-        with gymnasium's RecordVideo on a new env of this model's id and env_kwargs (so a model
-        built on an env object, whose wrappers that env would lack, raises RuntimeError). Offscreen
+        with gymnasium's RecordVideo on a new env of this model's id and env_kwargs, or, for a
+        model built on an env object, of its recorded gymnasium spec (wrappers included; an
+        object gymnasium cannot make again from a spec raises RuntimeError). Offscreen
         (MUJOCO_GL=egl unless set); needs moviepy (ValueError without it, or for a pure-Rust
         env). Returns {"returns", "lengths", "files"}; changes no training state."""
     def evaluate(self, n_episodes: int = 10) -> float:

@@ -210,24 +210,25 @@ impl Model {
         each!(&mut self.trainer, t => learn_until(t, until, run, poller, evaluations))
     }
 
-    /// Evaluation episodes on a recording env of the same id and arguments (RecordVideo).
+    /// Evaluation episodes on a recording env of the same id and arguments, or of the env
+    /// object's recorded spec (RecordVideo).
     fn record_video(
         &mut self,
         folder: &Path,
         prefix: &str,
         episodes: usize,
     ) -> Result<gac_core::trainer::EvalResult, String> {
-        if !self.config.train.env_spec.is_empty() {
-            // RecordVideo wraps a new env made by id: an env object's wrappers would be lost.
+        let spec = &self.config.train.env_spec;
+        if spec == super::UNRECORDED {
             return Err(format!(
-                "the videos come from a new env made by its id ({}), and this model was built on an env object, whose \
-                 wrappers and arguments that env would lack; wrap your env in gymnasium.wrappers.RecordVideo and \
-                 step it with predict() instead",
+                "the videos come from a new env, and this model's env object ({}) is one gymnasium cannot make again \
+                 from a spec (no registration, or a wrapper that does not record its arguments); wrap your env in \
+                 gymnasium.wrappers.RecordVideo and step it with predict() instead",
                 self.env_id()
             ));
         }
         let (id, kwargs) = (self.env_id(), &self.config.train.env_kwargs);
-        each!(&mut self.trainer, t => crate::runner::record_evaluation(t, &id, kwargs, folder, prefix, episodes))
+        each!(&mut self.trainer, t => crate::runner::record_evaluation(t, &id, kwargs, spec, folder, prefix, episodes))
     }
 
     /// Whether `mean_return`, the latest of `evaluations`, beats every earlier one.
@@ -929,8 +930,9 @@ macro_rules! agent_class {
             /// Records `n_episodes` evaluation episodes (the evaluations' seeds, the deterministic
             /// policy) as MP4 in `video_folder`, `<name_prefix>-episode-<i>.mp4` (default prefix
             /// `step<num_timesteps>`), with gymnasium's RecordVideo on a new env of this model's
-            /// id and env_kwargs; offscreen (MUJOCO_GL=egl unless set); needs moviepy. Returns
-            /// `{"returns": [...], "lengths": [...], "files": [...]}`; changes no training state.
+            /// id and env_kwargs, or of an env object's recorded spec (`train.env_spec`);
+            /// offscreen (MUJOCO_GL=egl unless set); needs moviepy. Returns `{"returns": [...],
+            /// "lengths": [...], "files": [...]}`; changes no training state.
             #[pyo3(signature = (video_folder, n_episodes = 1, name_prefix = None))]
             fn record_video<'py>(
                 &self,

@@ -253,9 +253,17 @@ def test_record_video_of_a_model_replays_its_evaluation(tmp_path):
     assert model.num_timesteps == 150
     with pytest.raises(ValueError, match="do not render"):
         gac.TD3("Pendulum-v1", threads=1).record_video(tmp_path / "p")
-    # A model of an env object: a new env by id would lack its wrappers, so no video.
+    # A model of an env object films its recorded spec, wrappers included: the same returns as
+    # evaluate() on the object's copies.
     import gymnasium as gym
 
-    wrapped = gym.wrappers.RescaleAction(gym.make("InvertedPendulum-v5"), min_action=-1.0, max_action=1.0)
-    with pytest.raises(RuntimeError, match="built on an env object"):
-        gac.TD3(wrapped, threads=1).record_video(tmp_path / "w")
+    wrapped = gym.wrappers.RescaleAction(gym.make("InvertedPendulum-v5"), min_action=-0.5, max_action=0.5)
+    model = gac.TD3(wrapped, seed=3, warmup_steps=100, eval_every=0, threads=1).learn(150)
+    report = model.record_video(tmp_path / "w", n_episodes=2)
+    assert np.mean(report["returns"]) == pytest.approx(model.evaluate(2), rel=1e-12)
+    assert [imageio_ffmpeg.count_frames_and_secs(str(p))[0] for p in report["files"]] == [n + 1 for n in report["lengths"]]
+    # One gymnasium cannot make again asks for the user's own RecordVideo.
+    from test_api import StrictEnv
+
+    with pytest.raises(RuntimeError, match="cannot make again"):
+        gac.TD3(StrictEnv(), threads=1).record_video(tmp_path / "s")
