@@ -1,13 +1,14 @@
 #!/usr/bin/env python3
-"""Mutations of gac that the GAC reference's newer cases (iqn, top, reference_linear, empty) must
-catch: each is applied to the checkout at TREE, `cargo test --release -p gac-core --test
+"""Mutations of gac that the GAC reference's newer cases (iqn, top, reference_linear, empty,
+uniform, cold) must catch: each is applied to the checkout at TREE, `cargo test --release -p gac-core --test
 gac_reference` is run, and the file is restored. Run it in a worktree of its own (`git worktree
 add /tmp/mut HEAD`), never in a checkout whose binaries trials pin:
 
     python benches/reference/mutate_gac_reference.py /tmp/mut [name ...]
 
-Prints, per mutation, CAUGHT or NOT CAUGHT and the failing tests. The Boltzmann shift by 0 is a
-control: the normalisation cancels it, so it must pass.
+Prints, per mutation, CAUGHT or NOT CAUGHT and the failing tests. The Boltzmann shift by 0 is
+cancelled by the normalisation wherever exp does not overflow, so only `cold` (A / T in the
+thousands) may catch it: the other cases passing it is the control.
 """
 import subprocess
 import sys
@@ -17,7 +18,9 @@ M=[
  ("state weights normalised over the batch","crates/gac-core/src/target.rs","WeightNormalization::State => (&|r| row_state[r], n_states),","WeightNormalization::State => (&|_| 0, 1),"),
  ("exp clip ignored","crates/gac-core/src/target.rs","TargetDistribution::ExpClipped { clip } => a.exp().min(clip),","TargetDistribution::ExpClipped { clip } => a.exp().min(clip.max(f64::INFINITY)),"),
  ("quirk collapse off","crates/gac-core/src/target.rs","reference_quirks && matches!(target,","false && reference_quirks && matches!(target,"),
- ("Boltzmann shift by 0 under state normalisation (cancels)","crates/gac-core/src/target.rs","((a - max_adv[group(r)]) / temperature).exp()","(a / temperature).exp()"),
+ ("Boltzmann shift by 0 (cancels unless exp overflows)","crates/gac-core/src/target.rs","((a - max_adv[group(r)]) / temperature).exp()","(a / temperature).exp()"),
+ ("uniform weights as linear","crates/gac-core/src/target.rs","TargetDistribution::Uniform => 1.0,","TargetDistribution::Uniform => a,"),
+ ("Boltzmann temperature ignored","crates/gac-core/src/target.rs","((a - max_adv[group(r)]) / temperature).exp()","(a - max_adv[group(r)]).exp() + 0.0 * temperature"),
  ("keep top: one more","crates/gac-core/src/gac.rs","order[keep - 1].0 - f64::MIN_POSITIVE","order[keep.min(c - 1)].0 - f64::MIN_POSITIVE"),
  ("keep top: positive advantages only","crates/gac-core/src/gac.rs","order[keep - 1].0 - f64::MIN_POSITIVE","(order[keep - 1].0 - f64::MIN_POSITIVE).max(0.0)"),
  ("empty keep set: Adam steps anyway","crates/gac-core/src/gac.rs","            self.actor_opt.step(&mut self.actor);\n        }\n","            self.actor_opt.step(&mut self.actor);\n        } else {\n            self.actor.zero_grad();\n            self.actor_opt.step(&mut self.actor);\n        }\n"),

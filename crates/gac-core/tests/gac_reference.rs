@@ -57,7 +57,10 @@ const ITERATIONS: u64 = 2;
 /// weights, which its quirk collapses to 1; `empty`, the Hopper preset at a seed whose first
 /// iteration keeps no candidate (every advantage negative) and whose second keeps 40%, so that
 /// the actor skips a step (its loss NaN, its optimiser untouched) and then takes Adam's first.
-const CASES: [(&str, u64); 8] = [
+/// Two reach the weights' edges: `uniform`, every kept candidate weighing the same, and `cold`,
+/// Boltzmann weights at temperature 1e-4 over the batch, where A / T reaches the thousands, so
+/// that exp overflows unless shifted by the largest advantage (PyTorch's softmax shifts).
+const CASES: [(&str, u64); 10] = [
     ("hopper", 9),
     ("walker2d", 9),
     ("halfcheetah", 9),
@@ -66,6 +69,8 @@ const CASES: [(&str, u64); 8] = [
     ("top", 9),
     ("reference_linear", 9),
     ("empty", 10),
+    ("uniform", 9),
+    ("cold", 9),
 ];
 
 fn fixture_path(case: &str, what: &str) -> PathBuf {
@@ -77,8 +82,8 @@ fn fixture_path(case: &str, what: &str) -> PathBuf {
 fn config(case: &str) -> GacConfig {
     let mut c = match case {
         "reference" | "reference_linear" => Config::reference().gac,
-        "hopper" | "iqn" | "top" | "empty" => Config::fast_for(Task::Hopper).gac,
-        "walker2d" => Config::fast_for(Task::Walker2d).gac,
+        "hopper" | "iqn" | "top" | "empty" | "uniform" => Config::fast_for(Task::Hopper).gac,
+        "walker2d" | "cold" => Config::fast_for(Task::Walker2d).gac,
         "halfcheetah" => Config::fast_for(Task::HalfCheetah).gac,
         other => panic!("no case {other}"),
     };
@@ -112,6 +117,8 @@ fn config(case: &str) -> GacConfig {
             c.target = TargetDistribution::Boltzmann { temperature: 0.1 };
         }
         "reference_linear" => c.target = TargetDistribution::Linear,
+        "uniform" => c.target = TargetDistribution::Uniform,
+        "cold" => c.target = TargetDistribution::Boltzmann { temperature: 1e-4 },
         _ => {}
     }
     c
@@ -325,6 +332,8 @@ cases! {
     two_top_fraction_iterations_match_pytorch: 5,
     two_reference_linear_iterations_match_pytorch: 6,
     two_empty_keep_set_iterations_match_pytorch: 7,
+    two_uniform_iterations_match_pytorch: 8,
+    two_cold_boltzmann_iterations_match_pytorch: 9,
 }
 
 /// The update's answer does not depend on the thread count (the sampler's blocks and the
