@@ -296,10 +296,11 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
         f"### {env}",
         "",
         f"| algorithm | seeds started | finished ({final_step:,} steps) | final return: mean +- sd | final IQM [95% CI] "
-        "| max-average return +- sd (step) | the paper (gym v2, 5 seeds: max-average) | learning steps/s (median of its trials, as they ran) "
+        "| max-average return +- sd (step) | best evaluation per trial: mean +- sd "
+        "| the paper (gym v2, 5 seeds: max-average) | learning steps/s (median of its trials, as they ran) "
         "| hours per 1M steps (so far, the rest at the learning pace) "
         "| not finished (last evaluation step: return) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     finals: dict[str, dict[int, float]] = {}
     interpolated: list[str] = []
@@ -320,7 +321,7 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
             paper = f"GAC AIQN {PAPER_GAC[task][0]} +- {PAPER_GAC[task][1]}"
         elif name == "TD3" and task in PAPER_TD3:
             paper = f"TD3 {PAPER_TD3[task][0]} +- {PAPER_TD3[task][1]}"
-        final_cells = ["-", "-", "-"]
+        final_cells = ["-", "-", "-", "-"]
         if done:
             steps, curves, filled = report.common_curve(done)
             interpolated += [f"{name} {f}" for f in filled]
@@ -329,6 +330,8 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
             final = np.array([final_return(t, final_step) for t in done])
             mean_curve = curves.mean(axis=0)
             at = int(mean_curve.argmax())
+            # Each trial's own best evaluation up to the final step: the paper's other reading.
+            best = curves.max(axis=1)
             sd = lambda x: fmt(float(np.std(x, ddof=1))) if len(x) > 1 else "-"  # noqa: E731
             point, ci = interval(rly, {name: final[:, None]}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps)
             ci_text = f"[{fmt(ci[name][0][0])}, {fmt(ci[name][1][0])}]" if len(final) > 1 else "(one seed)"
@@ -341,6 +344,7 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
                 f"{fmt(point[name][0])} {ci_text}",
                 f"{fmt(mean_curve[at])} +- {sd(curves[:, at])} ({steps[at]:,})" if len(final) > 1
                 else f"{fmt(mean_curve[at])} ({steps[at]:,})",
+                f"{fmt(best.mean())} +- {sd(best)}" if len(final) > 1 else f"{fmt(best[0])} (one seed)",
             ]
         learn_sps = np.median([t.learning_steps_per_s for t in group]) if group else float("nan")
         hours = np.median([projected_hours(t, final_step) for t in group]) if group else float("nan")
@@ -388,8 +392,9 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
         "",
         "Final return: the evaluation at the last step (10 episodes). Max-average: the largest value of the "
         "seed-averaged curve of the finished trials, with the seeds' sd at that step (the paper's \"maximal "
-        "attained value across training\" read the same way; both are biased upwards by the maximum over "
-        "evaluations; the paper's are gym v2's, 5 seeds, with 64 candidates a state (256 on Walker2d and "
+        "attained value across training\" read the same way). Best evaluation per trial: each finished "
+        "trial's largest evaluation, averaged over seeds (the other reading, never below the max-average; "
+        "both are biased upwards by the maximum over evaluations; the paper's are gym v2's, 5 seeds, with 64 candidates a state (256 on Walker2d and "
         "HalfCheetah) against the `fast` presets' 16 and smaller networks: \"The 1M-step grid\" above). IQM: the mean of the middle half of the seeds' final returns"
         + (f"; with fewer than 4 seeds ({', '.join(small)}) it trims nothing and is their mean" if small else "")
         + ". Learning steps/s and hours are the trials' own, on whatever machine and load they ran; the quiet "

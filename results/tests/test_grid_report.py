@@ -101,15 +101,16 @@ def test_task_table_has_the_papers_statistics(grid: Path, tmp_path: Path) -> Non
     assert row[1] == "3 (0, 1, 2)" and row[2] == "3 (0, 1, 2)"
     assert row[3] == "1000 +- 100"  # mean +- sd (ddof 1) of 900, 1000, 1100
     assert row[5].startswith("1000 +- 100 (20,000)")  # the seed-mean curve peaks at the last step
-    assert row[6] == "TD3 2521 +- 1429"
+    assert row[6] == "1000 +- 100"  # each seed peaks at its final evaluation
+    assert row[7] == "TD3 2521 +- 1429"
     gac = table_row(text, "Hopper-v5", "GAC")
-    assert gac[6] == "GAC AIQN 3234 +- 122"
+    assert gac[7] == "GAC AIQN 3234 +- 122"
     # 10 s per 1000 steps: 100 steps/s after the warm-up, 20k steps in 200 s.
-    assert gac[7] == "100.0" and gac[8] == "0.1"
+    assert gac[8] == "100.0" and gac[9] == "0.1"
     # Unfinished: 4001 s for 5000 steps, then 15000 more at 1 step/s (not 4001 / 5000 * 20000 s,
     # which the fast warm-up would flatter: 4.4 h).
     paper = table_row(text, "Hopper-v5", "GAC paper")
-    assert paper[7] == "1.0" and paper[8] == "5.3"
+    assert paper[8] == "1.0" and paper[9] == "5.3"
 
 
 def test_unfinished_trial_is_listed_not_counted(grid: Path, tmp_path: Path) -> None:
@@ -117,7 +118,7 @@ def test_unfinished_trial_is_listed_not_counted(grid: Path, tmp_path: Path) -> N
     row = table_row(text, "Walker2d-v5", "GAC")
     assert row[1] == "3 (0, 1, 2)"
     assert row[2] == "2 (0, 1)"  # its DONE file names a shorter stage; it has no evaluation at 20k
-    assert row[9] == "seed 2: 10,000: 20"
+    assert row[10] == "seed 2: 10,000: 20"
     assert row[3] == "4000 +- 1"  # 4000 and 4001
 
 
@@ -283,3 +284,15 @@ def test_a_diverged_trial_is_named_and_left_out_of_the_statistics(tmp_path: Path
     row = table_row(text, "Hopper-v5", "TD3")
     assert row[1] == "2 (0, 1)" and row[2] == "1 (0)" and row[3] == "3000 (one seed)"
     assert row[-1] == "seed 1: non-finite evaluation at step 10,000 (diverged; left out of the statistics)"
+
+
+def test_max_average_and_best_per_trial_are_the_papers_two_readings(tmp_path: Path) -> None:
+    # Two seeds that peak at different evaluations: the seed-mean curve peaks at 550 (at 10k and
+    # 15k; the first is named), while each trial's own best is 900.
+    logs = tmp_path / "grid1m"
+    write_trial(logs, "Hopper-v5", "td3-fast-s0", [100.0, 900.0, 200.0, 300.0])
+    write_trial(logs, "Hopper-v5", "td3-fast-s1", [100.0, 200.0, 900.0, 300.0])
+    row = table_row(run(tmp_path, logs), "Hopper-v5", "TD3")
+    assert row[3] == "300 +- 0"
+    assert row[5] == "550 +- 495 (10,000)"
+    assert row[6] == "900 +- 0"
