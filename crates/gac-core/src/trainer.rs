@@ -28,6 +28,10 @@ use crate::rng::{stream, stream_seed, Purpose};
 /// What [`Trainer::run`] reports as it goes.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Event<'a> {
+    /// Training environment step `step` (the count of steps done, this one included) was taken:
+    /// the action sent to the env (in its space's units) and what the env returned. Comes
+    /// before the step's updates, its [`Event::EpisodeEnd`] and its evaluation.
+    Step { step: u64, action: &'a [f64], reward: f64, terminated: bool, truncated: bool },
     /// A training episode ended (terminated or truncated) at environment step `step` (the count
     /// of steps done, this one included). The trainer is at an episode boundary here, the place
     /// for a bit-identical checkpoint.
@@ -333,6 +337,14 @@ impl<A: Agent> Trainer<A> {
         self.step += 1;
         self.current.ret += s.reward;
         self.current.length += 1;
+        let ev = Event::Step {
+            step: self.step,
+            action: &self.env_action,
+            reward: s.reward,
+            terminated: s.terminated,
+            truncated: s.truncated,
+        };
+        stop |= on_event(&ev).is_break();
 
         if self.trains_after(t) {
             let iterations = self.cfg.updates_per_step as u64 * self.cfg.update_every;

@@ -45,6 +45,8 @@ fn temp_path(name: &str) -> PathBuf {
 /// Everything the callback saw, as comparable values.
 #[derive(Debug, Default, PartialEq)]
 struct Log {
+    /// `(step, reward, terminated, truncated)` of every training step.
+    steps: Vec<(u64, f64, bool, bool)>,
     episodes: Vec<(u64, u64, f64, u64)>,
     evals: Vec<(u64, Vec<f64>)>,
     critic_losses: Vec<f64>,
@@ -53,12 +55,16 @@ struct Log {
 impl Log {
     fn record(&mut self, ev: &Event<'_>) {
         match ev {
+            Event::Step { step, reward, terminated, truncated, .. } => {
+                self.steps.push((*step, *reward, *terminated, *truncated))
+            }
             Event::EpisodeEnd { step, episode, ret, length } => self.episodes.push((*step, *episode, *ret, *length)),
             Event::Eval { step, result } => self.evals.push((*step, result.returns.clone())),
             Event::Update { stats, .. } => self.critic_losses.push(stats.get("critic_loss").unwrap()),
         }
     }
     fn extend(&mut self, other: Log) {
+        self.steps.extend(other.steps);
         self.episodes.extend(other.episodes);
         self.evals.extend(other.evals);
         self.critic_losses.extend(other.critic_losses);
@@ -151,6 +157,7 @@ fn check_resume(split_at_boundary: bool, tag: &str) {
     assert_eq!(resumed.step(), straight.step());
     assert_eq!(resumed.episode(), straight.episode());
     assert_eq!(resumed.agent.iterations(), straight.agent.iterations());
+    assert_eq!(log.steps, straight_log.steps, "step rewards");
     assert_eq!(log.episodes, straight_log.episodes, "episode returns");
     assert_eq!(log.evals, straight_log.evals, "evaluation returns");
     assert_eq!(log.critic_losses, straight_log.critic_losses, "critic losses");
@@ -158,6 +165,20 @@ fn check_resume(split_at_boundary: bool, tag: &str) {
     assert_same_checkpoint(&resumed, &straight, &c, tag);
     assert_eq!(straight_log.episodes.len(), 5);
     assert_eq!(straight_log.evals.len(), 3);
+    // A step event for every step, numbered from 1; each episode's return is its steps' rewards,
+    // and only its last step is truncated (Pendulum's time limit; it never terminates).
+    let steps: Vec<u64> = straight_log.steps.iter().map(|s| s.0).collect();
+    assert_eq!(steps, (1..=total).collect::<Vec<_>>());
+    let mut from = 0;
+    for &(end, _, ret, length) in &straight_log.episodes {
+        let episode = &straight_log.steps[from..end as usize];
+        assert_eq!(episode.len() as u64, length);
+        assert_eq!(episode.iter().map(|s| s.1).sum::<f64>(), ret, "episode ending at {end}");
+        assert!(
+            episode.iter().all(|s| !s.2) && episode.iter().filter(|s| s.3).count() == 1 && episode[episode.len() - 1].3
+        );
+        from = end as usize;
+    }
 }
 
 #[test]

@@ -666,6 +666,7 @@ fn train<A: Agent>(
         let mut stop = None;
         let result = trainer.run(plan.until, &mut |ev| {
             match ev {
+                Event::Step { .. } => {}
                 Event::Update { step, stats, .. } => {
                     log.add_stats(stats);
                     bar.set_position(*step);

@@ -62,18 +62,21 @@ class _Agent:
         every evaluation (once when both fall on one step). A callable gets a dict: num_timesteps,
         total_timesteps, episode_return and episode_length of the latest finished training
         episode (None before one), eval_return (the mean return of an evaluation at this step,
-        else None), SB3's dones and infos for one env (dones: a bool array of shape (1,), whether
-        a training episode ended since the previous call, at that step when callback_every is 1;
-        infos: [{"episode": {"r", "l", "t"}}] then, as SB3's Monitor writes it, else [{}]) and
-        model (also under "self", as in SB3's locals). A Stable-Baselines3
+        else None), SB3's dones, rewards, actions and infos for one env (dones: a bool array of
+        shape (1,), whether a training episode ended since the previous call, at that step when
+        callback_every is 1; rewards: the latest step's reward, float32 of shape (1,); actions:
+        the latest action sent to the env, shape (1, action_dim), absent before the first step;
+        infos: [{"episode": {"r", "l", "t"}, "TimeLimit.truncated": bool}] at an episode's end,
+        as SB3's Monitor and TimeLimit write them, else [{}]) and model (also under "self", as
+        in SB3's locals). A Stable-Baselines3
         BaseCallback gets init_callback(model) and on_training_start(locals, globals), then
         update_locals(dict) and on_step() at each call, and on_training_end() after a run that
         was not interrupted. For them the model has SB3's get_env() (a stand-in VecEnv with the
         training env's spaces, which cannot be stepped: the training env lives in Rust),
         get_vec_normalize_env() (None) and a logger that writes nowhere (stable_baselines3's
         Logger with no output formats); CheckpointCallback, EvalCallback and
-        StopTrainingOnMaxEpisodes (exact at callback_every=1) work. SB3's rewards, new_obs and
-        actions are not given; a callback
+        StopTrainingOnMaxEpisodes (exact at callback_every=1) work. SB3's new_obs is not given
+        (the env resets on the next step, not in a VecEnv's step); a callback
         that steps self.training_env does not. A list is called in order. A False return (any false value but
         None) stops training after that step, and learn returns normally. The model is free
         during the call: it may predict, evaluate or save (a CheckpointCallback's pattern).

@@ -256,6 +256,11 @@ struct LearnRun {
     last_episode: Option<(f64, u64)>,
     /// Whether a training episode ended during the last stretch (SB3's `dones`).
     episode_ended: bool,
+    /// The latest training step's action (the env's units), reward and whether it was truncated
+    /// without terminating (SB3's `actions`, `rewards` and `TimeLimit.truncated`).
+    last_action: Vec<f64>,
+    last_reward: f64,
+    last_truncated: bool,
     /// When the call started, for the episodes' `t` in `infos` (SB3's Monitor wrapper's).
     started: std::time::Instant,
     /// The mean return of an evaluation at the stretch's last step.
@@ -322,12 +327,21 @@ fn learn_until<A: Agent>(
         interrupted,
         last_episode,
         episode_ended,
+        last_action,
+        last_reward,
+        last_truncated,
         evaluated,
         tensorboard,
         ..
     } = run;
     let result = trainer.run(until, &mut |ev| {
         match ev {
+            Event::Step { action, reward, terminated, truncated, .. } => {
+                last_action.clear();
+                last_action.extend_from_slice(action);
+                *last_reward = *reward;
+                *last_truncated = *truncated && !*terminated;
+            }
             Event::Update { step, stats, .. } => {
                 bar.set_position(step - *start);
                 if let Some(tb) = tensorboard.as_mut() {
@@ -541,9 +555,10 @@ impl Callback {
     }
 }
 
-/// The dict a callback sees (SB3 calls these `locals`). `dones` and `infos` are SB3's for one env:
-/// whether an episode ended since the previous call (at its step when `callback_every` is 1), and
-/// then its Monitor-style `{"episode": {"r", "l", "t"}}`.
+/// The dict a callback sees (SB3 calls these `locals`). `dones`, `rewards`, `actions` and `infos`
+/// are SB3's for one env: whether an episode ended since the previous call (at its step when
+/// `callback_every` is 1), the latest step's reward and action, and at an episode's end its
+/// Monitor-style `{"episode": {"r", "l", "t"}}` and `TimeLimit.truncated`.
 fn callback_locals<'py>(
     py: Python<'py>,
     model: &Bound<'py, PyAny>,
@@ -560,8 +575,14 @@ fn callback_locals<'py>(
     locals.set_item("episode_length", run.last_episode.map(|e| e.1))?;
     locals.set_item("eval_return", run.evaluated)?;
     locals.set_item("dones", PyArray1::from_slice(py, &[run.episode_ended]))?;
+    locals.set_item("rewards", PyArray1::from_slice(py, &[run.last_reward as f32]))?;
+    if !run.last_action.is_empty() {
+        let actions = PyArray1::from_slice(py, &run.last_action).reshape([1, run.last_action.len()])?;
+        locals.set_item("actions", actions)?;
+    }
     let info = PyDict::new(py);
     if let (true, Some((ret, length))) = (run.episode_ended, run.last_episode) {
+        info.set_item("TimeLimit.truncated", run.last_truncated)?;
         let episode = PyDict::new(py);
         episode.set_item("r", ret)?;
         episode.set_item("l", length)?;
@@ -659,6 +680,9 @@ fn learn_py(
         interrupted: false,
         last_episode: None,
         episode_ended: false,
+        last_action: Vec::new(),
+        last_reward: 0.0,
+        last_truncated: false,
         started: std::time::Instant::now(),
         evaluated: None,
     };
@@ -835,9 +859,8 @@ macro_rules! agent_class {
             /// call's start) and after every evaluation, once when both fall on a step; a
             /// callable gets a dict (`num_timesteps`, `total_timesteps`, `episode_return` and
             /// `episode_length` of the latest finished episode or None, `eval_return` of an
-            /// evaluation at this step or None, SB3's `dones` and `infos` for one env: whether
-            /// an episode ended since the previous call and its Monitor-style `episode` dict,
-            /// `model`), a Stable-Baselines3 `BaseCallback`
+            /// evaluation at this step or None, SB3's `dones`, `rewards`, `actions` and `infos`
+            /// for one env, `model`), a Stable-Baselines3 `BaseCallback`
             /// gets `init_callback(model)`, `on_training_start`, then `update_locals(dict)` and
             /// `on_step()` per call, and `on_training_end()`; a list of either is called in
             /// order. False from any stops training there (learn returns normally); the model's

@@ -180,21 +180,31 @@ def test_learn_writes_the_runners_tensorboard_scalars_and_keeps_the_best_model(t
                                   runner_best.predict(OBS[:, :3], deterministic=True)[0])
 
 
-def test_dones_and_infos_mark_each_episode_end_as_sb3s_monitor_does():
+def test_dones_rewards_actions_and_infos_are_sb3s_for_one_env():
     seen = []
+    keys = ("num_timesteps", "dones", "rewards", "actions", "infos")
     gac.TD3("InvertedPendulum-v5", seed=7, **dict(SMALL, eval_every=0)).learn(
-        400, callback=lambda l: seen.append((l["num_timesteps"], l["dones"].copy(), l["infos"])), callback_every=1
+        400, callback=lambda l: seen.append({k: l[k] for k in keys}), callback_every=1
     )
-    assert [s for s, _, _ in seen] == list(range(1, 401))
-    assert all(d.shape == (1,) and d.dtype == np.bool_ for _, d, _ in seen)
-    ends = [(s, info[0]["episode"]) for s, d, info in seen if d[0]]
-    assert all("episode" not in info[0] for _, d, info in seen if not d[0])
-    # InvertedPendulum's random episodes are short: several end in 400 steps, and each episode's
-    # length is the steps since the previous end.
+    assert [c["num_timesteps"] for c in seen] == list(range(1, 401))
+    assert all(c["dones"].shape == (1,) and c["dones"].dtype == np.bool_ for c in seen)
+    assert all(c["rewards"].shape == (1,) and c["rewards"].dtype == np.float32 for c in seen)
+    # InvertedPendulum's one action dimension, in the env's units (its space is [-3, 3]).
+    actions = np.concatenate([c["actions"] for c in seen])
+    assert actions.shape == (400, 1) and np.abs(actions).max() <= 3.0 and np.abs(actions).max() > 1.0
+    assert all("episode" not in c["infos"][0] for c in seen if not c["dones"][0])
+    # InvertedPendulum's random episodes are short: several end in 400 steps. Each episode's
+    # length is the steps since the previous end, its return the sum of their rewards, and they
+    # end by falling (terminated), not by the time limit.
+    ends = [c for c in seen if c["dones"][0]]
     assert len(ends) >= 3
     previous = 0
-    for step, episode in ends:
-        assert episode["l"] == step - previous and np.isfinite(episode["r"]) and episode["t"] >= 0
+    for c in ends:
+        episode, step = c["infos"][0]["episode"], c["num_timesteps"]
+        assert episode["l"] == step - previous and episode["t"] >= 0
+        rewards = [float(s["rewards"][0]) for s in seen[previous:step]]
+        assert episode["r"] == pytest.approx(sum(rewards), rel=1e-6)
+        assert c["infos"][0]["TimeLimit.truncated"] is False
         previous = step
 
 
@@ -208,3 +218,12 @@ def test_stable_baselines3s_stop_on_max_episodes_stops_at_that_episodes_end():
     model = gac.SAC("InvertedPendulum-v5", seed=8, **dict(SMALL, eval_every=0))
     model.learn(500, callback=callbacks.StopTrainingOnMaxEpisodes(max_episodes=3))
     assert model.num_timesteps == sum(lengths[:3])
+
+
+def test_a_time_limits_end_is_marked_truncated():
+    ends = []
+    gac.SAC("Pendulum-v1", seed=1, **dict(SMALL, eval_every=0)).learn(
+        400, callback=lambda l: ends.append((l["num_timesteps"], l["infos"][0])) if l["dones"][0] else None
+    )
+    # Pendulum never terminates: its 200-step limit truncates every episode.
+    assert [(s, i["TimeLimit.truncated"], i["episode"]["l"]) for s, i in ends] == [(200, True, 200), (400, True, 200)]
