@@ -805,15 +805,9 @@ pub(crate) fn from_checkpoint_bytes(py: Python<'_>, algorithm: &str, data: &[u8]
     let file = TempFile(temp_path());
     std::fs::write(&file.0, data).map_err(|e| PyOSError::new_err(format!("{}: {e}", file.0.display())))?;
     match algorithm {
-        "gac" => {
-            Ok(Py::new(py, PyGac { inner: Mutex::new(Model::restore(py, Algorithm::Gac, &file.0, None)?) })?.into_any())
-        }
-        "td3" => {
-            Ok(Py::new(py, PyTd3 { inner: Mutex::new(Model::restore(py, Algorithm::Td3, &file.0, None)?) })?.into_any())
-        }
-        "sac" => {
-            Ok(Py::new(py, PySac { inner: Mutex::new(Model::restore(py, Algorithm::Sac, &file.0, None)?) })?.into_any())
-        }
+        "gac" => Ok(Py::new(py, PyGac::wrap(Model::restore(py, Algorithm::Gac, &file.0, None)?))?.into_any()),
+        "td3" => Ok(Py::new(py, PyTd3::wrap(Model::restore(py, Algorithm::Td3, &file.0, None)?))?.into_any()),
+        "sac" => Ok(Py::new(py, PySac::wrap(Model::restore(py, Algorithm::Sac, &file.0, None)?))?.into_any()),
         other => Err(PyValueError::new_err(format!("unknown algorithm `{other}` in a pickled gac model"))),
     }
 }
@@ -825,6 +819,20 @@ macro_rules! agent_class {
         #[pyclass(module = "gac._gac", name = $name)]
         pub(crate) struct $rust {
             inner: Mutex<Model>,
+            /// `get_env()`'s stand-in and `logger`, made on first use: one object each for the
+            /// model's life, as SB3's are, so that what a callback records stays there.
+            sb3_env: pyo3::sync::PyOnceLock<Py<PyAny>>,
+            sb3_logger: pyo3::sync::PyOnceLock<Py<PyAny>>,
+        }
+
+        impl $rust {
+            fn wrap(model: Model) -> Self {
+                Self {
+                    inner: Mutex::new(model),
+                    sb3_env: pyo3::sync::PyOnceLock::new(),
+                    sb3_logger: pyo3::sync::PyOnceLock::new(),
+                }
+            }
         }
 
         #[pymethods]
@@ -850,7 +858,7 @@ macro_rules! agent_class {
                 overrides: Option<&Bound<'_, PyDict>>,
             ) -> PyResult<Self> {
                 let seed = seed.unwrap_or_else(fresh_seed);
-                Ok(Self { inner: Mutex::new(Model::new(py, $algo, env, preset, seed, env_kwargs, overrides)?) })
+                Ok(Self::wrap(Model::new(py, $algo, env, preset, seed, env_kwargs, overrides)?))
             }
 
             /// Trains for `total_timesteps` more environment steps and returns self. The GIL is
@@ -1016,7 +1024,7 @@ macro_rules! agent_class {
             #[staticmethod]
             #[pyo3(signature = (path, env = None))]
             fn load(py: Python<'_>, path: PathBuf, env: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {
-                Ok(Self { inner: Mutex::new(Model::restore(py, $algo, &path, env)?) })
+                Ok(Self::wrap(Model::restore(py, $algo, &path, env)?))
             }
 
             /// Pickles through the checkpoint bytes; unpickling makes the env again by its id.
@@ -1033,8 +1041,11 @@ macro_rules! agent_class {
             /// with the training env's spaces that stands in for it (gac's training env lives in
             /// Rust; stepping the stand-in raises, saying so); None without stable_baselines3.
             fn get_env(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
-                let (obs, act) = py.detach(|| lock(&self.inner).spaces());
-                sb3_env(py, &obs, &act, &py.detach(|| lock(&self.inner).env_id()))
+                let env = self.sb3_env.get_or_try_init(py, || {
+                    let (obs, act) = py.detach(|| lock(&self.inner).spaces());
+                    sb3_env(py, &obs, &act, &py.detach(|| lock(&self.inner).env_id()))
+                })?;
+                Ok(env.clone_ref(py))
             }
 
             /// Stable-Baselines3's `get_vec_normalize_env()` (EvalCallback asks): None, as gac
@@ -1048,7 +1059,7 @@ macro_rules! agent_class {
             /// None where stable_baselines3 is not installed.
             #[getter]
             fn logger(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
-                sb3_logger(py)
+                Ok(self.sb3_logger.get_or_try_init(py, || sb3_logger(py))?.clone_ref(py))
             }
 
             #[getter]

@@ -147,6 +147,7 @@ def test_stable_baselines3s_own_callbacks_run(tmp_path):
     assert gac.TD3.load(best / "best_model").num_timesteps in (250, 300, 350, 400)
     # get_env() stands in for the training env: its spaces, and no steps.
     stand_in = model.get_env()
+    assert model.get_env() is stand_in and model.logger is model.logger  # one each, as SB3's
     assert stand_in.num_envs == 1 and stand_in.observation_space.shape == (3,)
     assert np.allclose(stand_in.action_space.high, 2.0)
     with pytest.raises(RuntimeError, match="lives in Rust"):
