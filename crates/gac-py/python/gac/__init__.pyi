@@ -145,6 +145,12 @@ class _Agent:
         damaged file (ValueError naming it). weights_only=True leaves out the replay buffer and
         the episode in progress: a small file for sharing a policy, loaded the same way
         (training from it starts with an empty replay buffer)."""
+    def get_parameters(self) -> dict[str, np.ndarray]:
+        """Every tensor of the agent, SB3's get_parameters() made flat: float32 numpy copies
+        under their PyTorch state_dict names, as save() writes them without the "agent." prefix:
+        the networks (actor.*, q1.*, q2.*, and GAC's value.*), their targets (target.* for TD3
+        and SAC, *_target.* for GAC) and the Adam moments (opt.*.exp_avg[_sq], or GAC's
+        *_opt.*). Linear layers hold weight (out, in) and bias, as torch.nn.Linear."""
     def get_env(self) -> Any:
         """SB3's get_env(), for its callbacks: a one-env DummyVecEnv with the training env's
         spaces that stands in for it (the training env lives in Rust; stepping the stand-in

@@ -231,6 +231,26 @@ impl Model {
         each!(&mut self.trainer, t => crate::runner::record_evaluation(t, &id, kwargs, spec, folder, prefix, episodes))
     }
 
+    /// Every tensor the agent checkpoints, `(name, shape, values)` in name order: networks,
+    /// targets and Adam moments, under their PyTorch `state_dict` names.
+    fn parameters(&self) -> Result<Vec<NamedTensor>, String> {
+        let mut w = gac_nn::io::TensorWriter::new();
+        each!(&self.trainer, t => t.agent.write_checkpoint("", &mut w));
+        let bytes = w.to_bytes().map_err(|e| e.to_string())?;
+        let f =
+            gac_nn::io::TensorFile::from_bytes("the agent's parameters".into(), bytes).map_err(|e| e.to_string())?;
+        let mut names: Vec<&str> = f.names().collect();
+        names.sort_unstable();
+        names
+            .into_iter()
+            .map(|name| {
+                let shape = f.shape(name).unwrap_or(&[]).to_vec();
+                let values = f.get::<f32>(name, None).map_err(|e| e.to_string())?;
+                Ok((name.to_string(), shape, values))
+            })
+            .collect()
+    }
+
     /// Whether `mean_return`, the latest of `evaluations`, beats every earlier one.
     fn is_best_evaluation(&self, mean_return: f64) -> bool {
         let earlier = &self.evaluations[..self.evaluations.len().saturating_sub(1)];
@@ -241,6 +261,9 @@ impl Model {
         each!(&mut self.trainer, t => t.evaluate(episodes)).map(|r| r.mean_return)
     }
 }
+
+/// A tensor of `get_parameters()`: its name, shape and values.
+type NamedTensor = (String, Vec<usize>, Vec<f32>);
 
 /// One `learn` call's state across the stretches it trains between callback calls.
 struct LearnRun {
@@ -1079,6 +1102,20 @@ macro_rules! agent_class {
                 let config = py.detach(|| lock(&self.inner).config.clone());
                 let value = serde_json::to_value(&config).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
                 super::from_json(py, &value)
+            }
+
+            /// Stable-Baselines3's `get_parameters()`, flat: every tensor of the agent as a
+            /// float32 numpy copy under its PyTorch `state_dict` name (`actor.*`, `q1.*`,
+            /// `target.*` or `*_target.*`, and the Adam moments `opt.*.exp_avg` or
+            /// `*_opt.*.exp_avg`), as `save` writes them without the `agent.` prefix.
+            fn get_parameters<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+                let tensors = with_model(py, &self.inner, "get_parameters", |m| m.parameters())?
+                    .map_err(PyRuntimeError::new_err)?;
+                let out = PyDict::new(py);
+                for (name, shape, values) in tensors {
+                    out.set_item(name, PyArray1::from_vec(py, values).reshape(shape)?)?;
+                }
+                Ok(out)
             }
 
             /// `(step, mean evaluation return)` of the evaluations run by this object's `learn`

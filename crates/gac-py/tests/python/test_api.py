@@ -297,3 +297,26 @@ def test_runs_lines_and_bar_go_to_sys_stderr(monkeypatch, tmp_path):
     text = captured.getvalue()
     assert "step       200: evaluation return" in text and "gac: done: 400 steps" in text
     assert "400/400 steps" in text, text[-300:]
+
+
+def test_get_parameters_are_the_networks_by_their_pytorch_names():
+    model = gac.TD3("Pendulum-v1", seed=2, warmup_steps=100, eval_every=0, threads=1).learn(300)
+    params = model.get_parameters()
+    assert all(isinstance(v, np.ndarray) and v.dtype == np.float32 for v in params.values())
+    assert params["actor.actor.0.weight"].shape == (400, 3) and params["actor.actor.4.bias"].shape == (1,)
+    assert {"q1.q1.0.weight", "target.actor.actor.0.weight", "opt.actor.actor.0.weight.exp_avg"} <= set(params)
+    # The actor by hand, as torch.nn.Linear layers (x W^T + b) with ReLU and a tanh output,
+    # scaled to Pendulum's [-2, 2]: the deterministic policy's actions.
+    x = OBS_PENDULUM
+    for i in (0, 2):
+        x = np.maximum(x @ params[f"actor.actor.{i}.weight"].T + params[f"actor.actor.{i}.bias"], 0.0)
+    by_hand = 2.0 * np.tanh(x @ params["actor.actor.4.weight"].T + params["actor.actor.4.bias"])
+    np.testing.assert_allclose(model.predict(OBS_PENDULUM, deterministic=True)[0], by_hand, rtol=1e-4, atol=1e-5)
+    # Copies: changing them leaves the model alone.
+    params["actor.actor.0.weight"][:] = 0.0
+    assert np.abs(model.get_parameters()["actor.actor.0.weight"]).max() > 0
+    gac_params = gac.GAC("Pendulum-v1", threads=1).get_parameters()
+    assert {"actor.gru.weight_ih_l0", "value.0.weight", "actor_target.gru.weight_ih_l0"} <= set(gac_params)
+
+
+OBS_PENDULUM = np.random.default_rng(3).uniform(-1.0, 1.0, size=(8, 3))
