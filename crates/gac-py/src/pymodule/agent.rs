@@ -871,16 +871,16 @@ macro_rules! agent_class {
             /// `gymnasium.make(env, **env_kwargs)` (an id only), kept in the config and in saved
             /// models, so `load` makes the same env.
             #[new]
-            #[pyo3(signature = (env, preset = "fast", seed = Some(0), env_kwargs = None, **overrides))]
+            #[pyo3(signature = (env, preset = "fast", seed = Some(super::Seed(0)), env_kwargs = None, **overrides))]
             fn new(
                 py: Python<'_>,
                 env: &Bound<'_, PyAny>,
                 preset: &str,
-                seed: Option<u64>,
+                seed: Option<super::Seed>,
                 env_kwargs: Option<&Bound<'_, PyDict>>,
                 overrides: Option<&Bound<'_, PyDict>>,
             ) -> PyResult<Self> {
-                let seed = seed.unwrap_or_else(fresh_seed);
+                let seed = seed.map_or_else(fresh_seed, |s| s.0);
                 Ok(Self::wrap(Model::new(py, $algo, env, preset, seed, env_kwargs, overrides)?))
             }
 
@@ -977,6 +977,9 @@ macro_rules! agent_class {
             /// training state.
             #[pyo3(signature = (n_episodes = 10))]
             fn evaluate(&self, py: Python<'_>, n_episodes: usize) -> PyResult<f64> {
+                if n_episodes == 0 {
+                    return Err(PyValueError::new_err("evaluate: n_episodes must be at least 1"));
+                }
                 with_model(py, &self.inner, "evaluate", |m| m.evaluate(n_episodes))?
                     .map_err(|e| train_error("evaluate", &e))
             }
@@ -995,6 +998,9 @@ macro_rules! agent_class {
                 n_episodes: usize,
                 name_prefix: Option<String>,
             ) -> PyResult<Bound<'py, PyDict>> {
+                if n_episodes == 0 {
+                    return Err(PyValueError::new_err("record_video: n_episodes must be at least 1"));
+                }
                 let id = py.detach(|| lock(&self.inner).env_id());
                 if gac_core::envs::KNOWN_IDS.contains(&id.as_str()) {
                     return Err(PyValueError::new_err(format!(

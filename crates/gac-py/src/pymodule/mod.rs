@@ -170,6 +170,24 @@ pub(crate) fn envs_for(
     Ok((train, wrap_env(second.unbind())?))
 }
 
+/// A `seed` argument: a whole number in [0, 2^64) (gymnasium's reset seeds are non-negative);
+/// anything else is a ValueError that says so, rather than an OverflowError.
+pub(crate) struct Seed(pub(crate) u64);
+
+impl<'a, 'py> FromPyObject<'a, 'py> for Seed {
+    type Error = PyErr;
+
+    fn extract(obj: pyo3::Borrowed<'a, 'py, PyAny>) -> PyResult<Self> {
+        if obj.is_instance_of::<PyBool>() {
+            return Err(PyTypeError::new_err("seed must be an int, got a bool"));
+        }
+        obj.extract::<u64>().map(Seed).map_err(|_| {
+            let shown = obj.repr().map(|r| r.to_string()).unwrap_or_else(|_| "?".into());
+            PyValueError::new_err(format!("seed must be a whole number in [0, 2**64), got {shown}"))
+        })
+    }
+}
+
 /// What `train.env_spec` records of an env: nothing for an id; for an object, its gymnasium spec
 /// as JSON where it has one that gymnasium can make again (a registered env, wrappers that record
 /// their arguments), else `UNRECORDED`.

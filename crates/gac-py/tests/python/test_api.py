@@ -320,3 +320,19 @@ def test_get_parameters_are_the_networks_by_their_pytorch_names():
 
 
 OBS_PENDULUM = np.random.default_rng(3).uniform(-1.0, 1.0, size=(8, 3))
+
+
+def test_bad_seeds_and_episode_counts_are_clear_errors(tmp_path):
+    for seed in (-1, 2**64, 1.5, "0"):
+        with pytest.raises(ValueError, match=r"seed must be a whole number in \[0, 2\*\*64\)"):
+            gac.TD3("Pendulum-v1", seed=seed, threads=1)
+    with pytest.raises(TypeError, match="seed must be an int, got a bool"):
+        gac.SAC("Pendulum-v1", seed=True, threads=1)
+    with pytest.raises(ValueError, match="seed must be a whole number"):
+        gac.run(env="Pendulum-v1", steps=10, seed=-3, out=tmp_path / "r")
+    assert gac.TD3("Pendulum-v1", seed=np.int64(7), threads=1).config["train"]["seed"] == 7
+    model = gac.TD3("Pendulum-v1", threads=1)
+    with pytest.raises(ValueError, match="evaluate: n_episodes must be at least 1"):
+        model.evaluate(0)
+    with pytest.raises(ValueError, match="record_video: n_episodes must be at least 1"):
+        model.record_video(tmp_path / "v", n_episodes=0)
