@@ -10,13 +10,16 @@
 # Stop them with SIGINT to the trials (each saves at its episode's end):
 #     pkill -INT -f '<root>/bin/hopper-'
 set -euo pipefail
+# Paths as the caller meant them, before the cd to the checkout.
+root=$(realpath -m "${1:?usage: start_grid_workers.sh <root> <log dir>}")
+logs=$(realpath -m "${2:?usage: start_grid_workers.sh <root> <log dir>}")
 cd "$(dirname "$0")/.."
-root=${1:?usage: start_grid_workers.sh <root> <log dir>}
-logs=${2:?usage: start_grid_workers.sh <root> <log dir>}
-root=$(realpath -m "$root")
-if pgrep -f "results/grid.py .*--root '?$root'?( |$)" >/dev/null; then
-  echo "grid workers for $root are already running:" >&2
-  pgrep -af "results/grid.py .*--root '?$root'?( |$)" >&2
+# Workers already on this root: grid.py processes whose --root argument is it, exactly.
+running=$(pgrep -f "results/grid.py" | while read -r pid; do
+  tr '\0' '\n' <"/proc/$pid/cmdline" 2>/dev/null | grep -qxF -- "$root" && echo "$pid"
+done || true)
+if [ -n "$running" ]; then
+  echo "grid workers for $root are already running (pids: $(echo $running)); stop them first" >&2
   exit 1
 fi
 mkdir -p "$logs"
@@ -24,9 +27,10 @@ mkdir -p "$logs"
 worker() {
   local log=$1
   shift
-  local cmd="" algos
+  local cmd="" algos quoted
+  printf -v quoted %q "$root"
   for algos in "$@"; do
-    cmd+="nice -n 19 python3 results/grid.py --via binary --binary target/release/examples/hopper --root '$root'"
+    cmd+="nice -n 19 python3 results/grid.py --via binary --binary target/release/examples/hopper --root $quoted"
     cmd+=" --envs Hopper-v5,Walker2d-v5,HalfCheetah-v5 --seeds 0,1,2 --steps 1000000 --algos $algos; "
   done
   nohup bash -c "$cmd" >>"$log" 2>&1 &

@@ -275,6 +275,16 @@ impl TensorFile {
     /// The tensor `name` as `T` (f32 and f64 files convert into either), checked for shape
     /// (`None` accepts any) and for NaN or infinite values.
     pub fn get<T: Scalar>(&self, name: &str, shape: Option<&[usize]>) -> Result<Vec<T>, NnError> {
+        let values = self.get_raw::<T>(name, shape)?;
+        if let Some(index) = values.iter().position(|v| !v.is_finite()) {
+            return Err(NnError::NonFinite { path: self.path.clone(), name: name.to_string(), index });
+        }
+        Ok(values)
+    }
+
+    /// As [`TensorFile::get`], but NaN and infinite values pass: for looking at a diverged
+    /// network, never for loading one.
+    pub fn get_raw<T: Scalar>(&self, name: &str, shape: Option<&[usize]>) -> Result<Vec<T>, NnError> {
         let (dtype, found, range) = self
             .index
             .get(name)
@@ -304,9 +314,6 @@ impl TensorFile {
                 })
             }
         };
-        if let Some(index) = values.iter().position(|v| !v.is_finite()) {
-            return Err(NnError::NonFinite { path: self.path.clone(), name: name.to_string(), index });
-        }
         Ok(values)
     }
 

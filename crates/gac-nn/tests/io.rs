@@ -119,6 +119,12 @@ fn nan_weights_are_refused() {
     save_module(&path, &m).unwrap();
     let err = load_module(&path, &mut mlp(2)).unwrap_err();
     assert!(matches!(&err, NnError::NonFinite { name, index: 3, .. } if name == "q1.0.weight"), "{err}");
+    // For looking at a diverged network, get_raw hands the NaN over; get refuses it.
+    let f = TensorFile::open(&path).unwrap();
+    assert!(matches!(f.get::<f32>("q1.0.weight", None), Err(NnError::NonFinite { index: 3, .. })));
+    let raw = f.get_raw::<f32>("q1.0.weight", None).unwrap();
+    assert!(raw[3].is_nan() && raw.len() == m.layers[0].weight.value.len());
+    assert_eq!(raw[2].to_bits(), m.layers[0].weight.value[2].to_bits());
 }
 
 #[test]

@@ -209,7 +209,9 @@ pub trait Frontend {
         Interrupt::None
     }
     /// Where the progress bar draws (hidden for none).
-    fn progress_target(&self) -> ProgressDrawTarget;
+    fn progress_target(&mut self) -> ProgressDrawTarget;
+    /// After the bar's last draw, before the run's closing lines.
+    fn progress_finished(&mut self) {}
     /// A line for the user (evaluations, warnings, the summary), where the bar draws.
     fn say(&self, line: &str) {
         eprintln!("{line}");
@@ -435,7 +437,7 @@ impl Frontend for Cli {
         }
     }
 
-    fn progress_target(&self) -> ProgressDrawTarget {
+    fn progress_target(&mut self) -> ProgressDrawTarget {
         ProgressDrawTarget::stderr_with_hz(4)
     }
 }
@@ -748,6 +750,7 @@ fn train<A: Agent>(
         save(&trainer, &log)?;
     }
     bar.abandon();
+    frontend.progress_finished();
     if plan.video > 0 {
         match status {
             None => record_videos(plan, &mut trainer, fresh_agent, frontend)?,

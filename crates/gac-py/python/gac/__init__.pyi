@@ -66,9 +66,9 @@ class _Agent:
         shape (1,), whether a training episode ended since the previous call, at that step when
         callback_every is 1; rewards: the latest step's reward, float32 of shape (1,); actions:
         the latest action sent to the env, shape (1, action_dim), absent before the first step;
-        infos: [{"episode": {"r", "l", "t"}, "TimeLimit.truncated": bool}] at an episode's end,
-        as SB3's Monitor and TimeLimit write them, else [{}]) and model (also under "self", as
-        in SB3's locals). A Stable-Baselines3
+        infos: [{"TimeLimit.truncated": bool}], true when that episode hit its time limit
+        without terminating, and with "episode": {"r", "l", "t"} at an episode's end, as SB3's
+        Monitor writes it) and model (also under "self", as in SB3's locals). A Stable-Baselines3
         BaseCallback gets init_callback(model) and on_training_start(locals, globals), then
         update_locals(dict) and on_step() at each call, and on_training_end() after a run that
         was not interrupted. For them the model has SB3's get_env() (a stand-in VecEnv with the

@@ -245,7 +245,8 @@ impl Model {
             .into_iter()
             .map(|name| {
                 let shape = f.shape(name).unwrap_or(&[]).to_vec();
-                let values = f.get::<f32>(name, None).map_err(|e| e.to_string())?;
+                // A diverged model's NaNs are what its user wants to see.
+                let values = f.get_raw::<f32>(name, None).map_err(|e| e.to_string())?;
                 Ok((name.to_string(), shape, values))
             })
             .collect()
@@ -279,8 +280,9 @@ struct LearnRun {
     last_episode: Option<(f64, u64)>,
     /// Whether a training episode ended during the last stretch (SB3's `dones`).
     episode_ended: bool,
-    /// The latest training step's action (the env's units), reward and whether it was truncated
-    /// without terminating (SB3's `actions`, `rewards` and `TimeLimit.truncated`).
+    /// The latest training step's action (the env's units) and reward, and whether the latest
+    /// episode to end was truncated without terminating (SB3's `actions`, `rewards` and
+    /// `TimeLimit.truncated`).
     last_action: Vec<f64>,
     last_reward: f64,
     last_truncated: bool,
@@ -363,7 +365,9 @@ fn learn_until<A: Agent>(
                 last_action.clear();
                 last_action.extend_from_slice(action);
                 *last_reward = *reward;
-                *last_truncated = *truncated && !*terminated;
+                if *terminated || *truncated {
+                    *last_truncated = *truncated && !*terminated;
+                }
             }
             Event::Update { step, stats, .. } => {
                 bar.set_position(step - *start);
@@ -581,7 +585,7 @@ impl Callback {
 /// The dict a callback sees (SB3 calls these `locals`). `dones`, `rewards`, `actions` and `infos`
 /// are SB3's for one env: whether an episode ended since the previous call (at its step when
 /// `callback_every` is 1), the latest step's reward and action, and at an episode's end its
-/// Monitor-style `{"episode": {"r", "l", "t"}}` and `TimeLimit.truncated`.
+/// Monitor-style `{"episode": {"r", "l", "t"}}`, with `TimeLimit.truncated` at every call.
 fn callback_locals<'py>(
     py: Python<'py>,
     model: &Bound<'py, PyAny>,
@@ -604,8 +608,8 @@ fn callback_locals<'py>(
         locals.set_item("actions", actions)?;
     }
     let info = PyDict::new(py);
+    info.set_item("TimeLimit.truncated", run.episode_ended && run.last_truncated)?;
     if let (true, Some((ret, length))) = (run.episode_ended, run.last_episode) {
-        info.set_item("TimeLimit.truncated", run.last_truncated)?;
         let episode = PyDict::new(py);
         episode.set_item("r", ret)?;
         episode.set_item("l", length)?;
@@ -681,7 +685,8 @@ fn learn_py(
     let callbacks = Callback::from_python(callback)?;
     let start = py.detach(|| lock(model).step());
     let until = start.saturating_add(total_timesteps);
-    let bar = ProgressBar::with_draw_target(Some(total_timesteps), super::progress::target(py, progress_bar));
+    let (target, line_end) = super::progress::target(py, progress_bar);
+    let bar = ProgressBar::with_draw_target(Some(total_timesteps), target);
     bar.set_style(crate::runner::progress_style());
     let tensorboard = match tensorboard_log {
         None => None,
@@ -763,6 +768,7 @@ fn learn_py(
         }
     };
     run.bar.abandon();
+    line_end.finish(py);
     // A first press asks for a stop at the episode's end; if the call's last step came first,
     // the press is still the user's: raise it rather than return as if nothing was pressed.
     let pressed = guard.presses() > 0;

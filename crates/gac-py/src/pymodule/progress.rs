@@ -5,7 +5,8 @@
 //! in place as they do tqdm's.
 
 use std::io;
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 
 use indicatif::{ProgressDrawTarget, TermLike};
 use pyo3::prelude::*;
@@ -13,32 +14,47 @@ use pyo3::prelude::*;
 /// Redraws a second through `sys.stderr`: each is a Python call, and a redirected log keeps them.
 const PYTHON_STDERR_HZ: u8 = 1;
 
-/// The bar's target for `progress_bar` (hidden when false or when `sys.stderr` is None).
-pub(crate) fn target(py: Python<'_>, progress_bar: bool) -> ProgressDrawTarget {
+/// The bar's target for `progress_bar` (hidden when false or when `sys.stderr` is None), and what
+/// ends its line once the bar is done.
+pub(crate) fn target(py: Python<'_>, progress_bar: bool) -> (ProgressDrawTarget, LineEnd) {
+    let none = LineEnd(None);
     if !progress_bar {
-        return ProgressDrawTarget::hidden();
+        return (ProgressDrawTarget::hidden(), none);
     }
     let Ok(stderr) = py.import("sys").and_then(|sys| sys.getattr("stderr")) else {
-        return ProgressDrawTarget::hidden();
+        return (ProgressDrawTarget::hidden(), none);
     };
     if stderr.is_none() {
-        return ProgressDrawTarget::hidden();
+        return (ProgressDrawTarget::hidden(), none);
     }
     let is_tty = stderr.call_method0("isatty").and_then(|t| t.is_truthy()).unwrap_or(false);
     if is_tty {
-        return ProgressDrawTarget::stderr_with_hz(4);
+        return (ProgressDrawTarget::stderr_with_hz(4), none);
     }
+    // At least the template's fixed text, so that the bar stays one line (indicatif skips a
+    // draw taller than `height`).
     let width = py
         .import("shutil")
         .and_then(|shutil| shutil.call_method0("get_terminal_size"))
         .and_then(|size| size.getattr("columns"))
         .and_then(|c| c.extract::<u16>())
         .unwrap_or(100)
-        .clamp(40, 200);
-    ProgressDrawTarget::term_like_with_hz(
-        Box::new(PythonStderr { width, pending: Mutex::new(String::new()) }),
-        PYTHON_STDERR_HZ,
-    )
+        .clamp(100, 200);
+    let open = Arc::new(AtomicBool::new(false));
+    let term = PythonStderr { width, pending: Mutex::new(String::new()), open: open.clone() };
+    (ProgressDrawTarget::term_like_with_hz(Box::new(term), PYTHON_STDERR_HZ), LineEnd(Some(open)))
+}
+
+/// Ends the bar's last line on `sys.stderr` after the bar's last draw (`abandon`), so that what
+/// is written next starts a line of its own; nothing for a terminal, which wraps by itself.
+pub(crate) struct LineEnd(Option<Arc<AtomicBool>>);
+
+impl LineEnd {
+    pub(crate) fn finish(&self, py: Python<'_>) {
+        if self.0.as_ref().is_some_and(|open| open.swap(false, Ordering::SeqCst)) {
+            say(py, "");
+        }
+    }
 }
 
 /// `line` and a newline on `sys.stderr`, so that `gac.run`'s lines reach a notebook; on fd 2 if
@@ -51,8 +67,18 @@ pub(crate) fn say(py: Python<'_>, line: &str) {
         stderr.call_method1("write", (format!("{line}\n"),))?;
         stderr.call_method0("flush").map(|_| ())
     });
-    if written.is_err() {
+    if let Err(e) = written {
+        keep_interrupt(py, &e);
         eprintln!("{line}");
+    }
+}
+
+/// A Ctrl-C whose handler raised inside a write (Python runs pending signal handlers there) is
+/// raised again at the next signal check, so that the training loop still sees the press.
+fn keep_interrupt(py: Python<'_>, e: &PyErr) {
+    if e.is_instance_of::<pyo3::exceptions::PyKeyboardInterrupt>(py) {
+        // SAFETY: called with the GIL held (`py`); it only flags SIGINT as pending.
+        unsafe { pyo3::ffi::PyErr_SetInterrupt() };
     }
 }
 
@@ -62,6 +88,8 @@ struct PythonStderr {
     width: u16,
     /// What the current draw wrote so far; sent on `flush`.
     pending: Mutex<String>,
+    /// Whether the last line written is the bar's, not yet ended.
+    open: Arc<AtomicBool>,
 }
 
 impl PythonStderr {
@@ -76,7 +104,8 @@ impl TermLike for PythonStderr {
     }
 
     fn height(&self) -> u16 {
-        1
+        // Lines are never counted as wrapped (`width` fits the template), so any height works.
+        u16::MAX
     }
 
     fn move_cursor_up(&self, _n: usize) -> io::Result<()> {
@@ -117,14 +146,19 @@ impl TermLike for PythonStderr {
         if text.is_empty() {
             return Ok(());
         }
+        self.open.store(!text.ends_with('\n'), Ordering::SeqCst);
         Python::attach(|py| {
-            let stderr = py.import("sys")?.getattr("stderr")?;
-            if !stderr.is_none() {
-                stderr.call_method1("write", (text,))?;
-                stderr.call_method0("flush")?;
-            }
-            Ok::<_, PyErr>(())
+            let written = py.import("sys").and_then(|sys| sys.getattr("stderr")).and_then(|stderr| {
+                if !stderr.is_none() {
+                    stderr.call_method1("write", (text,))?;
+                    stderr.call_method0("flush")?;
+                }
+                Ok(())
+            });
+            written.map_err(|e| {
+                keep_interrupt(py, &e);
+                io::Error::other(e.to_string())
+            })
         })
-        .map_err(|e| io::Error::other(e.to_string()))
     }
 }

@@ -21,6 +21,8 @@ struct PythonFrontend {
     poller: Poller,
     callback: Option<Py<PyAny>>,
     progress_bar: bool,
+    /// Ends the bar's line on `sys.stderr` once it is done.
+    line_end: Option<super::progress::LineEnd>,
     out: Option<PathBuf>,
     evaluations: Vec<(u64, f64)>,
 }
@@ -77,8 +79,16 @@ impl Frontend for PythonFrontend {
         }
     }
 
-    fn progress_target(&self) -> indicatif::ProgressDrawTarget {
-        Python::attach(|py| super::progress::target(py, self.progress_bar))
+    fn progress_target(&mut self) -> indicatif::ProgressDrawTarget {
+        let (target, line_end) = Python::attach(|py| super::progress::target(py, self.progress_bar));
+        self.line_end = Some(line_end);
+        target
+    }
+
+    fn progress_finished(&mut self) {
+        if let Some(line_end) = self.line_end.take() {
+            Python::attach(|py| line_end.finish(py));
+        }
     }
 
     fn say(&self, line: &str) {
@@ -177,8 +187,14 @@ pub(crate) fn run<'py>(
     };
 
     let guard = SigintGuard::install(py)?;
-    let mut frontend =
-        PythonFrontend { poller: guard.poller(), callback, progress_bar, out: None, evaluations: Vec::new() };
+    let mut frontend = PythonFrontend {
+        poller: guard.poller(),
+        callback,
+        progress_bar,
+        line_end: None,
+        out: None,
+        evaluations: Vec::new(),
+    };
     // A panic (a gac bug) becomes a RuntimeError rather than crossing into Python; the run's
     // files are as the last checkpoint left them.
     let result = py.detach(|| {

@@ -281,6 +281,8 @@ def test_the_progress_bar_writes_through_sys_stderr_when_it_is_not_a_terminal(mo
     gac.TD3("Pendulum-v1", seed=1, warmup_steps=100, eval_every=0, threads=1).learn(300, progress_bar=True)
     text = captured.getvalue()
     assert "\r" in text and "300/300 steps" in text, text[-300:]
+    # The finished bar's line is ended, so that what follows starts a line of its own.
+    assert text.endswith("\n") and text.count("\n") == 1, repr(text[-200:])
     quiet = io.StringIO()
     monkeypatch.setattr(sys, "stderr", quiet)
     gac.TD3("Pendulum-v1", seed=1, warmup_steps=100, eval_every=0, threads=1).learn(300)
@@ -295,8 +297,10 @@ def test_runs_lines_and_bar_go_to_sys_stderr(monkeypatch, tmp_path):
     gac.run(env="Pendulum-v1", algo="td3", seed=1, steps=400, warmup=100, eval_every=200, eval_episodes=1,
             threads=1, out=tmp_path / "run", progress_bar=True)
     text = captured.getvalue()
-    assert "step       200: evaluation return" in text and "gac: done: 400 steps" in text
+    assert "step       200: evaluation return" in text and "\ngac: done: 400 steps" in text
     assert "400/400 steps" in text, text[-300:]
+    # Each evaluation's line starts a line: the bar is cleared first.
+    assert all(line.lstrip("\r ").startswith(("step ", "gac: ", "00:")) for line in text.split("\n") if line.strip())
 
 
 def test_get_parameters_are_the_networks_by_their_pytorch_names():

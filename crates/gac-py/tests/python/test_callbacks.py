@@ -193,7 +193,8 @@ def test_dones_rewards_actions_and_infos_are_sb3s_for_one_env():
     # InvertedPendulum's one action dimension, in the env's units (its space is [-3, 3]).
     actions = np.concatenate([c["actions"] for c in seen])
     assert actions.shape == (400, 1) and np.abs(actions).max() <= 3.0 and np.abs(actions).max() > 1.0
-    assert all("episode" not in c["infos"][0] for c in seen if not c["dones"][0])
+    assert all("episode" not in c["infos"][0] and c["infos"][0]["TimeLimit.truncated"] is False
+               for c in seen if not c["dones"][0])
     # InvertedPendulum's random episodes are short: several end in 400 steps. Each episode's
     # length is the steps since the previous end, its return the sum of their rewards, and they
     # end by falling (terminated), not by the time limit.
@@ -228,3 +229,11 @@ def test_a_time_limits_end_is_marked_truncated():
     )
     # Pendulum never terminates: its 200-step limit truncates every episode.
     assert [(s, i["TimeLimit.truncated"], i["episode"]["l"]) for s, i in ends] == [(200, True, 200), (400, True, 200)]
+    # Calls every 150 steps: the episode that ended in the stretch is reported, truncated, though
+    # the stretch's last step was not.
+    ends.clear()
+    gac.SAC("Pendulum-v1", seed=1, **dict(SMALL, eval_every=0)).learn(
+        450, callback=lambda l: ends.append((l["num_timesteps"], l["infos"][0])) if l["dones"][0] else None,
+        callback_every=150,
+    )
+    assert [(s, i["TimeLimit.truncated"], i["episode"]["l"]) for s, i in ends] == [(300, True, 200), (450, True, 200)]
