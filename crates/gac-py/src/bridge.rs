@@ -528,12 +528,7 @@ impl RecordingEnv {
             let env = if spec.is_empty() {
                 gym.call_method("make", (id,), Some(&kwargs))?
             } else {
-                let spec = gym
-                    .getattr("envs")?
-                    .getattr("registration")?
-                    .getattr("EnvSpec")?
-                    .call_method1("from_json", (spec,))?;
-                gym.call_method("make", (spec,), Some(&kwargs))?
+                make_from_spec(py, spec, Some(&kwargs))?
             };
             let record = PyDict::new(py);
             record.set_item("video_folder", folder)?;
@@ -568,6 +563,19 @@ impl Env for RecordingEnv {
     fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
         self.env.step(action)
     }
+}
+
+/// `gymnasium.make` of a spec's JSON (`EnvSpec.to_json`: the id, its arguments and the wrappers
+/// that record theirs), with `kwargs` on top.
+pub fn make_from_spec<'py>(
+    py: Python<'py>,
+    spec_json: &str,
+    kwargs: Option<&Bound<'py, PyDict>>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let gym = py.import("gymnasium")?;
+    let spec =
+        gym.getattr("envs")?.getattr("registration")?.getattr("EnvSpec")?.call_method1("from_json", (spec_json,))?;
+    gym.call_method("make", (spec,), kwargs)
 }
 
 /// A table of env arguments as a Python dict, through JSON (numbers, strings, booleans, lists

@@ -202,9 +202,8 @@ pub(crate) fn env_spec_of(py: Python<'_>, env: &Bound<'_, PyAny>) -> String {
         }
         let json: String = spec.call_method0("to_json")?.extract()?;
         // The spec must make an env again: a wrapper without recorded arguments makes none.
-        let registration = import_gymnasium(py)?.getattr("envs")?.getattr("registration")?;
-        let again = registration.getattr("EnvSpec")?.call_method1("from_json", (&json,))?;
-        import_gymnasium(py)?.call_method1("make", (again,))?.call_method0("close")?;
+        import_gymnasium(py)?;
+        crate::bridge::make_from_spec(py, &json, None)?.call_method0("close")?;
         Ok(Some(json))
     })();
     json.ok().flatten().unwrap_or_else(|| UNRECORDED.to_string())
@@ -222,12 +221,8 @@ pub(crate) fn envs_from_spec(py: Python<'_>, spec: &str, env_id: &str) -> PyResu
              env=...)"
         )));
     }
-    let gymnasium = import_gymnasium(py)?;
-    let registration = gymnasium.getattr("envs")?.getattr("registration")?;
-    let make = || -> PyResult<Box<dyn Env>> {
-        let spec = registration.getattr("EnvSpec")?.call_method1("from_json", (spec,))?;
-        wrap_env(gymnasium.call_method1("make", (spec,))?.unbind())
-    };
+    import_gymnasium(py)?;
+    let make = || wrap_env(crate::bridge::make_from_spec(py, spec, None)?.unbind());
     Ok((make()?, make()?))
 }
 

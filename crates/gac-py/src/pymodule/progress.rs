@@ -60,17 +60,25 @@ impl LineEnd {
 /// `line` and a newline on `sys.stderr`, so that `gac.run`'s lines reach a notebook; on fd 2 if
 /// that fails (None, or a broken stream).
 pub(crate) fn say(py: Python<'_>, line: &str) {
+    if write_stderr(py, &format!("{line}\n")).is_err() {
+        eprintln!("{line}");
+    }
+}
+
+/// `text` written to `sys.stderr` and flushed; an error where it is None or the write fails (a
+/// Ctrl-C raised inside the write is raised again, `keep_interrupt`).
+fn write_stderr(py: Python<'_>, text: &str) -> PyResult<()> {
     let written = py.import("sys").and_then(|sys| sys.getattr("stderr")).and_then(|stderr| {
         if stderr.is_none() {
             return Err(pyo3::exceptions::PyValueError::new_err("sys.stderr is None"));
         }
-        stderr.call_method1("write", (format!("{line}\n"),))?;
+        stderr.call_method1("write", (text,))?;
         stderr.call_method0("flush").map(|_| ())
     });
-    if let Err(e) = written {
-        keep_interrupt(py, &e);
-        eprintln!("{line}");
+    if let Err(e) = &written {
+        keep_interrupt(py, e);
     }
+    written
 }
 
 /// A Ctrl-C whose handler raised inside a write (Python runs pending signal handlers there) is
@@ -147,18 +155,6 @@ impl TermLike for PythonStderr {
             return Ok(());
         }
         self.open.store(!text.ends_with('\n'), Ordering::SeqCst);
-        Python::attach(|py| {
-            let written = py.import("sys").and_then(|sys| sys.getattr("stderr")).and_then(|stderr| {
-                if !stderr.is_none() {
-                    stderr.call_method1("write", (text,))?;
-                    stderr.call_method0("flush")?;
-                }
-                Ok(())
-            });
-            written.map_err(|e| {
-                keep_interrupt(py, &e);
-                io::Error::other(e.to_string())
-            })
-        })
+        Python::attach(|py| write_stderr(py, &text).map_err(|e| io::Error::other(e.to_string())))
     }
 }
