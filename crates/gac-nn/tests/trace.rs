@@ -68,7 +68,10 @@ fn records_each_product_once_by_path_and_shape_and_changes_no_bits() {
     assert_eq!(calls(Path::Bf16Tiles, 37, 23, 29, false), 1, "{totals:#?}");
     let all: u64 = totals.iter().map(|t| t.calls).sum();
     assert_eq!(all, 4, "every product counted once: {totals:#?}");
-    let t = totals.iter().find(|t| t.path == Path::Faer && t.accumulate).unwrap();
+    // By shape: off AVX-512 the layer's product is a second accumulating faer entry, and the
+    // totals are ordered by time, so the first such entry is either.
+    let t =
+        totals.iter().find(|t| t.path == Path::Faer && (t.m, t.n, t.k, t.accumulate) == (37, 23, 29, true)).unwrap();
     assert_eq!(t.flops(), 2.0 * (37 * 23 * 29) as f64);
     assert!(totals.iter().all(|t| t.seconds > 0.0));
     assert!(totals.windows(2).all(|w| w[0].seconds >= w[1].seconds), "the most time first");
