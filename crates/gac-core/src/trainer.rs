@@ -29,9 +29,11 @@ use crate::rng::{stream, stream_seed, Purpose};
 #[derive(Clone, Debug, PartialEq)]
 pub enum Event<'a> {
     /// Training environment step `step` (the count of steps done, this one included) was taken:
-    /// the action sent to the env (in its space's units) and what the env returned. Comes
-    /// before the step's updates, its [`Event::EpisodeEnd`] and its evaluation.
-    Step { step: u64, action: &'a [f64], reward: f64, terminated: bool, truncated: bool },
+    /// the action sent to the env (in its space's units) and what the env returned (`obs`: the
+    /// observation after the step, the terminal one when the episode ends; the next episode's
+    /// first comes from a reset at the next step). Comes before the step's updates, its
+    /// [`Event::EpisodeEnd`] and its evaluation.
+    Step { step: u64, action: &'a [f64], obs: &'a [f64], reward: f64, terminated: bool, truncated: bool },
     /// A training episode ended (terminated or truncated) at environment step `step` (the count
     /// of steps done, this one included). The trainer is at an episode boundary here, the place
     /// for a bit-identical checkpoint.
@@ -340,6 +342,7 @@ impl<A: Agent> Trainer<A> {
         let ev = Event::Step {
             step: self.step,
             action: &self.env_action,
+            obs: &s.obs,
             reward: s.reward,
             terminated: s.terminated,
             truncated: s.truncated,

@@ -47,6 +47,8 @@ fn temp_path(name: &str) -> PathBuf {
 struct Log {
     /// `(step, reward, terminated, truncated)` of every training step.
     steps: Vec<(u64, f64, bool, bool)>,
+    /// The observation after every training step.
+    observations: Vec<Vec<f64>>,
     episodes: Vec<(u64, u64, f64, u64)>,
     evals: Vec<(u64, Vec<f64>)>,
     critic_losses: Vec<f64>,
@@ -55,8 +57,9 @@ struct Log {
 impl Log {
     fn record(&mut self, ev: &Event<'_>) {
         match ev {
-            Event::Step { step, reward, terminated, truncated, .. } => {
-                self.steps.push((*step, *reward, *terminated, *truncated))
+            Event::Step { step, obs, reward, terminated, truncated, .. } => {
+                self.steps.push((*step, *reward, *terminated, *truncated));
+                self.observations.push(obs.to_vec());
             }
             Event::EpisodeEnd { step, episode, ret, length } => self.episodes.push((*step, *episode, *ret, *length)),
             Event::Eval { step, result } => self.evals.push((*step, result.returns.clone())),
@@ -65,6 +68,7 @@ impl Log {
     }
     fn extend(&mut self, other: Log) {
         self.steps.extend(other.steps);
+        self.observations.extend(other.observations);
         self.episodes.extend(other.episodes);
         self.evals.extend(other.evals);
         self.critic_losses.extend(other.critic_losses);
@@ -158,6 +162,7 @@ fn check_resume(split_at_boundary: bool, tag: &str) {
     assert_eq!(resumed.episode(), straight.episode());
     assert_eq!(resumed.agent.iterations(), straight.agent.iterations());
     assert_eq!(log.steps, straight_log.steps, "step rewards");
+    assert_eq!(log.observations, straight_log.observations, "step observations");
     assert_eq!(log.episodes, straight_log.episodes, "episode returns");
     assert_eq!(log.evals, straight_log.evals, "evaluation returns");
     assert_eq!(log.critic_losses, straight_log.critic_losses, "critic losses");
@@ -178,6 +183,19 @@ fn check_resume(split_at_boundary: bool, tag: &str) {
             episode.iter().all(|s| !s.2) && episode.iter().filter(|s| s.3).count() == 1 && episode[episode.len() - 1].3
         );
         from = end as usize;
+    }
+    // Each step's observation is its transition's next one in replay (the ring holds the last
+    // 400), and, but at an episode's end, the next transition's first.
+    let held = straight.replay.len();
+    assert_eq!(held, 400);
+    for i in 0..held {
+        let at = total as usize - held + i;
+        let as_f32: Vec<f32> = straight_log.observations[at].iter().map(|&v| v as f32).collect();
+        assert_eq!(straight.replay.get(i).next_obs, &as_f32[..], "step {}", at + 1);
+        let ended = straight_log.steps[at].2 || straight_log.steps[at].3;
+        if i + 1 < held && !ended {
+            assert_eq!(straight.replay.get(i + 1).obs, &as_f32[..], "step {}", at + 1);
+        }
     }
 }
 

@@ -264,6 +264,8 @@ struct Plan {
     resume: Option<Checkpoint>,
     no_tensorboard: bool,
     video: usize,
+    /// Lines for the user found while planning, said once the frontend is ready.
+    notices: Vec<String>,
 }
 
 fn plan(args: &Args) -> Result<Plan, String> {
@@ -297,11 +299,12 @@ fn plan(args: &Args) -> Result<Plan, String> {
             return Err(format!("--resume: there is no checkpoint at {} (pass the run's --out)", path.display()));
         }
         let ckpt = Checkpoint::open(&path).map_err(|e| e.to_string())?;
+        let mut notices = Vec::new();
         if !ckpt.has_checksum() {
-            eprintln!(
+            notices.push(format!(
                 "gac: notice: {} has no checksum (written before gac had them); loaded unchecked",
                 path.display()
-            );
+            ));
         }
         let saved_env = ckpt.env_id().map_err(|e| e.to_string())?.to_string();
         let mut config = ckpt.config().clone();
@@ -335,6 +338,7 @@ fn plan(args: &Args) -> Result<Plan, String> {
             resume: Some(ckpt),
             no_tensorboard: args.no_tensorboard,
             video: args.video,
+            notices,
         });
     }
 
@@ -383,7 +387,16 @@ fn plan(args: &Args) -> Result<Plan, String> {
         ));
     }
     let until = config.train.total_steps;
-    Ok(Plan { env_id, config, out, until, resume: None, no_tensorboard: args.no_tensorboard, video: args.video })
+    Ok(Plan {
+        env_id,
+        config,
+        out,
+        until,
+        resume: None,
+        no_tensorboard: args.no_tensorboard,
+        video: args.video,
+        notices: Vec::new(),
+    })
 }
 
 /// `--env-kwargs`: a JSON object, as a config table (JSON's null has no TOML counterpart).
@@ -513,6 +526,9 @@ fn cpu_model() -> String {
 /// Runs the whole program with `frontend`'s Python, envs and interrupts.
 pub fn run_with(args: &Args, frontend: &mut dyn Frontend) -> Result<Outcome, RunError> {
     let plan = plan(args).map_err(RunError::Usage)?;
+    for line in &plan.notices {
+        frontend.say(line);
+    }
     let python = !gac_core::envs::KNOWN_IDS.contains(&plan.env_id.as_str());
     if plan.video > 0 && !python {
         return Err(RunError::Usage(format!(

@@ -66,17 +66,20 @@ class _Agent:
         shape (1,), whether a training episode ended since the previous call, at that step when
         callback_every is 1; rewards: the latest step's reward, float32 of shape (1,); actions:
         the latest action sent to the env, shape (1, action_dim), absent before the first step;
-        infos: [{"TimeLimit.truncated": bool}], true when that episode hit its time limit
-        without terminating, and with "episode": {"r", "l", "t"} at an episode's end, as SB3's
-        Monitor writes it) and model (also under "self", as in SB3's locals). A Stable-Baselines3
+        new_obs: the observation after that step, float32 of shape (1, obs_dim), absent before
+        the first step; infos: [{"TimeLimit.truncated": bool}], true when that episode hit its
+        time limit without terminating, and with "episode": {"r", "l", "t"} (as SB3's Monitor
+        writes it, t in seconds since the model was made or loaded) and "terminal_observation"
+        at an episode's end) and model (also under "self", as in SB3's locals). A Stable-Baselines3
         BaseCallback gets init_callback(model) and on_training_start(locals, globals), then
         update_locals(dict) and on_step() at each call, and on_training_end() after a run that
         was not interrupted. For them the model has SB3's get_env() (a stand-in VecEnv with the
         training env's spaces, which cannot be stepped: the training env lives in Rust),
         get_vec_normalize_env() (None) and a logger that writes nowhere (stable_baselines3's
         Logger with no output formats); CheckpointCallback, EvalCallback and
-        StopTrainingOnMaxEpisodes (exact at callback_every=1) work. SB3's new_obs is not given
-        (the env resets on the next step, not in a VecEnv's step); a callback
+        StopTrainingOnMaxEpisodes (exact at callback_every=1) work. Unlike a VecEnv's, new_obs
+        after a step that ended its episode is the terminal observation, not the next episode's
+        first (the env resets at the next step, not in the one that ended); a callback
         that steps self.training_env does not. A list is called in order. A False return (any false value but
         None) stops training after that step, and learn returns normally. The model is free
         during the call: it may predict, evaluate or save (a CheckpointCallback's pattern).

@@ -58,6 +58,9 @@ pub(crate) struct Model {
     /// Why the model refuses work: a panic (a gac bug) interrupted a call and may have left its
     /// state half-updated.
     broken: Option<String>,
+    /// When this object was made or loaded: the clock of the episodes' `t` in the callbacks'
+    /// `infos`, as SB3's Monitor counts from its env's creation, across `learn` calls.
+    created: std::time::Instant,
 }
 
 /// How a `learn` call ended.
@@ -124,7 +127,7 @@ impl Model {
                 }))
             }
         };
-        Ok(Self { trainer, config, evaluations: Vec::new(), broken: None })
+        Ok(Self { trainer, config, evaluations: Vec::new(), broken: None, created: std::time::Instant::now() })
     }
 
     /// Restores a checkpoint file; `env` as in the constructor, or `None` for the checkpoint's
@@ -286,8 +289,12 @@ struct LearnRun {
     last_action: Vec<f64>,
     last_reward: f64,
     last_truncated: bool,
-    /// When the call started, for the episodes' `t` in `infos` (SB3's Monitor wrapper's).
-    started: std::time::Instant,
+    /// The latest training step's observation, as the agent stores it (f32; SB3's `new_obs`),
+    /// and the last observation of the latest episode to end (its `terminal_observation`).
+    last_obs: Vec<f32>,
+    terminal_obs: Vec<f32>,
+    /// The model's [`Model::created`], for the episodes' `t` in `infos`.
+    created: std::time::Instant,
     /// The mean return of an evaluation at the stretch's last step.
     evaluated: Option<f64>,
     /// `tensorboard_log`: the event file and the episode's update statistics so far.
@@ -355,18 +362,23 @@ fn learn_until<A: Agent>(
         last_action,
         last_reward,
         last_truncated,
+        last_obs,
+        terminal_obs,
         evaluated,
         tensorboard,
         ..
     } = run;
     let result = trainer.run(until, &mut |ev| {
         match ev {
-            Event::Step { action, reward, terminated, truncated, .. } => {
+            Event::Step { action, obs, reward, terminated, truncated, .. } => {
                 last_action.clear();
                 last_action.extend_from_slice(action);
+                last_obs.clear();
+                last_obs.extend(obs.iter().map(|&v| v as f32));
                 *last_reward = *reward;
                 if *terminated || *truncated {
                     *last_truncated = *truncated && !*terminated;
+                    terminal_obs.clone_from(last_obs);
                 }
             }
             Event::Update { step, stats, .. } => {
@@ -582,10 +594,12 @@ impl Callback {
     }
 }
 
-/// The dict a callback sees (SB3 calls these `locals`). `dones`, `rewards`, `actions` and `infos`
-/// are SB3's for one env: whether an episode ended since the previous call (at its step when
-/// `callback_every` is 1), the latest step's reward and action, and at an episode's end its
-/// Monitor-style `{"episode": {"r", "l", "t"}}`, with `TimeLimit.truncated` at every call.
+/// The dict a callback sees (SB3 calls these `locals`). `dones`, `rewards`, `actions`, `new_obs`
+/// and `infos` are SB3's for one env: whether an episode ended since the previous call (at its
+/// step when `callback_every` is 1), the latest step's reward, action and observation, and at an
+/// episode's end its Monitor-style `{"episode": {"r", "l", "t"}}` and `terminal_observation`,
+/// with `TimeLimit.truncated` at every call. Unlike a VecEnv's, `new_obs` after a step that ended
+/// its episode is the terminal observation too: gac resets the env at the next step, not in this one.
 fn callback_locals<'py>(
     py: Python<'py>,
     model: &Bound<'py, PyAny>,
@@ -608,12 +622,18 @@ fn callback_locals<'py>(
         locals.set_item("actions", actions)?;
     }
     let info = PyDict::new(py);
+    if !run.last_obs.is_empty() {
+        locals.set_item("new_obs", PyArray1::from_slice(py, &run.last_obs).reshape([1, run.last_obs.len()])?)?;
+    }
+    if run.episode_ended {
+        info.set_item("terminal_observation", PyArray1::from_slice(py, &run.terminal_obs))?;
+    }
     info.set_item("TimeLimit.truncated", run.episode_ended && run.last_truncated)?;
     if let (true, Some((ret, length))) = (run.episode_ended, run.last_episode) {
         let episode = PyDict::new(py);
         episode.set_item("r", ret)?;
         episode.set_item("l", length)?;
-        episode.set_item("t", (run.started.elapsed().as_secs_f64() * 1e6).round() / 1e6)?;
+        episode.set_item("t", (run.created.elapsed().as_secs_f64() * 1e6).round() / 1e6)?;
         info.set_item("episode", episode)?;
     }
     locals.set_item("infos", pyo3::types::PyList::new(py, [info])?)?;
@@ -683,7 +703,10 @@ fn learn_py(
         return Err(PyValueError::new_err("learn: callback_every must be at least 1 (environment steps)"));
     }
     let callbacks = Callback::from_python(callback)?;
-    let start = py.detach(|| lock(model).step());
+    let (start, created) = py.detach(|| {
+        let m = lock(model);
+        (m.step(), m.created)
+    });
     let until = start.saturating_add(total_timesteps);
     let (target, line_end) = super::progress::target(py, progress_bar);
     let bar = ProgressBar::with_draw_target(Some(total_timesteps), target);
@@ -711,7 +734,9 @@ fn learn_py(
         last_action: Vec::new(),
         last_reward: 0.0,
         last_truncated: false,
-        started: std::time::Instant::now(),
+        last_obs: Vec::new(),
+        terminal_obs: Vec::new(),
+        created,
         evaluated: None,
     };
     let locals = callback_locals(py, model_obj, start, total_timesteps, &run)?;

@@ -7,6 +7,7 @@
 use std::io;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use indicatif::{ProgressDrawTarget, TermLike};
 use pyo3::prelude::*;
@@ -40,18 +41,34 @@ pub(crate) fn target(py: Python<'_>, progress_bar: bool) -> (ProgressDrawTarget,
         .and_then(|c| c.extract::<u16>())
         .unwrap_or(100)
         .clamp(100, 200);
-    let open = Arc::new(AtomicBool::new(false));
-    let term = PythonStderr { width, pending: Mutex::new(String::new()), open: open.clone() };
-    (ProgressDrawTarget::term_like_with_hz(Box::new(term), PYTHON_STDERR_HZ), LineEnd(Some(open)))
+    let shared = Arc::new(Shared::default());
+    let term = PythonStderr { width, pending: Mutex::new(String::new()), shared: shared.clone() };
+    (ProgressDrawTarget::term_like_with_hz(Box::new(term), PYTHON_STDERR_HZ), LineEnd(Some(shared)))
 }
 
-/// Ends the bar's last line on `sys.stderr` after the bar's last draw (`abandon`), so that what
-/// is written next starts a line of its own; nothing for a terminal, which wraps by itself.
-pub(crate) struct LineEnd(Option<Arc<AtomicBool>>);
+/// What the bar's target and its [`LineEnd`] share.
+#[derive(Debug, Default)]
+struct Shared {
+    /// Whether the last line written is the bar's, not yet ended.
+    open: AtomicBool,
+    /// The newest frame not written yet (it came under a second after the last one), and when
+    /// a frame was last written.
+    held: Mutex<(Option<String>, Option<Instant>)>,
+}
+
+/// Writes the bar's last frame if it was held back, then ends its line on `sys.stderr`, so that
+/// what is written next starts a line of its own; nothing for a terminal, which wraps by itself.
+pub(crate) struct LineEnd(Option<Arc<Shared>>);
 
 impl LineEnd {
     pub(crate) fn finish(&self, py: Python<'_>) {
-        if self.0.as_ref().is_some_and(|open| open.swap(false, Ordering::SeqCst)) {
+        let Some(shared) = &self.0 else { return };
+        let held = shared.held.lock().unwrap_or_else(|e| e.into_inner()).0.take();
+        if let Some(frame) = held {
+            let _ = write_stderr(py, &frame);
+            shared.open.store(true, Ordering::SeqCst);
+        }
+        if shared.open.swap(false, Ordering::SeqCst) {
             say(py, "");
         }
     }
@@ -91,13 +108,14 @@ fn keep_interrupt(py: Python<'_>, e: &PyErr) {
 }
 
 /// A one-line terminal on `sys.stderr`: it cannot move the cursor up, so only a single bar fits.
+/// It writes about a frame a second: indicatif's rate limit lets a burst of 20 through
+/// at the start, each a line in a redirected log.
 #[derive(Debug)]
 struct PythonStderr {
     width: u16,
     /// What the current draw wrote so far; sent on `flush`.
     pending: Mutex<String>,
-    /// Whether the last line written is the bar's, not yet ended.
-    open: Arc<AtomicBool>,
+    shared: Arc<Shared>,
 }
 
 impl PythonStderr {
@@ -154,7 +172,21 @@ impl TermLike for PythonStderr {
         if text.is_empty() {
             return Ok(());
         }
-        self.open.store(!text.ends_with('\n'), Ordering::SeqCst);
+        // A frame's line: what follows its last newline, less the `\r`s and blanks of clearing.
+        let shows_bar = !text.rsplit('\n').next().unwrap_or("").trim_matches(['\r', ' ']).is_empty();
+        let now = Instant::now();
+        {
+            let mut held = self.shared.held.lock().unwrap_or_else(|e| e.into_inner());
+            let recent = held.1.is_some_and(|at| now - at < Duration::from_millis(900));
+            // Only a redraw of a bar already on the line waits; a clear (before a line of text)
+            // or the first frame after one is written at once.
+            if shows_bar && recent && self.shared.open.load(Ordering::SeqCst) && !text.contains('\n') {
+                held.0 = Some(text);
+                return Ok(());
+            }
+            *held = (None, if shows_bar { Some(now) } else { held.1 });
+        }
+        self.shared.open.store(shows_bar, Ordering::SeqCst);
         Python::attach(|py| write_stderr(py, &text).map_err(|e| io::Error::other(e.to_string())))
     }
 }

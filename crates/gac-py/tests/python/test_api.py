@@ -2,6 +2,7 @@
 
 import pickle
 import sys
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -278,9 +279,13 @@ def test_the_progress_bar_writes_through_sys_stderr_when_it_is_not_a_terminal(mo
 
     captured = io.StringIO()
     monkeypatch.setattr(sys, "stderr", captured)
+    started = time.monotonic()
     gac.TD3("Pendulum-v1", seed=1, warmup_steps=100, eval_every=0, threads=1).learn(300, progress_bar=True)
+    seconds = time.monotonic() - started
     text = captured.getvalue()
     assert "\r" in text and "300/300 steps" in text, text[-300:]
+    # About a frame a second, the last one included (indicatif alone lets 20 through at once).
+    assert 2 <= text.count("/300 steps") <= seconds + 2, (seconds, text.count("/300 steps"))
     # The finished bar's line is ended, so that what follows starts a line of its own.
     assert text.endswith("\n") and text.count("\n") == 1, repr(text[-200:])
     quiet = io.StringIO()

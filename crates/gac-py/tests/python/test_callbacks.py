@@ -1,6 +1,8 @@
 """learn(callback=...): plain callables and Stable-Baselines3 BaseCallbacks, their schedule, their
 locals, stopping, calling back into the model, and that they change no number."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -183,7 +185,7 @@ def test_learn_writes_the_runners_tensorboard_scalars_and_keeps_the_best_model(t
 
 def test_dones_rewards_actions_and_infos_are_sb3s_for_one_env():
     seen = []
-    keys = ("num_timesteps", "dones", "rewards", "actions", "infos")
+    keys = ("num_timesteps", "dones", "rewards", "actions", "new_obs", "infos")
     gac.TD3("InvertedPendulum-v5", seed=7, **dict(SMALL, eval_every=0)).learn(
         400, callback=lambda l: seen.append({k: l[k] for k in keys}), callback_every=1
     )
@@ -193,8 +195,16 @@ def test_dones_rewards_actions_and_infos_are_sb3s_for_one_env():
     # InvertedPendulum's one action dimension, in the env's units (its space is [-3, 3]).
     actions = np.concatenate([c["actions"] for c in seen])
     assert actions.shape == (400, 1) and np.abs(actions).max() <= 3.0 and np.abs(actions).max() > 1.0
-    assert all("episode" not in c["infos"][0] and c["infos"][0]["TimeLimit.truncated"] is False
-               for c in seen if not c["dones"][0])
+    assert all("episode" not in c["infos"][0] and "terminal_observation" not in c["infos"][0]
+               and c["infos"][0]["TimeLimit.truncated"] is False for c in seen if not c["dones"][0])
+    # The observation after each step (float32, as the model's get_env() space): the pole's angle
+    # (its second entry) is within InvertedPendulum's 0.2 while the episode goes on and past it
+    # at the step that ends it, which is also the episode's terminal_observation.
+    assert all(c["new_obs"].shape == (1, 4) and c["new_obs"].dtype == np.float32 for c in seen)
+    assert all(abs(c["new_obs"][0, 1]) <= 0.2 for c in seen if not c["dones"][0])
+    for c in (c for c in seen if c["dones"][0]):
+        assert abs(c["new_obs"][0, 1]) > 0.2
+        np.testing.assert_array_equal(c["infos"][0]["terminal_observation"], c["new_obs"][0])
     # InvertedPendulum's random episodes are short: several end in 400 steps. Each episode's
     # length is the steps since the previous end, its return the sum of their rewards, and they
     # end by falling (terminated), not by the time limit.
@@ -208,6 +218,18 @@ def test_dones_rewards_actions_and_infos_are_sb3s_for_one_env():
         assert episode["r"] == pytest.approx(sum(rewards), rel=1e-6)
         assert c["infos"][0]["TimeLimit.truncated"] is False
         previous = step
+
+
+def test_an_episodes_t_counts_from_the_models_creation_across_learn_calls():
+    # SB3's Monitor times episodes from its env's creation; here the clock is the model's.
+    times = []
+    model = gac.TD3("InvertedPendulum-v5", seed=7, **dict(SMALL, eval_every=0))
+    time.sleep(0.25)
+    for _ in range(2):
+        model.learn(200, callback=lambda l: times.append(l["infos"][0]["episode"]["t"]) if l["dones"][0] else None,
+                    callback_every=1)
+    assert len(times) >= 4 and times[0] >= 0.25
+    assert times == sorted(times)
 
 
 def test_stable_baselines3s_stop_on_max_episodes_stops_at_that_episodes_end():

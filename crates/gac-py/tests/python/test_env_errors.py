@@ -245,3 +245,19 @@ def test_a_checkpoint_from_before_checksums_loads_with_a_notice(algo, tmp):
         rewrite_header(new, lambda h: h["__metadata__"].pop("gac.checksum")))
     with pytest.raises(ValueError, match="without its checksum"):
         algo.load(tmp / "stripped.safetensors")
+
+
+def test_gac_run_resumes_a_checkpoint_from_before_checksums_with_its_notice_on_sys_stderr(tmp_path, capsys):
+    out = tmp_path / "run"
+    gac.run(env="Pendulum-v1", algo="td3", seed=2, steps=250, warmup=100, eval_every=0, threads=1, out=out)
+    path = out / "checkpoint.safetensors"
+
+    def as_v1(header):
+        del header["__metadata__"]["gac.checksum"]
+        header["__metadata__"]["format"] = "gac-checkpoint-v1"
+
+    path.write_bytes(rewrite_header(path.read_bytes(), as_v1))
+    capsys.readouterr()
+    assert gac.run(resume=True, steps=300, out=out)["step"] == 300
+    # Through sys.stderr (where a notebook shows it), not the process's file descriptor 2.
+    assert "checkpoint.safetensors has no checksum (written before gac had them); loaded unchecked" in capsys.readouterr().err
