@@ -19,17 +19,28 @@ from ._gac import GAC, SAC, TD3, __version__, run
 from ._types import EvalReport, RunReport
 
 
+def _box(low, high):
+    """A model's ``observation_space`` or ``action_space``: a float32 gymnasium Box."""
+    try:
+        import gymnasium
+    except ImportError as e:
+        raise ImportError("a gac model's observation_space and action_space are gymnasium spaces: "
+                          "pip install gymnasium") from e
+    import numpy as np
+
+    return gymnasium.spaces.Box(np.array(low, np.float32), np.array(high, np.float32))
+
+
 def _sb3_env(obs_low, obs_high, act_low, act_high, env_id):
     """What a gac model's ``get_env()`` gives Stable-Baselines3's callbacks: a one-env
     ``DummyVecEnv`` with the training env's spaces. The training env itself lives in Rust, so
     this one only stands in for it: reading its spaces works, stepping it raises."""
     import gymnasium
-    import numpy as np
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     class TrainingEnvStandIn(gymnasium.Env):
-        observation_space = gymnasium.spaces.Box(np.array(obs_low, np.float32), np.array(obs_high, np.float32))
-        action_space = gymnasium.spaces.Box(np.array(act_low, np.float32), np.array(act_high, np.float32))
+        observation_space = _box(obs_low, obs_high)
+        action_space = _box(act_low, act_high)
 
         def _refuse(self, *args, **kwargs):
             raise RuntimeError(

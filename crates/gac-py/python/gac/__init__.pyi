@@ -165,6 +165,12 @@ class _Agent:
         """A stable_baselines3 Logger with no output formats, for SB3's callbacks; None
         without stable_baselines3."""
     @property
+    def observation_space(self) -> Any:
+        """The training env's observation space, as SB3's: a float32 gymnasium Box."""
+    @property
+    def action_space(self) -> Any:
+        """The training env's action space (float32 Box in the env's units), as SB3's."""
+    @property
     def num_timesteps(self) -> int: ...
     @property
     def env_id(self) -> str: ...

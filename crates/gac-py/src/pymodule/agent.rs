@@ -877,14 +877,26 @@ macro_rules! agent_class {
             /// model's life, as SB3's are, so that what a callback records stays there.
             sb3_env: pyo3::sync::PyOnceLock<Py<PyAny>>,
             sb3_logger: pyo3::sync::PyOnceLock<Py<PyAny>>,
+            /// `observation_space` and `action_space`, gymnasium Boxes made on first use.
+            spaces: pyo3::sync::PyOnceLock<(Py<PyAny>, Py<PyAny>)>,
         }
 
         impl $rust {
+            fn box_spaces(&self, py: Python<'_>) -> PyResult<&(Py<PyAny>, Py<PyAny>)> {
+                self.spaces.get_or_try_init(py, || {
+                    let (obs, act) = py.detach(|| lock(&self.inner).spaces());
+                    let make = py.import("gac")?.getattr("_box")?;
+                    let obs = make.call1((obs.low.clone(), obs.high.clone()))?.unbind();
+                    Ok::<_, PyErr>((obs, make.call1((act.low.clone(), act.high.clone()))?.unbind()))
+                })
+            }
+
             fn wrap(model: Model) -> Self {
                 Self {
                     inner: Mutex::new(model),
                     sb3_env: pyo3::sync::PyOnceLock::new(),
                     sb3_logger: pyo3::sync::PyOnceLock::new(),
+                    spaces: pyo3::sync::PyOnceLock::new(),
                 }
             }
         }
@@ -1096,7 +1108,6 @@ macro_rules! agent_class {
                 Ok((restore, ($algo_name, checkpoint_bytes(py, &slf.borrow().inner)?)))
             }
 
-            /// Environment steps trained so far.
             /// Stable-Baselines3's `get_env()`, which its callbacks read: a one-env `DummyVecEnv`
             /// with the training env's spaces that stands in for it (gac's training env lives in
             /// Rust; stepping the stand-in raises, saying so); None without stable_baselines3.
@@ -1122,6 +1133,20 @@ macro_rules! agent_class {
                 Ok(self.sb3_logger.get_or_try_init(py, || sb3_logger(py))?.clone_ref(py))
             }
 
+            /// The training env's observation space, as SB3's `observation_space`: a gymnasium
+            /// `Box` (float32).
+            #[getter]
+            fn observation_space(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+                Ok(self.box_spaces(py)?.0.clone_ref(py))
+            }
+
+            /// The training env's action space (SB3's `action_space`), in the env's units.
+            #[getter]
+            fn action_space(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
+                Ok(self.box_spaces(py)?.1.clone_ref(py))
+            }
+
+            /// Environment steps trained so far.
             #[getter]
             fn num_timesteps(&self, py: Python<'_>) -> u64 {
                 py.detach(|| lock(&self.inner).step())

@@ -308,6 +308,21 @@ def test_runs_lines_and_bar_go_to_sys_stderr(monkeypatch, tmp_path):
     assert all(line.lstrip("\r ").startswith(("step ", "gac: ", "00:")) for line in text.split("\n") if line.strip())
 
 
+def test_observation_and_action_spaces_are_the_training_envs_as_gymnasium_boxes():
+    model = gac.SAC("Hopper-v5", seed=0, threads=1)
+    env = gym.make("Hopper-v5")
+    obs_space, act_space = model.observation_space, model.action_space
+    assert isinstance(obs_space, gym.spaces.Box) and isinstance(act_space, gym.spaces.Box)
+    assert obs_space.shape == (11,) and act_space.shape == (3,) and act_space.dtype == np.float32
+    np.testing.assert_array_equal(act_space.low, env.action_space.low)
+    np.testing.assert_array_equal(act_space.high, env.action_space.high)
+    assert np.isinf(obs_space.low).all() and np.isinf(obs_space.high).all()
+    assert model.action_space is act_space  # one object for the model's life, as SB3's
+    assert act_space.contains(model.predict(env.reset(seed=0)[0])[0])
+    pendulum = gac.TD3("Pendulum-v1", seed=0, threads=1).action_space
+    assert pendulum.low.tolist() == [-2.0] and pendulum.high.tolist() == [2.0]
+
+
 def test_get_parameters_are_the_networks_by_their_pytorch_names():
     model = gac.TD3("Pendulum-v1", seed=2, warmup_steps=100, eval_every=0, threads=1).learn(300)
     params = model.get_parameters()
