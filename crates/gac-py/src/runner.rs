@@ -735,12 +735,14 @@ fn train<A: Agent>(
         });
         if let Err(e) = result {
             bar.abandon();
+            frontend.progress_finished();
             // An env's error names the step it happened at.
             let message = format!("training stopped: {e} (the last checkpoint, if any, is in {})", ckpt_path.display());
             return Err(if e.is_bad_value() { RunError::BadEnv(message) } else { RunError::Failed(message) });
         }
         if let Some(e) = error.take() {
             bar.abandon();
+            frontend.progress_finished();
             return Err(e.into());
         }
         match stop {

@@ -59,7 +59,8 @@ class _Agent:
         (gac logs every episode), tb_log_name names a subfolder of tensorboard_log for this call.
 
         callback: called every callback_every steps (counted from this call's start) and after
-        every evaluation (once when both fall on one step). A callable gets a dict: num_timesteps,
+        every evaluation (once when both fall on one step), never before a step (learn(0)
+        calls none). A callable gets a dict: num_timesteps,
         total_timesteps, episode_return and episode_length of the latest finished training
         episode (None before one), eval_return (the mean return of an evaluation at this step,
         else None), SB3's dones, rewards, actions and infos for one env (dones: a bool array of
@@ -166,7 +167,9 @@ class _Agent:
         without stable_baselines3."""
     @property
     def observation_space(self) -> Any:
-        """The training env's observation space, as SB3's: a float32 gymnasium Box."""
+        """The training env's observation space: a gymnasium Box with its bounds and shape, in
+        float32 (the agent's precision, as new_obs), where SB3 keeps the env's dtype (float64 for
+        MuJoCo), so it compares unequal to a MuJoCo env's own space."""
     @property
     def action_space(self) -> Any:
         """The training env's action space (float32 Box in the env's units), as SB3's."""

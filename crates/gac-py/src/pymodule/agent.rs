@@ -773,19 +773,26 @@ fn learn_py(
         if let Some(e) = run.tensorboard.as_mut().and_then(|tb| tb.error.take()) {
             break Err(PyOSError::new_err(e));
         }
+        let took_steps = now > step;
         step = now;
         match result {
             Ok(Learned::Done) => {}
             other => break Ok(other),
         }
-        if !callbacks.is_empty() && (step == next || run.evaluated.is_some()) {
-            let locals = callback_locals(py, model_obj, step, total_timesteps, &run)?;
-            let mut go_on = true;
-            for cb in &callbacks {
-                go_on &= cb.call(py, &locals)?;
-            }
-            if !go_on {
-                break Ok(Ok(Learned::Done));
+        // As SB3's on_step, only after a step (learn(0) takes none).
+        if !callbacks.is_empty() && took_steps && (step == next || run.evaluated.is_some()) {
+            let called = callback_locals(py, model_obj, step, total_timesteps, &run).and_then(|locals| {
+                let mut go_on = true;
+                for cb in &callbacks {
+                    go_on &= cb.call(py, &locals)?;
+                }
+                Ok(go_on)
+            });
+            // A callback's exception ends the call as a stop does, the bar left at its step.
+            match called {
+                Ok(true) => {}
+                Ok(false) => break Ok(Ok(Learned::Done)),
+                Err(e) => break Err(e),
             }
         }
         if step >= until {
@@ -933,8 +940,12 @@ macro_rules! agent_class {
             /// call's start) and after every evaluation, once when both fall on a step; a
             /// callable gets a dict (`num_timesteps`, `total_timesteps`, `episode_return` and
             /// `episode_length` of the latest finished episode or None, `eval_return` of an
-            /// evaluation at this step or None, SB3's `dones`, `rewards`, `actions` and `infos`
-            /// for one env, `model`), a Stable-Baselines3 `BaseCallback`
+            /// evaluation at this step or None, SB3's `dones`, `rewards`, `actions`, `new_obs`
+            /// and `infos` for one env (`infos[0]` has `TimeLimit.truncated`, and at an
+            /// episode's end Monitor's `episode` {r, l, t}, t counted from the model's making or
+            /// loading, and `terminal_observation`; `new_obs` after a step that ended its
+            /// episode is that terminal observation, as gac resets at the next step), `model`),
+            /// no call before a step is taken; a Stable-Baselines3 `BaseCallback`
             /// gets `init_callback(model)`, `on_training_start`, then `update_locals(dict)` and
             /// `on_step()` per call, and `on_training_end()`; a list of either is called in
             /// order. False from any stops training there (learn returns normally); the model's
@@ -1134,7 +1145,8 @@ macro_rules! agent_class {
             }
 
             /// The training env's observation space, as SB3's `observation_space`: a gymnasium
-            /// `Box` (float32).
+            /// `Box`, float32 (the agent's precision) where SB3 keeps the env's dtype (MuJoCo's
+            /// float64).
             #[getter]
             fn observation_space(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
                 Ok(self.box_spaces(py)?.0.clone_ref(py))

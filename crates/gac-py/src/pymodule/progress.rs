@@ -60,6 +60,17 @@ struct Shared {
 /// what is written next starts a line of its own; nothing for a terminal, which wraps by itself.
 pub(crate) struct LineEnd(Option<Arc<Shared>>);
 
+/// Any exit, an error's or a panic's included, leaves no frame held back and no line open.
+impl Drop for LineEnd {
+    fn drop(&mut self) {
+        let Some(shared) = &self.0 else { return };
+        let held = shared.held.lock().unwrap_or_else(|e| e.into_inner()).0.is_some();
+        if held || shared.open.load(Ordering::SeqCst) {
+            Python::attach(|py| self.finish(py));
+        }
+    }
+}
+
 impl LineEnd {
     pub(crate) fn finish(&self, py: Python<'_>) {
         let Some(shared) = &self.0 else { return };

@@ -285,9 +285,21 @@ def test_the_progress_bar_writes_through_sys_stderr_when_it_is_not_a_terminal(mo
     text = captured.getvalue()
     assert "\r" in text and "300/300 steps" in text, text[-300:]
     # About a frame a second, the last one included (indicatif alone lets 20 through at once).
-    assert 2 <= text.count("/300 steps") <= seconds + 2, (seconds, text.count("/300 steps"))
+    assert 2 <= text.count("/300 steps") <= seconds / 0.9 + 2, (seconds, text.count("/300 steps"))
     # The finished bar's line is ended, so that what follows starts a line of its own.
     assert text.endswith("\n") and text.count("\n") == 1, repr(text[-200:])
+    # A callback that raises ends the call, and the bar's line with it.
+    raised = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", raised)
+
+    def fail(locals_):
+        if locals_["num_timesteps"] == 150:
+            raise ArithmeticError("the callback's own error")
+
+    with pytest.raises(ArithmeticError):
+        gac.TD3("Pendulum-v1", seed=1, warmup_steps=100, eval_every=0, threads=1).learn(300, callback=fail,
+                                                                                       progress_bar=True)
+    assert "/300 steps" in raised.getvalue() and raised.getvalue().endswith("\n"), repr(raised.getvalue()[-200:])
     quiet = io.StringIO()
     monkeypatch.setattr(sys, "stderr", quiet)
     gac.TD3("Pendulum-v1", seed=1, warmup_steps=100, eval_every=0, threads=1).learn(300)

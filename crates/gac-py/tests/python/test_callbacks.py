@@ -204,7 +204,9 @@ def test_dones_rewards_actions_and_infos_are_sb3s_for_one_env():
     assert all(abs(c["new_obs"][0, 1]) <= 0.2 for c in seen if not c["dones"][0])
     for c in (c for c in seen if c["dones"][0]):
         assert abs(c["new_obs"][0, 1]) > 0.2
-        np.testing.assert_array_equal(c["infos"][0]["terminal_observation"], c["new_obs"][0])
+        terminal = c["infos"][0]["terminal_observation"]
+        assert terminal.shape == (4,) and terminal.dtype == np.float32
+        np.testing.assert_array_equal(terminal, c["new_obs"][0])
     # InvertedPendulum's random episodes are short: several end in 400 steps. Each episode's
     # length is the steps since the previous end, its return the sum of their rewards, and they
     # end by falling (terminated), not by the time limit.
@@ -218,6 +220,29 @@ def test_dones_rewards_actions_and_infos_are_sb3s_for_one_env():
         assert episode["r"] == pytest.approx(sum(rewards), rel=1e-6)
         assert c["infos"][0]["TimeLimit.truncated"] is False
         previous = step
+
+
+def test_terminal_observation_is_the_episodes_own_when_calls_are_sparse():
+    # At callback_every=7 an episode mostly ends between two calls: its terminal observation
+    # (pole past 0.2) is then not new_obs, the latest step's (the next episode's, pole upright).
+    seen = []
+    gac.TD3("InvertedPendulum-v5", seed=7, **dict(SMALL, eval_every=0)).learn(
+        400, callback=lambda l: seen.append((l["dones"][0], l["new_obs"][0].copy(), l["infos"][0])), callback_every=7
+    )
+    ends = [(obs, info) for done, obs, info in seen if done]
+    assert len(ends) >= 3 and all(abs(info["terminal_observation"][1]) > 0.2 for _, info in ends)
+    mid_stretch = [(obs, info) for obs, info in ends if abs(obs[1]) <= 0.2]
+    assert mid_stretch and all(not np.array_equal(obs, info["terminal_observation"]) for obs, info in mid_stretch)
+    assert all("terminal_observation" not in info for done, _, info in seen if not done)
+
+
+def test_learn_of_no_steps_calls_no_callback():
+    calls = []
+    model = gac.TD3("Pendulum-v1", seed=0, **SMALL)
+    model.learn(0, callback=calls.append)
+    assert calls == [] and model.num_timesteps == 0
+    model.learn(3, callback=calls.append)
+    assert [c["num_timesteps"] for c in calls] == [1, 2, 3]
 
 
 def test_an_episodes_t_counts_from_the_models_creation_across_learn_calls():

@@ -5,6 +5,7 @@ names the env, the step and the cause. Never SystemError, never a panic across t
 damaged checkpoints and a Rust panic inside a call."""
 
 import json
+import sys
 import warnings
 
 import gymnasium as gym
@@ -174,6 +175,18 @@ def test_gac_run_raises_value_error_for_bad_values_and_runtime_error_for_failure
         gac.run(env="gac-test/MisbehavingNaN-v0", algo="td3", steps=200, out=str(tmp / "nan"), threads=1)
     with pytest.raises(RuntimeError, match=r"training env `gac-test/MisbehavingRaises-v0`.*the simulator exploded"):
         gac.run(env="gac-test/MisbehavingRaises-v0", algo="sac", steps=200, out=str(tmp / "raises"), threads=1)
+
+
+def test_a_failed_runs_bar_line_is_ended_before_the_error(tmp, monkeypatch):
+    import io
+
+    captured = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", captured)
+    with pytest.raises(RuntimeError, match="the simulator exploded"):
+        gac.run(env="gac-test/MisbehavingRaises-v0", algo="sac", steps=200, out=str(tmp / "raises"), threads=1,
+                progress_bar=True)
+    text = captured.getvalue()
+    assert "/200 steps" in text and text.endswith("\n"), repr(text[-200:])
 
 
 gym.register("gac-test/MisbehavingNaN-v0", entry_point=lambda **k: Misbehaving("observation NaN"))
