@@ -118,15 +118,15 @@ def rliable():
     return rly, metrics
 
 
-def algorithm_name(algo: str, preset: str) -> str:
-    """The row name: the algorithm, with GAC's preset family when it is not the per-task `fast`."""
-    if algo != "gac":
-        return algo.upper()
-    return "GAC" if preset == "fast" else f"GAC {preset}"
+def algorithm_name(algo: str, preset: str, precision: str | None = None) -> str:
+    """The row name: the algorithm, with GAC's preset family when it is not the per-task `fast`,
+    and the precision when it is not f32 (a bf16 trial is another row, never a seed of f32's)."""
+    name = algo.upper() if algo != "gac" else ("GAC" if preset == "fast" else f"GAC {preset}")
+    return name if precision in (None, "f32") else f"{name} {precision}"
 
 
 def algorithm(t: Trial) -> str:
-    return algorithm_name(t.algo, t.preset)
+    return algorithm_name(t.algo, t.preset, t.precision)
 
 
 def family(env: str) -> str:
@@ -142,6 +142,12 @@ def first_non_finite(t: Trial, final_step: int) -> int | None:
     """The first evaluation step within the budget whose return is not finite (a diverged trial)."""
     bad = np.nonzero(~np.isfinite(t.eval_returns) & (t.eval_steps <= final_step))[0]
     return int(t.eval_steps[bad[0]]) if len(bad) else None
+
+
+def best_return(t: Trial, final_step: int) -> float | None:
+    """The trial's largest finite evaluation within the budget."""
+    within = t.eval_returns[(t.eval_steps <= final_step) & np.isfinite(t.eval_returns)]
+    return float(within.max()) if len(within) else None
 
 
 @dataclass
@@ -164,7 +170,8 @@ def unevaluated(env: str, folders: list[Path]) -> list[Unevaluated]:
         with csv_path.open() as f:
             steps = [int(row["step"]) for row in csv.DictReader(f)]
         if steps:
-            out.append(Unevaluated(d.name, algorithm_name(m["algo"], m["preset"]), int(m["seed"]), steps[-1]))
+            precision = report.read_precision(d / "config.toml") if (d / "config.toml").exists() else m["precision"]
+            out.append(Unevaluated(d.name, algorithm_name(m["algo"], m["preset"], precision), int(m["seed"]), steps[-1]))
     return out
 
 
@@ -275,8 +282,10 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
     lost = lost or {}
     waiting_eval = waiting_eval or []
     current = {t.path.name: t for t in trials}
+    restarted = set(current) | {u.name for u in waiting_eval}
     # Trials whose only runs were lost still started: they are listed, and they lack a final return.
-    lost_only = {name: runs[-1] for name, runs in lost.items() if name not in current}
+    # One restarted but not yet evaluated is listed once, as waiting for its first evaluation.
+    lost_only = {name: runs[-1] for name, runs in lost.items() if name not in restarted}
     import matplotlib
 
     matplotlib.use("Agg")
@@ -334,9 +343,14 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
             best = curves.max(axis=1)
             sd = lambda x: fmt(float(np.std(x, ddof=1))) if len(x) > 1 else "-"  # noqa: E731
             point, ci = interval(rly, {name: final[:, None]}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps)
-            ci_text = f"[{fmt(ci[name][0][0])}, {fmt(ci[name][1][0])}]" if len(final) > 1 else "(one seed)"
-            if len(final) == 2:
-                ci_text += " (2 seeds: their range)"
+            if len(final) == 1:
+                ci_text = "(one seed)"
+            elif len(final) <= 4:
+                # A percentile bootstrap of 4 or fewer seeds returns their range (all-lowest
+                # resamples alone are 1/27 of 3 seeds' draws): say so rather than call it a CI.
+                ci_text = f"[{fmt(final.min())}, {fmt(final.max())}] ({len(final)} seeds: their range)"
+            else:
+                ci_text = f"[{fmt(ci[name][0][0])}, {fmt(ci[name][1][0])}]"
             if len(final) < 4:
                 small.append(name)
             final_cells = [
@@ -361,15 +375,20 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
         )
         if not group:
             continue
-        # The mean and its band over the steps that all of the algorithm's trials have reached.
-        steps, curves, _ = report.common_curve(group)
-        if len(group) > 1:
-            lo, hi = report.seed_band(curves)
-            ax.fill_between(steps, lo, hi, color=colour, alpha=0.2, linewidth=0)
-        ax.plot(steps, curves.mean(axis=0), color=colour, lw=1.8,
-                label=f"{name} ({len(group)} trial{'s' if len(group) > 1 else ''}, {len(done)} finished)")
-        for t in group:
-            ax.plot(t.eval_steps, t.eval_returns, color=colour, alpha=0.3, lw=0.7)
+        # The mean and its band over the finished trials (an unfinished one would cut them short at
+        # its step); while none has finished, each trial drawn plainly instead.
+        trials_text = f"{len(group)} trial{'s' if len(group) > 1 else ''}"
+        if done:
+            steps, curves, _ = report.common_curve(done)
+            if len(done) > 1:
+                lo, hi = report.seed_band(curves)
+                ax.fill_between(steps, lo, hi, color=colour, alpha=0.2, linewidth=0)
+            ax.plot(steps, curves.mean(axis=0), color=colour, lw=1.8,
+                    label=f"{name} ({trials_text}; mean of the {len(done)} finished)")
+        for i, t in enumerate(group):
+            plain = not done
+            ax.plot(t.eval_steps, t.eval_returns, color=colour, alpha=0.8 if plain else 0.3, lw=1.0 if plain else 0.7,
+                    label=f"{name} ({trials_text}, none finished; each)" if plain and i == 0 else None)
     labelled = False
     for runs in lost.values():
         for r in runs:
@@ -384,8 +403,8 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
     ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k" if x else "0"))
     ax.set_xlabel("environment steps")
     ax.set_ylabel("evaluation return (mean of 10 episodes)")
-    ax.set_title(f"{env}: mean over the trials, 95% bootstrap band over seeds, up to the step all reached; "
-                 "thin: each trial", fontsize=8)
+    ax.set_title(f"{env}: mean of each algorithm's finished trials, 95% bootstrap band over seeds (with 4 or fewer,\n"
+                 "their range); thin: each trial; an algorithm with none finished: each trial, plain", fontsize=8)
     png = out / f"{env}_curves.png"
     report.save_figure(fig, ax, png)
     lines += [
@@ -405,6 +424,13 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
         f"![{env} learning curves]({out.name}/{png.name})",
         "",
     ]
+    unevaluated_at = {u.name: u.last_step for u in waiting_eval}
+
+    def restart_text(name: str, r: LostRun) -> str:
+        if name in unevaluated_at:
+            return f"restarted, no evaluation yet (at step {unevaluated_at[name]:,})"
+        return compare_restart(current.get(name), r)
+
     if lost:
         lines += ["Lost runs (their checkpoints went with a machine; dotted in the figure; each trial counts once, "
                   "as a trial that started, and restarts from step 0):", ""]
@@ -414,7 +440,7 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
                 lines.append(f"- {algorithm(t)} seed {t.seed}, lost run {r.number} (logged to {t.last_step:,} steps; "
                              f"last evaluation {fmt(float(t.eval_returns[-1]))}, best {fmt(float(t.eval_returns.max()))})"
                              f"{': ' + r.note if r.note else ''}. Against the restart: "
-                             f"{compare_restart(current.get(name), r)}.")
+                             f"{restart_text(name, r)}.")
         lines.append("")
     half = final_step // 2
     lines += [
@@ -475,7 +501,8 @@ def aggregate_section(finals: dict[str, dict[str, dict[int, float]]], out: Path,
     point, ci = interval(rly, scores, aggregates, reps)
     random_text = ", ".join(f"{env} {fmt(lo[env])}" + ("" if env in random_scores else " (no warm-up episodes: 0)")
                             for env in tasks)
-    few = [a for a in algos if runs[a] < 3]
+    # Too few draws for the bootstrap to leave the runs' range: 2 runs a task, or one task of 4 or fewer.
+    few = [a for a in algos if runs[a] < 3 or (len(tasks) == 1 and runs[a] <= 4)]
     lines += [
         "Final returns at the last step, normalised per task: 0 is a random policy (the mean return of the "
         f"episodes the trials' warm-ups played with uniform random actions: {random_text}), 1 the paper's GAC "
@@ -485,9 +512,11 @@ def aggregate_section(finals: dict[str, dict[str, dict[int, float]]], out: Path,
         + (f"; left out: {'; '.join(left_out_tasks)}" if left_out_tasks else "")
         + ". Runs per task: " + ", ".join(f"{a} {runs[a]}" for a in algos)
         + (f"; finished trials waiting for as many on the other tasks: {', '.join(waiting)}" if waiting else "")
-        + f". 95% stratified-bootstrap intervals over runs ({reps:,} resamples, rliable)."
-        + (f" With fewer than 3 runs a task ({', '.join(few)}) the intervals are little more than the runs' "
-           "own range: provisional." if few else ""),
+        + f". 95% stratified-bootstrap intervals over runs ({reps:,} resamples, rliable). IQM: the mean of the "
+        "middle half of all runs' scores, tasks pooled; median: rliable's, the median over tasks of each task's "
+        "mean score."
+        + (f" With fewer than 3 runs a task, or 4 or fewer on a single task ({', '.join(few)}), the intervals "
+           "are little more than the runs' own range: provisional." if few else ""),
         "",
         "| algorithm | IQM | mean | median | optimality gap |",
         "|---|---|---|---|---|",
@@ -632,8 +661,10 @@ def build(logs: Path, final_step: int, reps: int = BOOTSTRAP_REPS) -> list[str]:
         lines += section
         runs = [(t, "current") for t in trials] + [(r.trial, f"lost-{r.number}") for rs in lost.values() for r in rs]
         rows += [[env_dir.name, algorithm(t), t.seed, run, t.eval_steps[-1], t.eval_returns[-1],
-                  final_return(t, final_step), t.eval_returns.max(), t.learning_steps_per_s, t.wall_clock_s]
+                  final_return(t, final_step), best_return(t, final_step), t.learning_steps_per_s, t.wall_clock_s]
                  for t, run in runs]
+        # Started, not yet evaluated: a row all the same (every trial that started is listed).
+        rows += [[env_dir.name, u.algorithm, u.seed, "current", "", "", "", "", "", ""] for u in waiting_eval]
     if finals:
         lines += aggregate_section(finals, logs, rly, metrics, reps, random_scores)
     lines += left_section(trials_by_env, final_step, lost_by_env, unevaluated_by_env)

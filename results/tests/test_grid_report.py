@@ -100,6 +100,8 @@ def test_task_table_has_the_papers_statistics(grid: Path, tmp_path: Path) -> Non
     row = table_row(text, "Hopper-v5", "TD3")
     assert row[1] == "3 (0, 1, 2)" and row[2] == "3 (0, 1, 2)"
     assert row[3] == "1000 +- 100"  # mean +- sd (ddof 1) of 900, 1000, 1100
+    # Three seeds: a percentile bootstrap would return their range, so the range is printed as such.
+    assert row[4] == "1000 [900, 1100] (3 seeds: their range)"
     assert row[5].startswith("1000 +- 100 (20,000)")  # the seed-mean curve peaks at the last step
     assert row[6] == "1000 +- 100"  # each seed peaks at its final evaluation
     assert row[7] == "TD3 2521 +- 1429"
@@ -132,7 +134,7 @@ def test_aggregates_from_rliable(grid: Path, tmp_path: Path) -> None:
     # GAC finished 2 seeds on Walker2d, so 2 runs a task: its seed 2 on Hopper waits, named.
     assert "Runs per task: GAC 2, TD3 3, SAC 3; finished trials waiting for as many on the other tasks: " \
            "GAC seed 2 on Hopper-v5." in across
-    assert "With fewer than 3 runs a task (GAC)" in across
+    assert "With fewer than 3 runs a task, or 4 or fewer on a single task (GAC)" in across
     lines = {line.split("|")[1].strip(): line for line in across.splitlines() if line.startswith("| ")}
     # GAC is 2000 + seed on Hopper and 4000 + seed on Walker2d: (x - 34) / 3200 and (x - 357) / 4000.
     gac = np.array([[(2000 + s - 34) / 3200, (4000 + s - 357) / 4000] for s in (0, 1)])
@@ -238,6 +240,53 @@ def test_a_lost_run_is_reported_and_compared_with_its_restart(tmp_path: Path) ->
     with (logs / "summary.csv").open() as f:
         runs = {(r["algorithm"], r["seed"], r["run"]) for r in csv.DictReader(f)}
     assert runs == {("GAC", "0", "current"), ("GAC", "0", "lost-1"), ("TD3", "0", "current"), ("TD3", "0", "lost-2")}
+
+
+def test_a_restart_without_an_evaluation_yet_is_listed_once(tmp_path: Path) -> None:
+    logs = tmp_path / "grid1m"
+    write_trial(logs, "Hopper-v5", "sac-fast-s0", [0.0, 0.0, 0.0, 3000.0])
+    write_trial(logs, "Hopper-v5", "sac-fast-s1/lost-1", [100.0, 250.0])
+    (logs / "Hopper-v5" / "sac-fast-s1" / "progress.csv").write_text(
+        "step,wall_clock_s,episode_return,eval_return\n1000,1.0,5.0,\n")
+    text = run(tmp_path, logs)
+    row = table_row(text, "Hopper-v5", "SAC")
+    assert row[1] == "2 (0, 1)" and row[-1] == "seed 1: no evaluation yet (at step 1,000)"
+    assert "- SAC seed 1, lost run 1 (logged to 10,000 steps; last evaluation 250, best 250). Against the restart: " \
+           "restarted, no evaluation yet (at step 1,000)." in text
+    # Every trial that started has its row in summary.csv, the one without an evaluation too.
+    with (logs / "summary.csv").open() as f:
+        runs = sorted((r["seed"], r["run"], r["last_eval_step"]) for r in csv.DictReader(f))
+    assert runs == [("0", "current", "20000"), ("1", "current", ""), ("1", "lost-1", "10000")]
+
+
+def test_a_bf16_trial_is_a_row_of_its_own(tmp_path: Path) -> None:
+    logs = tmp_path / "grid1m"
+    write_trial(logs, "Hopper-v5", "gac-fast-s0", [0.0, 0.0, 0.0, 2000.0])
+    write_trial(logs, "Hopper-v5", "gac-fast-bf16-s0", [0.0, 0.0, 0.0, 100.0])
+    with (logs / "Hopper-v5" / "gac-fast-bf16-s0" / "config.toml").open("a") as f:
+        f.write('precision = "bf16"\n')
+    text = run(tmp_path, logs)
+    assert table_row(text, "Hopper-v5", "GAC")[1:4] == ["1 (0)", "1 (0)", "2000 (one seed)"]
+    assert table_row(text, "Hopper-v5", "GAC bf16")[1:4] == ["1 (0)", "1 (0)", "100 (one seed)"]
+
+
+def test_iqm_median_and_a_clipped_gap_on_skewed_seeds(tmp_path: Path) -> None:
+    # Five seeds a side on one task whose random score is 34 and paper GAC 3234: GAC scores 0,
+    # 0.5, 0.5, 0.5 and 3 (one run far above the paper), TD3 0.25 each. IQM trims a run from each
+    # end (0.5), the mean does not (0.9); rliable's median is across tasks of the tasks' means (one
+    # task: the mean); the gap clips the run above 1: (1 + 3 x 0.5 + 0) / 5.
+    logs = tmp_path / "grid1m"
+    for seed, score in enumerate([0.0, 0.5, 0.5, 0.5, 3.0]):
+        write_trial(logs, "Hopper-v5", f"gac-fast-s{seed}", [0.0, 0.0, 0.0, 34 + 3200 * score], random_return=34.0)
+        write_trial(logs, "Hopper-v5", f"td3-fast-s{seed}", [0.0, 0.0, 0.0, 34 + 3200 * 0.25], random_return=34.0)
+    text = run(tmp_path, logs)
+    across = text.split("### Across tasks", 1)[1]
+    gac = next(line for line in across.splitlines() if line.startswith("| GAC |"))
+    iqm, mean, median, gap = (float(c.split()[0]) for c in gac.strip("|").split("|")[1:5])
+    assert (iqm, mean, median, gap) == (0.5, 0.9, 0.9, 0.5)
+    # Five seeds: a bootstrap interval, not their range.
+    cell = table_row(text, "Hopper-v5", "GAC")[4]
+    assert cell.startswith("1634 [") and "their range" not in cell and cell != "1634 [34, 9634]"
 
 
 def test_a_lost_run_not_yet_restarted_is_a_trial_that_started(tmp_path: Path) -> None:
