@@ -7,7 +7,8 @@
 #
 #     bash results/start_grid_workers.sh <root> <log dir>    # e.g. /work/grid/runs /work/logs
 #
-# Stop them with SIGINT to the trials (each saves at its episode's end):
+# Stop them with SIGINT to the trials (each saves at its episode's end, and its worker ends
+# there rather than going on to its next list):
 #     pkill -INT -f '<root>/bin/hopper-'
 set -euo pipefail
 # Paths as the caller meant them, before the cd to the checkout.
@@ -27,11 +28,13 @@ mkdir -p "$logs"
 worker() {
   local log=$1
   shift
-  local cmd="" algos quoted
+  local cmd="true" algos quoted
   printf -v quoted %q "$root"
+  # `&&`: a list runs only once the one before it returned 0 (all its trials done); an
+  # interrupted trial (grid.py's 130, as from the pkill below) or a failure ends the worker.
   for algos in "$@"; do
-    cmd+="nice -n 19 python3 results/grid.py --via binary --binary target/release/examples/hopper --root $quoted"
-    cmd+=" --envs Hopper-v5,Walker2d-v5,HalfCheetah-v5 --seeds 0,1,2 --steps 1000000 --algos $algos; "
+    cmd+=" && nice -n 19 python3 results/grid.py --via binary --binary target/release/examples/hopper --root $quoted"
+    cmd+=" --envs Hopper-v5,Walker2d-v5,HalfCheetah-v5 --seeds 0,1,2 --steps 1000000 --algos $algos"
   done
   nohup bash -c "$cmd" >>"$log" 2>&1 &
 }
