@@ -31,16 +31,18 @@ def _box(low, high):
     return gymnasium.spaces.Box(np.array(low, np.float32), np.array(high, np.float32))
 
 
-def _sb3_env(obs_low, obs_high, act_low, act_high, env_id):
+def _sb3_env(observation_space, action_space, env_id):
     """What a gac model's ``get_env()`` gives Stable-Baselines3's callbacks: a one-env
-    ``DummyVecEnv`` with the training env's spaces. The training env itself lives in Rust, so
-    this one only stands in for it: reading its spaces works, stepping it raises."""
+    ``DummyVecEnv`` with the model's own ``observation_space`` and ``action_space``. The training
+    env itself lives in Rust, so this one only stands in for it: reading its spaces works,
+    stepping it raises."""
     import gymnasium
     from stable_baselines3.common.vec_env import DummyVecEnv
 
+    spaces = (observation_space, action_space)
+
     class TrainingEnvStandIn(gymnasium.Env):
-        observation_space = _box(obs_low, obs_high)
-        action_space = _box(act_low, act_high)
+        observation_space, action_space = spaces
 
         def _refuse(self, *args, **kwargs):
             raise RuntimeError(

@@ -666,12 +666,14 @@ fn fresh_seed() -> u64 {
 }
 
 /// `get_env()`'s stand-in (`gac._sb3_env`), or None without stable_baselines3.
-fn sb3_env(py: Python<'_>, obs: &BoxSpace, act: &BoxSpace, id: &str) -> PyResult<Py<PyAny>> {
+/// `get_env()`'s stand-in (`gac._sb3_env`) with the model's own space objects, or None without
+/// stable_baselines3.
+fn sb3_env(py: Python<'_>, spaces: &(Py<PyAny>, Py<PyAny>), id: &str) -> PyResult<Py<PyAny>> {
     if py.import("stable_baselines3.common.vec_env").is_err() {
         return Ok(py.None());
     }
     let make = py.import("gac")?.getattr("_sb3_env")?;
-    Ok(make.call1((obs.low.clone(), obs.high.clone(), act.low.clone(), act.high.clone(), id))?.unbind())
+    Ok(make.call1((spaces.0.clone_ref(py), spaces.1.clone_ref(py), id))?.unbind())
 }
 
 /// An SB3 Logger that writes nowhere, or None without stable_baselines3.
@@ -1124,8 +1126,7 @@ macro_rules! agent_class {
             /// Rust; stepping the stand-in raises, saying so); None without stable_baselines3.
             fn get_env(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
                 let env = self.sb3_env.get_or_try_init(py, || {
-                    let (obs, act) = py.detach(|| lock(&self.inner).spaces());
-                    sb3_env(py, &obs, &act, &py.detach(|| lock(&self.inner).env_id()))
+                    sb3_env(py, self.box_spaces(py)?, &py.detach(|| lock(&self.inner).env_id()))
                 })?;
                 Ok(env.clone_ref(py))
             }

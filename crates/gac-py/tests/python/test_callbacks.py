@@ -152,6 +152,8 @@ def test_stable_baselines3s_own_callbacks_run(tmp_path):
     assert model.get_env() is stand_in and model.logger is model.logger  # one each, as SB3's
     assert stand_in.num_envs == 1 and stand_in.observation_space.shape == (3,)
     assert np.allclose(stand_in.action_space.high, 2.0)
+    assert stand_in.envs[0].observation_space is model.observation_space  # the model's own objects
+    assert stand_in.envs[0].action_space is model.action_space
     with pytest.raises(RuntimeError, match="lives in Rust"):
         stand_in.reset()
 
