@@ -19,7 +19,8 @@ pub(crate) fn mul_add<T: num_traits::Float>(a: T, b: T, c: T) -> T {
 }
 
 /// e^x for f32, Cephes-style: x = n ln2 + r with |r| <= ln2 / 2, a degree-6 polynomial for
-/// e^r, and 2^n put into the exponent bits. Clamped to [-87, 88] (no denormals, no inf).
+/// e^r, and 2^n put into the exponent bits. Clamped to [-87, 88] (no denormals, no inf); NaN
+/// stays NaN ([`clamp_keeping_nan`]).
 ///
 /// n is rounded with the 1.5 * 2^23 trick and moved to the exponent with integer arithmetic,
 /// so there is no float-to-int conversion (Rust's saturating `as` does not vectorise well).
@@ -27,8 +28,7 @@ pub(crate) fn mul_add<T: num_traits::Float>(a: T, b: T, c: T) -> T {
 pub fn exp_f32(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const MAGIC: f32 = 12_582_912.0;
-    #[allow(clippy::manual_clamp)] // max/min, unlike clamp, maps NaN to a bound and vectorises
-    let x = x.max(-87.0).min(88.0);
+    let x = clamp_keeping_nan(x, -87.0, 88.0);
     let t = x * LOG2E + MAGIC;
     let n = t - MAGIC;
     let r = mul_add(n, 2.121_944_4e-4, mul_add(n, -0.693_359_4, x));
@@ -45,6 +45,20 @@ pub fn exp_f32(x: f32) -> f32 {
     p * scale
 }
 
+/// `x` held to `[lo, hi]`, NaN kept NaN: `x.max(lo).min(hi)` (IEEE maxNum) would turn a NaN
+/// into `lo`, so that a network whose weights had gone NaN still put out finite actions
+/// (tanh(NaN) = -1) and its divergence went unseen. Two compare-selects, which vectorise as
+/// max/min do (the same `maxps`/`minps`, without maxNum's NaN fix-up).
+#[inline(always)]
+fn clamp_keeping_nan(x: f32, lo: f32, hi: f32) -> f32 {
+    let x = if x < lo { lo } else { x };
+    if x > hi {
+        hi
+    } else {
+        x
+    }
+}
+
 /// 1 / (1 + e^-x).
 #[inline(always)]
 pub fn sigmoid_f32(x: f32) -> f32 {
@@ -52,11 +66,10 @@ pub fn sigmoid_f32(x: f32) -> f32 {
 }
 
 /// tanh as a rational function of x (odd degree-13 numerator, degree-6 denominator, as in
-/// Eigen), clamped where tanh is 1 in f32.
+/// Eigen), clamped where tanh is 1 in f32; NaN stays NaN.
 #[inline(always)]
 pub fn tanh_f32(x: f32) -> f32 {
-    #[allow(clippy::manual_clamp)]
-    let x = x.max(-7.905_311).min(7.905_311);
+    let x = clamp_keeping_nan(x, -7.905_311, 7.905_311);
     let x2 = x * x;
     let mut p = -2.760_768_5e-16f32;
     p = mul_add(p, x2, 2.000_187_9e-13);
@@ -129,6 +142,23 @@ mod tests {
         }
         assert_eq!(tanh_f32(50.0), 1.0f32.min(tanh_f32(50.0)));
         assert!((tanh_f32(-50.0) + 1.0).abs() < 1e-6 && tanh_f32(f32::MAX) <= 1.0);
+    }
+
+    #[test]
+    fn nan_stays_nan_and_every_other_value_is_clamped_as_before() {
+        for f in [exp_f32 as fn(f32) -> f32, sigmoid_f32, tanh_f32] {
+            assert!(f(f32::NAN).is_nan() && f(-f32::NAN).is_nan());
+        }
+        // The earlier clamp, maxNum then minNum: it gives the same bits everywhere but at NaN,
+        // so trials that never saw a NaN keep their numbers.
+        #[allow(clippy::manual_clamp)]
+        let before = |x: f32, lo: f32, hi: f32| x.max(lo).min(hi);
+        let specials = [f32::INFINITY, f32::NEG_INFINITY, f32::MAX, f32::MIN, 0.0, -0.0, 87.9, -86.9, 7.9, -7.9];
+        for x in grid().map(|x| x * 50.0).chain(specials) {
+            for (lo, hi) in [(-87.0, 88.0), (-7.905_311, 7.905_311)] {
+                assert_eq!(clamp_keeping_nan(x, lo, hi).to_bits(), before(x, lo, hi).to_bits(), "{x}");
+            }
+        }
     }
 
     #[test]
