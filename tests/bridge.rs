@@ -346,7 +346,7 @@ fn runner_resume_is_bit_identical_through_the_bridge() {
     let split = root.join("split").join(runner::CHECKPOINT);
     let mid_episode = gac_nn::io::TensorFile::open(&split).unwrap().meta("trainer.episode_length").unwrap() != "0";
     assert!(mid_episode, "the split should fall inside an episode, to exercise the replay");
-    let again = runner::run(&args("split", 600)).unwrap_err();
+    let again = runner::run(&args("split", 600)).unwrap_err().to_string();
     assert!(again.contains("--resume"), "{again}");
     let resume = Args { resume: true, steps: Some(600), out: Some(root.join("split")), ..Args::default() };
     assert_eq!(runner::run(&resume), Ok(Outcome::Finished { step: 600 }));

@@ -36,7 +36,7 @@ fn precision_flag_is_stored_and_kept_on_resume() {
         out: Some(out.clone()),
         ..Args::default()
     };
-    let err = runner::run(&resume(Some(Precision::F32))).unwrap_err();
+    let err = runner::run(&resume(Some(Precision::F32))).unwrap_err().to_string();
     assert!(err.contains("--precision f32") && err.contains("bf16"), "{err}");
     gac::nn::kernel::set_precision(Precision::F32);
     assert_eq!(runner::run(&resume(None)), Ok(Outcome::Finished { step: 400 }));

@@ -47,4 +47,13 @@ pub trait Agent: Send {
     /// Every tensor and counter needed to continue bit-identically, under `prefix`.
     fn write_checkpoint(&self, prefix: &str, w: &mut TensorWriter);
     fn read_checkpoint(&mut self, prefix: &str, f: &TensorFile) -> Result<(), NnError>;
+
+    /// The first of the checkpoint's tensors (parameters, target networks, optimiser moments)
+    /// holding a NaN or an infinity, by name: the agent has diverged. It costs a copy of the
+    /// agent's checkpoint; the trainer asks at each evaluation.
+    fn non_finite_tensor(&self) -> Option<String> {
+        let mut w = TensorWriter::new();
+        self.write_checkpoint("agent", &mut w);
+        w.first_non_finite().map(str::to_string)
+    }
 }

@@ -81,6 +81,12 @@ pub enum TrainError {
         step: u64,
     },
     Replay(ReplayError),
+    /// A tensor of the agent (`tensor`, its checkpoint name) held a NaN or an infinity at the
+    /// evaluation after `step` training steps: the agent diverged.
+    Diverged {
+        tensor: String,
+        step: u64,
+    },
     /// The agent and the envs disagree (dimensions, unbounded action space, ...).
     Setup(String),
 }
@@ -94,6 +100,18 @@ impl TrainError {
         }
     }
 
+    /// The training step at which the agent was found diverged, when that is why the loop
+    /// stopped: its own action came out non-finite (not the env's doing; the step counts training
+    /// steps, also when an evaluation episode drew the action), or a tensor of it at an
+    /// evaluation ([`TrainError::Diverged`]).
+    pub fn diverged_at(&self) -> Option<u64> {
+        match self {
+            TrainError::Env { step, source: EnvError::NonFinite { what: "action", .. }, .. } => Some(*step),
+            TrainError::Diverged { step, .. } => Some(*step),
+            _ => None,
+        }
+    }
+
     /// Whether the cause is a value the env returned or was given that breaks its contract (a
     /// NaN, a wrong shape, a malformed result) or a setup that cannot work, rather than a
     /// failure inside the env (an exception) or the loop: Python raises the first as
@@ -101,12 +119,13 @@ impl TrainError {
     pub fn is_bad_value(&self) -> bool {
         match self {
             // A non-finite action is the agent's (it diverged), not the env's.
-            TrainError::Env { source: EnvError::NonFinite { what, .. }, .. } => *what != "action",
+            _ if self.diverged_at().is_some() => false,
+            TrainError::Env { source: EnvError::NonFinite { .. }, .. } => true,
             TrainError::Env { source, .. } => {
                 matches!(source, EnvError::Malformed(_) | EnvError::ActionShape { .. } | EnvError::InvalidConfig(_))
             }
             TrainError::Setup(_) => true,
-            TrainError::EndlessEpisode { .. } | TrainError::Replay(_) => false,
+            TrainError::EndlessEpisode { .. } | TrainError::Replay(_) | TrainError::Diverged { .. } => false,
         }
     }
 }
@@ -131,6 +150,11 @@ impl fmt::Display for TrainError {
             ),
             TrainError::Replay(e) => write!(f, "replay buffer: {e}"),
             TrainError::Setup(msg) => write!(f, "trainer setup: {msg}"),
+            TrainError::Diverged { tensor, step } => write!(
+                f,
+                "the agent's tensor `{tensor}` holds a NaN or an infinity at the evaluation after {step} training \
+                 steps"
+            ),
         }
     }
 }
@@ -140,7 +164,7 @@ impl std::error::Error for TrainError {
         match self {
             TrainError::Env { source, .. } => Some(source),
             TrainError::Replay(e) => Some(e),
-            TrainError::EndlessEpisode { .. } | TrainError::Setup(_) => None,
+            TrainError::EndlessEpisode { .. } | TrainError::Setup(_) | TrainError::Diverged { .. } => None,
         }
     }
 }
@@ -373,6 +397,11 @@ impl<A: Agent> Trainer<A> {
         }
 
         if self.cfg.eval_every > 0 && self.step.is_multiple_of(self.cfg.eval_every) {
+            // A critic gone NaN can leave the actor finite (GAC's keeps no candidate and stops
+            // learning), so the actions alone would not say it; the evaluations are where to look.
+            if let Some(tensor) = self.agent.non_finite_tensor() {
+                return Err(TrainError::Diverged { tensor, step: self.step });
+            }
             let result = self.evaluate(self.cfg.eval_episodes)?;
             stop |= on_event(&Event::Eval { step: self.step, result: &result }).is_break();
         }

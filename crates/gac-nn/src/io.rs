@@ -170,6 +170,18 @@ impl TensorWriter {
         self
     }
 
+    /// The name of the first tensor (by name) holding a NaN or an infinity, if any.
+    pub fn first_non_finite(&self) -> Option<&str> {
+        self.tensors.iter().find_map(|(name, (dtype, _, bytes))| {
+            let finite = match dtype {
+                Dtype::F32 => bytes.chunks_exact(4).all(|b| f32::from_le_bytes(b.try_into().unwrap()).is_finite()),
+                Dtype::F64 => bytes.chunks_exact(8).all(|b| f64::from_le_bytes(b.try_into().unwrap()).is_finite()),
+                _ => true,
+            };
+            (!finite).then_some(name.as_str())
+        })
+    }
+
     /// The file's bytes, with its checksum ([`CHECKSUM_KEY`]) in the metadata.
     pub fn to_bytes(&self) -> Result<Vec<u8>, NnError> {
         let views = self

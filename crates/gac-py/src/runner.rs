@@ -24,6 +24,13 @@
 //!   gac version, the step it started from, and the CPU with the instruction set the kernels
 //!   dispatched to (results are bit-identical only on the same one; a resume on another warns).
 //!
+//! - `DIVERGED`, only when the agent diverged: its action came out non-finite, or at an
+//!   evaluation one of its tensors (`step`, the training step it was found at, and `message`,
+//!   which says which); the checkpoint is the last sound evaluation's, and
+//!   a resume on the same binary and CPU diverges again at the same step. The command line exits
+//!   with status 3 ([`DIVERGED_STATUS`]), so that a grid can tell the agent's failure from the
+//!   program's. A later start in the folder removes a stale one.
+//!
 //! Ctrl-C once: stop at the end of the current episode, save, exit with status 130. Twice: stop
 //! after the current step (a mid-episode checkpoint, which resume replays exactly). Three times:
 //! exit at once without saving. (The Python front end keeps the same three levels.)
@@ -169,6 +176,12 @@ pub const LOG_STATE: &str = "progress.state";
 /// Exit status after Ctrl-C (128 + SIGINT), checkpoint saved.
 pub const INTERRUPTED: u8 = 130;
 
+/// Written under `--out` when the agent diverged (see the module docs).
+pub const DIVERGED: &str = "DIVERGED";
+
+/// Exit status when the agent diverged ([`DIVERGED`] written); any other failure exits with 1.
+pub const DIVERGED_STATUS: u8 = 3;
+
 /// Parses the command line and runs; for `fn main`.
 #[cfg(feature = "cli")]
 pub fn main() -> ExitCode {
@@ -176,9 +189,9 @@ pub fn main() -> ExitCode {
     match run(&args) {
         Ok(Outcome::Finished { .. }) => ExitCode::SUCCESS,
         Ok(Outcome::Interrupted { .. }) => ExitCode::from(INTERRUPTED),
-        Err(msg) => {
-            eprintln!("error: {msg}");
-            ExitCode::FAILURE
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(e.exit_status())
         }
     }
 }
@@ -230,12 +243,27 @@ pub enum RunError {
     BadEnv(String),
     /// Making envs, training, or writing files failed.
     Failed(String),
+    /// The agent diverged (a non-finite action or tensor) at training step `step`; [`DIVERGED`]
+    /// is written.
+    Diverged { step: u64, message: String },
+}
+
+impl RunError {
+    /// The command line's exit status: [`DIVERGED_STATUS`] when the agent diverged, else 1.
+    pub fn exit_status(&self) -> u8 {
+        match self {
+            RunError::Diverged { .. } => DIVERGED_STATUS,
+            _ => 1,
+        }
+    }
 }
 
 impl fmt::Display for RunError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            RunError::Usage(m) | RunError::BadEnv(m) | RunError::Failed(m) => f.write_str(m),
+            RunError::Usage(m) | RunError::BadEnv(m) | RunError::Failed(m) | RunError::Diverged { message: m, .. } => {
+                f.write_str(m)
+            }
         }
     }
 }
@@ -414,8 +442,8 @@ pub fn parse_env_kwargs(json: &str) -> Result<toml::Table, String> {
 
 /// Runs the whole program from the command line; `Err` is a message for the user.
 #[cfg(feature = "cli")]
-pub fn run(args: &Args) -> Result<Outcome, String> {
-    run_with(args, &mut Cli { video: args.video > 0 }).map_err(|e| e.to_string())
+pub fn run(args: &Args) -> Result<Outcome, RunError> {
+    run_with(args, &mut Cli { video: args.video > 0 })
 }
 
 /// The command line's front end: embedded Python, Ctrl-C through the `ctrlc` crate.
@@ -453,6 +481,14 @@ impl Frontend for Cli {
     fn progress_target(&mut self) -> ProgressDrawTarget {
         ProgressDrawTarget::stderr_with_hz(4)
     }
+}
+
+/// Writes [`DIVERGED`]: TOML with the step and the message, for people and for grid scripts.
+fn write_diverged(path: &Path, step: u64, message: &str) -> Result<(), String> {
+    let mut table = toml::Table::new();
+    table.insert("step".into(), toml::Value::Integer(step as i64));
+    table.insert("message".into(), toml::Value::String(message.into()));
+    std::fs::write(path, table.to_string()).map_err(|e| format!("writing {}: {e}", path.display()))
 }
 
 /// Appends this session to `runtime.toml` (written atomically): the trainer has applied the
@@ -543,6 +579,13 @@ pub fn run_with(args: &Args, frontend: &mut dyn Frontend) -> Result<Outcome, Run
         crate::bridge::check_video_support().map_err(RunError::Usage)?;
     }
     std::fs::create_dir_all(&plan.out).map_err(|e| format!("creating {}: {e}", plan.out.display()))?;
+    // A divergence record is about the attempt that wrote it; this one may end otherwise.
+    match std::fs::remove_file(plan.out.join(DIVERGED)) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            return Err(format!("removing {}: {e}", plan.out.join(DIVERGED).display()).into())
+        }
+        _ => {}
+    }
     frontend.on_start(&plan.out, &plan.env_id, &plan.config);
     if plan.resume.is_none() {
         let path = plan.out.join("config.toml");
@@ -738,6 +781,11 @@ fn train<A: Agent>(
             frontend.progress_finished();
             // An env's error names the step it happened at.
             let message = format!("training stopped: {e} (the last checkpoint, if any, is in {})", ckpt_path.display());
+            if let Some(step) = e.diverged_at() {
+                let message = format!("the agent diverged: {message}");
+                write_diverged(&plan.out.join(DIVERGED), step, &message)?;
+                return Err(RunError::Diverged { step, message });
+            }
             return Err(if e.is_bad_value() { RunError::BadEnv(message) } else { RunError::Failed(message) });
         }
         if let Some(e) = error.take() {

@@ -110,8 +110,9 @@ class _Agent:
 
         Errors name the env, the step and the cause: ValueError when the env returns something
         that breaks its contract (NaN or inf, a wrong shape or dtype, a malformed result),
-        RuntimeError when the env raises (its exception's type and message included); the model
-        stays usable and the next call starts a new episode. A Rust panic (a gac bug) is a
+        RuntimeError when the env raises (its exception's type and message included), and when
+        the agent diverges (its action is NaN or inf, or at an evaluation one of its tensors);
+        the model stays usable and the next call starts a new episode. A Rust panic (a gac bug) is a
         RuntimeError, after which the model refuses work until a saved one is loaded.
         """
     def predict(
@@ -268,4 +269,10 @@ def run(
     exception from it stops the run, which is saved, and is raised. Ctrl-C: once, stop at the end
     of the episode; twice, after this step; the checkpoint is saved and KeyboardInterrupt raised,
     or with on_interrupt="return" the report has outcome "interrupted".
+
+    An agent that diverges (its action comes out NaN or inf, or at an evaluation one of its
+    weights or optimiser moments) stops the run with a RuntimeError that says so, and
+    <out>/DIVERGED records the step (TOML: step, message), as the example does before it exits
+    with status 3; the checkpoint is the last sound evaluation's. A later run in the same out
+    removes a stale DIVERGED.
     """

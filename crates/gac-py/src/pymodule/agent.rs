@@ -471,7 +471,10 @@ where
 /// returned that break its contract, KeyboardInterrupt for a Ctrl-C that reached the env,
 /// RuntimeError for the rest (an exception inside the env, an episode that never ends).
 fn train_error(call: &str, e: &TrainError) -> PyErr {
-    let message = format!("{call}: {e}");
+    let message = match e.diverged_at() {
+        Some(_) => format!("{call}: the agent diverged: {e}"),
+        None => format!("{call}: {e}"),
+    };
     if e.is_bad_value() {
         PyValueError::new_err(message)
     } else if matches!(e.env_error(), Some(EnvError::Backend(m)) if m.starts_with("KeyboardInterrupt: ")) {

@@ -228,7 +228,9 @@ pub(crate) fn run<'py>(
         Err(RunError::Failed(msg)) if presses >= 2 && msg.contains("KeyboardInterrupt") => {
             return Err(PyKeyboardInterrupt::new_err(msg))
         }
-        Err(RunError::Failed(msg)) => return Err(PyRuntimeError::new_err(msg)),
+        Err(RunError::Failed(msg) | RunError::Diverged { message: msg, .. }) => {
+            return Err(PyRuntimeError::new_err(msg))
+        }
     };
     let report = PyDict::new(py);
     report.set_item("outcome", outcome)?;

@@ -274,3 +274,23 @@ def test_gac_run_resumes_a_checkpoint_from_before_checksums_with_its_notice_on_s
     assert gac.run(resume=True, steps=300, out=out)["step"] == 300
     # Through sys.stderr (where a notebook shows it), not the process's file descriptor 2.
     assert "checkpoint.safetensors has no checksum (written before gac had them); loaded unchecked" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("algo", ALGOS, ids=lambda a: a.__name__)
+def test_a_diverging_agent_is_a_runtime_error_that_says_so(algo, tmp_path):
+    # A critic learning rate of 1e30: Adam's first steps overflow the critic. Its NaN gradient
+    # reaches TD3's and SAC's actors, whose actions come out NaN (they used to come out -1: the
+    # output tanh clamped NaN to a bound, so the divergence went unseen); GAC's actor keeps no
+    # candidate and stays finite, and its NaN critic is found at the next evaluation.
+    model = algo("Pendulum-v1", seed=0, critic_lr=1e30, **{**SMALL, "eval_every": 200, "eval_episodes": 1})
+    with pytest.raises(RuntimeError, match=r"learn: the agent diverged: .*(non-finite action|tensor `.*` holds a NaN)"):
+        model.learn(600)
+    if algo is gac.TD3:
+        # gac.run's record of it: the step, for a grid script to read.
+        with pytest.raises(RuntimeError, match=r"the agent diverged"):
+            gac.run(env="Pendulum-v1", algo="td3", steps=600, warmup=100, eval_every=0, threads=1, out=tmp_path,
+                    config={"critic_lr": 1e30}, progress_bar=False)
+        import tomllib
+
+        record = tomllib.loads((tmp_path / "DIVERGED").read_text())
+        assert 100 < record["step"] <= 600 and "diverged" in record["message"]
