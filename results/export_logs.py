@@ -17,7 +17,7 @@ import shutil
 import sys
 from pathlib import Path
 
-KEEP = ("progress.csv", "config.toml", "runtime.toml", "BUILD", "DONE", "curve.png")
+KEEP = ("progress.csv", "config.toml", "runtime.toml", "BUILD", "DONE", "DIVERGED", "curve.png")
 
 
 def last_step(csv_path: Path) -> int:

@@ -6,7 +6,9 @@ example's binary with `--via binary`), writing its CSV, curve and checkpoints un
     <root>/<env>/<algo>-<preset>-s<seed>/
 (`<algo>-<preset>-bf16-s<seed>` for --precision bf16) and a file DONE holding the step count once it has finished. Running the same grid again resumes
 it trial by trial: finished trials are skipped, interrupted ones continue bit-identically from
-their last checkpoint (written at every evaluation), new ones start. So a grid longer than one
+their last checkpoint (written at every evaluation), new ones start. A trial whose agent diverged
+(its action came out non-finite: the runner writes DIVERGED and exits with status 3) has ended
+there: it is not run again, and the grid goes on to the next. So a grid longer than one
 session is run by starting this script again in the next.
 
     # the Hopper grid of results/RESULTS.md, one trial at a time, 1 thread each, no Ray
@@ -66,12 +68,32 @@ def knows_precision(binary: str) -> bool:
     return "--precision" in help_text
 
 
+# The runner's record and exit status of a diverged agent (gac_py::runner::{DIVERGED, DIVERGED_STATUS}).
+DIVERGED = "DIVERGED"
+DIVERGED_STATUS = 3
+
+
 def finished(out: Path, steps: int) -> bool:
     done = out / "DONE"
     try:
         return int(done.read_text().strip()) >= steps
     except (OSError, ValueError):
         return False
+
+
+def diverged_at(out: Path) -> int | None:
+    """The training step at which the trial's agent diverged (its DIVERGED record), if it did."""
+    try:
+        text = (out / DIVERGED).read_text()
+    except OSError:
+        return None
+    found = re.search(r"^\s*step\s*=\s*(\d+)\s*$", text, re.MULTILINE)
+    return int(found.group(1)) if found else 0
+
+
+def ended(out: Path, steps: int) -> bool:
+    """Finished, or diverged: either way there is nothing left to run."""
+    return finished(out, steps) or diverged_at(out) is not None
 
 
 def is_running(out: Path) -> bool:
@@ -117,6 +139,8 @@ def trial_status(out: Path, steps: int, window: int = 10_000) -> dict:
         status["state"] = "running"
     elif finished(out, steps):
         status["state"] = "finished"
+    elif (at := diverged_at(out)) is not None:
+        status["state"] = f"diverged at {at:,}"
     elif progress.exists():
         status["state"] = "stopped"
     if not progress.exists():
@@ -137,7 +161,7 @@ def trial_status(out: Path, steps: int, window: int = 10_000) -> dict:
     if since is not None and step > since[0] and wall > since[1]:
         pace = (step - since[0]) / (wall - since[1])
         status["steps_per_s"] = pace
-        if status["state"] != "finished":
+        if status["state"] == "running" or status["state"] == "stopped":
             status["hours_left"] = max(steps - step, 0) / pace / 3600
     return status
 
@@ -166,6 +190,8 @@ def run_trial(t: dict) -> dict:
     steps = int(t["steps"])
     if finished(out, steps):
         return {"outcome": "already finished", "step": steps, "out": str(out)}
+    if (at := diverged_at(out)) is not None:
+        return {"outcome": "diverged earlier", "step": at, "out": str(out)}
     # One process per trial folder: several workers (shells, Ray processes) can share one grid.
     # The lock is the kernel's, so it goes with a worker that dies (and with its trial's process,
     # which holds it too).
@@ -238,6 +264,8 @@ def pinned_binary(t: dict, out: Path) -> str:
 def _run_locked(t: dict, out: Path, steps: int, lock) -> dict:
     if finished(out, steps):
         return {"outcome": "already finished", "step": steps, "out": str(out)}
+    if (at := diverged_at(out)) is not None:
+        return {"outcome": "diverged earlier", "step": at, "out": str(out)}
     resume = (out / "checkpoint.safetensors").exists()
     start = time.time()
     if t["via"] == "wheel":
@@ -247,7 +275,12 @@ def _run_locked(t: dict, out: Path, steps: int, lock) -> dict:
         if not resume:
             kwargs.update(env=t["env"], algo=t["algo"], preset=t["preset"], seed=int(t["seed"]), precision=t["precision"])
             kwargs.update({k: t[k] for k in ("eval_every", "eval_episodes") if t.get(k) is not None})
-        result = dict(gac.run(**kwargs))
+        try:
+            result = dict(gac.run(**kwargs))
+        except RuntimeError:
+            if diverged_at(out) is None:
+                raise
+            result = {"outcome": "diverged", "step": diverged_at(out), "out": str(out)}
     else:
         binary = pinned_binary(t, out)
         cmd = [binary, "--out", str(out), "--steps", str(steps), "--threads", str(t["threads"])]
@@ -265,9 +298,12 @@ def _run_locked(t: dict, out: Path, steps: int, lock) -> dict:
         # The trial's process holds the lock too (the same open file), so that a worker killed
         # while its trial runs on leaves the folder locked until the trial ends.
         rc = subprocess.call(cmd, cwd=REPO, pass_fds=(lock.fileno(),))
-        if rc not in (0, 130):
+        if rc == DIVERGED_STATUS and diverged_at(out) is not None:
+            result = {"outcome": "diverged", "step": diverged_at(out), "out": str(out)}
+        elif rc not in (0, 130):
             raise RuntimeError(f"{' '.join(cmd)} exited with status {rc}")
-        result = {"outcome": "finished" if rc == 0 else "interrupted", "out": str(out)}
+        else:
+            result = {"outcome": "finished" if rc == 0 else "interrupted", "out": str(out)}
     if result.get("outcome") == "finished":
         (out / "DONE").write_text(f"{steps}\n")
     result["seconds"] = round(time.time() - start, 1)
@@ -326,8 +362,9 @@ def main() -> int:
         except BrokenPipeError:  # `| head`: the reader has what it wanted
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    todo = [t for t in trials if not finished(trial_dir(Path(t["root"]), t), args.steps)]
-    print(f"grid: {len(trials)} trials, {len(trials) - len(todo)} finished, {len(todo)} to run ({args.backend})")
+    todo = [t for t in trials if not ended(trial_dir(Path(t["root"]), t), args.steps)]
+    print(f"grid: {len(trials)} trials, {len(trials) - len(todo)} ended (finished or diverged), {len(todo)} to run "
+          f"({args.backend})")
 
     if not todo:
         return 0

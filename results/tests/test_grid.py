@@ -26,6 +26,21 @@ def write_progress(folder: Path, warmup: int, rows: list[tuple[int, float, float
             w.writerow([step, f"{wall:.3f}", "" if ret is None else ret])
 
 
+def fake_binary(tmp_path: Path, body: str) -> Path:
+    """A stand-in for the hopper binary: a shell script that answers --help, then runs `body`
+    (its $2 is the trial's --out)."""
+    fake = tmp_path / "hopper"
+    fake.write_text(f'#!/bin/sh\n[ "$1" = "--help" ] && exit 0\n{body}')
+    fake.chmod(0o755)
+    return fake
+
+
+def worker(fake: Path, root: Path, seeds: str) -> list[str]:
+    """A grid worker's command over TD3's trials on `seeds`, 1000 steps each, on `fake`."""
+    return [sys.executable, str(Path(grid.__file__)), "--via", "binary", "--binary", str(fake), "--root", str(root),
+            "--algos", "td3", "--seeds", seeds, "--steps", "1000"]
+
+
 def test_status_of_a_stopped_trial_leaves_the_warm_up_out_of_its_pace(tmp_path):
     # Warm-up to 10k at 1000 steps/s, then 10 steps/s: a window reaching into the warm-up would
     # give a pace far above 10.
@@ -112,15 +127,10 @@ def test_a_trial_keeps_its_folder_locked_when_its_worker_is_killed(tmp_path):
     import subprocess
     import time
 
-    # A stand-in for the hopper binary: answers --help, then records its pid and sleeps.
-    fake = tmp_path / "hopper"
-    fake.write_text('#!/bin/sh\n[ "$1" = "--help" ] && exit 0\necho $$ > "$2/pid"\nexec sleep 30\n')
-    fake.chmod(0o755)
+    # The trial records its pid and sleeps.
+    fake = fake_binary(tmp_path, 'echo $$ > "$2/pid"\nexec sleep 30\n')
     root = tmp_path / "runs"
-    worker = subprocess.Popen(
-        [sys.executable, str(Path(grid.__file__)), "--via", "binary", "--binary", str(fake), "--root", str(root),
-         "--algos", "td3", "--seeds", "0", "--steps", "1000"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker_process = subprocess.Popen(worker(fake, root, "0"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     out = root / "Hopper-v5" / "td3-fast-s0"
     try:
         for _ in range(100):
@@ -129,8 +139,8 @@ def test_a_trial_keeps_its_folder_locked_when_its_worker_is_killed(tmp_path):
             time.sleep(0.1)
         trial = int((out / "pid").read_text())
         assert grid.is_running(out)
-        worker.kill()
-        worker.wait()
+        worker_process.kill()
+        worker_process.wait()
         assert grid.is_running(out), "the worker's death freed a folder whose trial still runs"
         os.kill(trial, signal.SIGKILL)
         for _ in range(50):
@@ -139,9 +149,42 @@ def test_a_trial_keeps_its_folder_locked_when_its_worker_is_killed(tmp_path):
             time.sleep(0.1)
         assert not grid.is_running(out)
     finally:
-        worker.kill()
+        worker_process.kill()
         if (out / "pid").exists():
             try:
                 os.kill(int((out / "pid").read_text()), signal.SIGKILL)
             except (OSError, ValueError):
                 pass
+
+
+def test_a_diverged_trial_ends_there_and_the_worker_goes_on(tmp_path):
+    import subprocess
+
+    # Seed 0's agent diverges (the runner's DIVERGED record and exit status 3), seed 1's trains to
+    # the end; each start is counted in its folder.
+    fake = fake_binary(tmp_path, 'echo start >> "$2/starts"\n'
+                       'case "$2" in *-s0) printf \'step = 4321\\nmessage = "the agent diverged"\\n\' > "$2/DIVERGED"; '
+                       'exit 3;; esac\nexit 0\n')
+    root = tmp_path / "runs"
+    cmd = worker(fake, root, "0,1")
+    first = subprocess.run(cmd, capture_output=True, text=True)
+    assert first.returncode == 0, first.stderr
+    s0, s1 = root / "Hopper-v5" / "td3-fast-s0", root / "Hopper-v5" / "td3-fast-s1"
+    assert "'outcome': 'diverged', 'step': 4321" in first.stdout
+    assert (s1 / "DONE").read_text() == "1000\n", "the worker stopped at the diverged trial"
+    assert not (s0 / "DONE").exists()
+    assert grid.trial_status(s0, steps=1000)["state"] == "diverged at 4,321"
+    # Run again: the diverged trial is not started a second time.
+    again = subprocess.run(cmd, capture_output=True, text=True)
+    assert again.returncode == 0 and "0 to run" in again.stdout, again.stdout
+    assert (s0 / "starts").read_text() == "start\n" and (s1 / "starts").read_text() == "start\n"
+
+
+def test_any_other_failure_of_the_binary_stops_the_worker(tmp_path):
+    import subprocess
+
+    # Status 3 without a DIVERGED record is not a divergence: the worker stops, as on any failure.
+    root = tmp_path / "runs"
+    run = subprocess.run(worker(fake_binary(tmp_path, "exit 3\n"), root, "0,1"), capture_output=True, text=True)
+    assert run.returncode != 0 and "exited with status 3" in run.stderr
+    assert not (root / "Hopper-v5" / "td3-fast-s1").exists(), "the worker went on after a failure"
