@@ -34,7 +34,11 @@ tasks where every algorithm has finished trials, each algorithm with as many run
 (its lowest finished seeds; the others are named as waiting); IQM, mean, median and optimality
 gap (below 1) with 95% stratified-bootstrap intervals, performance profiles, and the probability
 that one algorithm's trial beats another's. Trials that started but have no evaluation yet are
-listed, and trials with a non-finite evaluation are named as diverged and kept out of the numbers. Last, what is left of the planned
+listed. A trial whose agent diverged (the runner's DIVERGED record: its action came out
+non-finite, and the trial ended there; or a non-finite evaluation) has ended too: it is named, and
+its final return counts as the task's random score (normalised 0) in the final-return statistics
+and the aggregate, so that a failure weighs as one rather than vanishing; the curve statistics
+(max-average, best evaluation) are the finished trials'. Last, what is left of the planned
 grid (issue 19's tasks, the three algorithms, seeds 0-2) and the core-hours it needs.
 
 Needs results/requirements.txt (rliable with the arch and pandas it works with).
@@ -44,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import re
 import sys
 import warnings
 from dataclasses import dataclass
@@ -57,6 +62,9 @@ from report import TRIAL_DIR, Trial, fmt, read_trial, read_warmup
 HERE = Path(__file__).resolve().parent
 BEGIN = "<!-- BEGIN GENERATED GRID (results/grid_report.py) -->"
 END = "<!-- END GENERATED GRID -->"
+# The headline table at the top of RESULTS.md (optional: written where its markers are).
+HEAD_BEGIN = "<!-- BEGIN GENERATED HEADLINE (results/grid_report.py) -->"
+HEAD_END = "<!-- END GENERATED HEADLINE -->"
 ORDER = ["GAC", "TD3", "SAC"]
 COLOURS = {"GAC": "tab:red", "TD3": "tab:blue", "SAC": "tab:green"}
 # Resamples of every bootstrap; `--reps` changes it (rliable's probability of improvement takes
@@ -142,6 +150,18 @@ def first_non_finite(t: Trial, final_step: int) -> int | None:
     """The first evaluation step within the budget whose return is not finite (a diverged trial)."""
     bad = np.nonzero(~np.isfinite(t.eval_returns) & (t.eval_steps <= final_step))[0]
     return int(t.eval_steps[bad[0]]) if len(bad) else None
+
+
+def diverged_at(t: Trial, final_step: int) -> int | None:
+    """The training step at which the trial's agent diverged within the budget: its DIVERGED
+    record (the runner's: the agent's action came out non-finite), or a non-finite evaluation."""
+    record = t.path / "DIVERGED"
+    if record.exists():
+        found = re.search(r"^\s*step\s*=\s*(\d+)\s*$", record.read_text(), re.MULTILINE)
+        step = int(found.group(1)) if found else t.last_step
+        if step <= final_step:
+            return step
+    return first_non_finite(t, final_step)
 
 
 def best_return(t: Trial, final_step: int) -> float | None:
@@ -275,10 +295,13 @@ def compare_restart(restart: Trial | None, lost: LostRun) -> str:
 
 def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly, metrics,
                  reps: int, lost: dict[str, list[LostRun]] | None = None,
-                 waiting_eval: list[Unevaluated] | None = None) -> tuple[list[str], dict]:
-    """The task's table and curves; returns the lines and {algorithm: {seed: final return}}.
-    `lost` holds the lost earlier runs of trials, by trial folder name; `waiting_eval` the trials
-    that started but have no evaluation yet."""
+                 waiting_eval: list[Unevaluated] | None = None,
+                 random_score: float | None = None) -> tuple[list[str], dict, list[str]]:
+    """The task's table and curves; returns the lines, {algorithm: {seed: final return}} (a
+    diverged trial's is `random_score`, 0 where the task has none) and the headline's rows. `lost` holds the lost earlier
+    runs of trials, by trial folder name; `waiting_eval` the trials that started but have no
+    evaluation yet."""
+    diverged_score = 0.0 if random_score is None else random_score
     lost = lost or {}
     waiting_eval = waiting_eval or []
     current = {t.path.name: t for t in trials}
@@ -312,36 +335,31 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     finals: dict[str, dict[int, float]] = {}
+    headline: list[str] = []
     interpolated: list[str] = []
     small: list[str] = []
     fig, ax = plt.subplots(figsize=(8, 4.8), dpi=110)
     colours = {}
     for i, (name, group) in enumerate(groups.items()):
         colour = colours[name] = COLOURS.get(name, f"C{i + 3}")
-        diverged = {t.seed: step for t in group if (step := first_non_finite(t, final_step)) is not None}
+        diverged = {t.seed: step for t in group if (step := diverged_at(t, final_step)) is not None}
         done = [t for t in group if final_return(t, final_step) is not None and t.seed not in diverged]
         running = [t for t in group if t not in done and t.seed not in diverged]
         waiting = sorted((r for r in lost_only.values() if algorithm(r.trial) == name), key=lambda r: r.trial.seed)
         no_eval = sorted((u for u in waiting_eval if u.algorithm == name), key=lambda u: u.seed)
         seeds = sorted({t.seed for t in group} | {r.trial.seed for r in waiting} | {u.seed for u in no_eval})
-        finals[name] = {t.seed: final_return(t, final_step) for t in done}
+        finals[name] = {t.seed: final_return(t, final_step) for t in done} | {seed: diverged_score for seed in diverged}
         paper = "-"
         if name == "GAC" and task in PAPER_GAC:
             paper = f"GAC AIQN {PAPER_GAC[task][0]} +- {PAPER_GAC[task][1]}"
         elif name == "TD3" and task in PAPER_TD3:
             paper = f"TD3 {PAPER_TD3[task][0]} +- {PAPER_TD3[task][1]}"
         final_cells = ["-", "-", "-", "-"]
-        if done:
-            steps, curves, filled = report.common_curve(done)
-            interpolated += [f"{name} {f}" for f in filled]
-            keep = steps <= final_step
-            steps, curves = steps[keep], curves[:, keep]
-            final = np.array([final_return(t, final_step) for t in done])
-            mean_curve = curves.mean(axis=0)
-            at = int(mean_curve.argmax())
-            # Each trial's own best evaluation up to the final step: the paper's other reading.
-            best = curves.max(axis=1)
-            sd = lambda x: fmt(float(np.std(x, ddof=1))) if len(x) > 1 else "-"  # noqa: E731
+        sd = lambda x: fmt(float(np.std(x, ddof=1))) if len(x) > 1 else "-"  # noqa: E731
+        if done or diverged:
+            # The ended trials' final returns: the finished ones', and a random policy's for each
+            # diverged one.
+            final = np.array([final_return(t, final_step) for t in done] + [diverged_score] * len(diverged))
             point, ci = interval(rly, {name: final[:, None]}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps)
             if len(final) == 1:
                 ci_text = "(one seed)"
@@ -356,21 +374,42 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
             final_cells = [
                 f"{fmt(final.mean())} +- {sd(final)}" if len(final) > 1 else f"{fmt(final[0])} (one seed)",
                 f"{fmt(point[name][0])} {ci_text}",
-                f"{fmt(mean_curve[at])} +- {sd(curves[:, at])} ({steps[at]:,})" if len(final) > 1
+                "-",
+                "-",
+            ]
+        if done:
+            steps, curves, filled = report.common_curve(done)
+            interpolated += [f"{name} {f}" for f in filled]
+            keep = steps <= final_step
+            steps, curves = steps[keep], curves[:, keep]
+            mean_curve = curves.mean(axis=0)
+            at = int(mean_curve.argmax())
+            # Each trial's own best evaluation up to the final step: the paper's other reading.
+            best = curves.max(axis=1)
+            final_cells[2:] = [
+                f"{fmt(mean_curve[at])} +- {sd(curves[:, at])} ({steps[at]:,})" if len(done) > 1
                 else f"{fmt(mean_curve[at])} ({steps[at]:,})",
-                f"{fmt(best.mean())} +- {sd(best)}" if len(final) > 1 else f"{fmt(best[0])} (one seed)",
+                f"{fmt(best.mean())} +- {sd(best)}" if len(done) > 1 else f"{fmt(best[0])} (one seed)",
             ]
         learn_sps = np.median([t.learning_steps_per_s for t in group]) if group else float("nan")
         hours = np.median([projected_hours(t, final_step) for t in group]) if group else float("nan")
-        unfinished = [f"seed {t.seed}: {t.eval_steps[-1]:,}: {fmt(float(t.eval_returns[-1]))}" for t in running] + [
+        not_ended = [f"seed {t.seed}: {t.eval_steps[-1]:,}: {fmt(float(t.eval_returns[-1]))}" for t in running] + [
             f"seed {r.trial.seed}: lost at {r.trial.last_step:,} ({fmt(float(r.trial.eval_returns[-1]))}), "
             "not restarted yet" for r in waiting] + [
-            f"seed {u.seed}: no evaluation yet (at step {u.last_step:,})" for u in no_eval] + [
-            f"seed {seed}: non-finite evaluation at step {step:,} (diverged; left out of the statistics)"
-            for seed, step in sorted(diverged.items())]
+            f"seed {u.seed}: no evaluation yet (at step {u.last_step:,})" for u in no_eval]
+        unfinished = not_ended + [
+            f"seed {seed}: diverged at step {step:,} (ended; its final return counted as a random policy's, "
+            f"{fmt(diverged_score)})" for seed, step in sorted(diverged.items())]
+        each = [f"{fmt(final_return(t, final_step))} (seed {t.seed})" for t in done] + [
+            f"{fmt(diverged_score)} (seed {seed}, diverged)" for seed in sorted(diverged)]
+        headline.append(
+            f"| {env} | {name} | {len(done) + len(diverged)} of {len(seeds)} | {', '.join(each) or '-'} "
+            f"| {final_cells[0]} | {paper} | {'; '.join(not_ended) or '-'} |")
         lines.append(
             f"| {name} | {len(seeds)} ({', '.join(map(str, seeds))}) "
-            f"| {len(done)} ({', '.join(str(t.seed) for t in done) or '-'}) | {' | '.join(final_cells)} | {paper} "
+            f"| {len(done)} ({', '.join(str(t.seed) for t in done) or '-'})"
+            + (f"; diverged: {len(diverged)} ({', '.join(map(str, sorted(diverged)))})" if diverged else "")
+            + f" | {' | '.join(final_cells)} | {paper} "
             f"| {fmt(learn_sps, 1)} | {fmt(hours, 1)} | {'; '.join(unfinished) or '-'} |"
         )
         if not group:
@@ -458,7 +497,7 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
             lines.append(f"| {algorithm(r.trial)} seed {r.trial.seed}, lost run {r.number} "
                          f"| {' | '.join(late_stability(r.trial, final_step))} |")
     lines.append("")
-    return lines, finals
+    return lines, finals, headline
 
 
 def aggregate_section(finals: dict[str, dict[str, dict[int, float]]], out: Path, rly, metrics, reps: int,
@@ -587,7 +626,7 @@ def left_section(trials_by_env: dict[str, list[Trial]], final_step: int,
         "and more on a busy machine. A cell marked * prices some of its trials at an estimated rate (from the "
         "update bench) rather than a measured one.",
         "",
-        "| stage | task | finished | started, not finished | not started | "
+        "| stage | task | ended (finished or diverged) | started, not ended | not started | "
         + " | ".join(f"core-hours left, {m} (GAC, TD3, SAC)" for m in machines) + " |",
         "|---|---|---|---|---|" + "---|" * len(machines),
     ]
@@ -604,7 +643,8 @@ def left_section(trials_by_env: dict[str, list[Trial]], final_step: int,
                 steps_left = []
                 for seed in PLAN_SEEDS:
                     t = started.get((algo, seed))
-                    if t is not None and final_return(t, final_step) is not None:
+                    if t is not None and (final_return(t, final_step) is not None
+                                          or diverged_at(t, final_step) is not None):
                         counts["finished"] += 1
                         continue
                     began = t is not None or (algo, seed) in lost_only or (algo, seed) in no_eval
@@ -632,8 +672,10 @@ def left_section(trials_by_env: dict[str, list[Trial]], final_step: int,
     return lines
 
 
-def build(logs: Path, final_step: int, reps: int = BOOTSTRAP_REPS) -> list[str]:
+def build(logs: Path, final_step: int, reps: int = BOOTSTRAP_REPS) -> tuple[list[str], list[str]]:
+    """The grid's section and the headline table, as lines."""
     rly, metrics = rliable()
+    headline: list[str] = []
     envs = sorted((p for p in logs.iterdir() if p.is_dir()),
                   key=lambda p: (TASK_ORDER + [family(p.name)]).index(family(p.name)))
     lines = [BEGIN, ""]
@@ -656,25 +698,40 @@ def build(logs: Path, final_step: int, reps: int = BOOTSTRAP_REPS) -> list[str]:
         played = [r for d in folders for run in [d, *sorted(d.glob("lost-*"))] for r in warmup_returns(run)]
         if played:
             random_scores[env_dir.name] = float(np.mean(played))
-        section, finals[env_dir.name] = task_section(env_dir.name, trials, logs, final_step, rly, metrics, reps, lost,
-                                                     waiting_eval)
+        section, finals[env_dir.name], rows_of_task = task_section(
+            env_dir.name, trials, logs, final_step, rly, metrics, reps, lost, waiting_eval, random_scores.get(env_dir.name))
+        headline += rows_of_task
         lines += section
         runs = [(t, "current") for t in trials] + [(r.trial, f"lost-{r.number}") for rs in lost.values() for r in rs]
         rows += [[env_dir.name, algorithm(t), t.seed, run, t.eval_steps[-1], t.eval_returns[-1],
-                  final_return(t, final_step), best_return(t, final_step), t.learning_steps_per_s, t.wall_clock_s]
+                  final_return(t, final_step), best_return(t, final_step), t.learning_steps_per_s, t.wall_clock_s,
+                  diverged_at(t, final_step)]
                  for t, run in runs]
         # Started, not yet evaluated: a row all the same (every trial that started is listed).
-        rows += [[env_dir.name, u.algorithm, u.seed, "current", "", "", "", "", "", ""] for u in waiting_eval]
+        rows += [[env_dir.name, u.algorithm, u.seed, "current", "", "", "", "", "", "", ""] for u in waiting_eval]
     if finals:
         lines += aggregate_section(finals, logs, rly, metrics, reps, random_scores)
     lines += left_section(trials_by_env, final_step, lost_by_env, unevaluated_by_env)
     with (logs / "summary.csv").open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["env", "algorithm", "seed", "run", "last_eval_step", "last_return", "final_return", "best_return",
-                    "learning_steps_per_s", "wall_clock_s"])
+                    "learning_steps_per_s", "wall_clock_s", "diverged_at_step"])
         w.writerows(rows)
     lines += [f"Per trial: [summary.csv]({logs.name}/summary.csv).", "", END]
-    return lines
+    head = [
+        HEAD_BEGIN,
+        "",
+        f"| task | algorithm | ended ({final_step:,} steps or diverged) of started | final return of each | "
+        "mean +- sd | the paper (gym v2, 5 seeds: max-average) | not ended yet (last evaluation step: return) |",
+        "|---|---|---|---|---|---|---|",
+        *headline,
+        "",
+        "Generated from the trials' logs (the grid's own section below has the curves, IQM, both max-average "
+        "readings, the lost runs and the cost); differences from the paper's protocol are stated there.",
+        "",
+        HEAD_END,
+    ]
+    return lines, head
 
 
 def main() -> int:
@@ -686,13 +743,16 @@ def main() -> int:
     args = ap.parse_args()
     if not args.logs.is_dir():
         sys.exit(f"no grid logs at {args.logs} (python results/export_logs.py <grid root> {args.logs})")
-    lines = build(args.logs, args.final_step, args.reps)
+    lines, headline = build(args.logs, args.final_step, args.reps)
     text = args.results.read_text() if args.results.exists() else f"# Results\n\n{BEGIN}\n{END}\n"
     if BEGIN not in text or END not in text:
         print(f"error: {args.results} lacks the markers {BEGIN!r} ... {END!r}", file=sys.stderr)
         return 1
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
+    if HEAD_BEGIN in head and HEAD_END in head:
+        before, after = head.split(HEAD_BEGIN, 1)
+        head = before + "\n".join(headline) + after.split(HEAD_END, 1)[1]
     args.results.write_text(head + "\n".join(lines) + tail)
     print(f"wrote {args.results}")
     return 0

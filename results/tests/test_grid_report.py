@@ -325,14 +325,30 @@ def test_a_trial_without_an_evaluation_yet_is_listed_and_priced_from_its_step(tm
     assert cells[6].startswith(f"{hours:.1f} (")
 
 
-def test_a_diverged_trial_is_named_and_left_out_of_the_statistics(tmp_path: Path) -> None:
+def test_a_diverged_trial_ends_and_counts_as_a_random_policy(tmp_path: Path) -> None:
+    # Seed 1's agent diverged at 12,345 (the runner's DIVERGED record; its log stops at 10k),
+    # seed 2's evaluation at 10k is not finite: both have ended, and each final return counts as
+    # the task's random score (the warm-ups' episodes: 20 and 40, so 30), not as nothing.
     logs = tmp_path / "grid1m"
-    write_trial(logs, "Hopper-v5", "td3-fast-s0", [0.0, 0.0, 0.0, 3000.0])
-    write_trial(logs, "Hopper-v5", "td3-fast-s1", [0.0, float("nan"), 0.0, 1000.0])
+    write_trial(logs, "Hopper-v5", "td3-fast-s0", [0.0, 0.0, 0.0, 3000.0], random_return=20.0)
+    write_trial(logs, "Hopper-v5", "td3-fast-s1", [0.0, 500.0], random_return=40.0)
+    (logs / "Hopper-v5" / "td3-fast-s1" / "DIVERGED").write_text('step = 12345\nmessage = "the agent diverged"\n')
+    write_trial(logs, "Hopper-v5", "td3-fast-s2", [0.0, float("nan"), 0.0, 1000.0])
     text = run(tmp_path, logs)
     row = table_row(text, "Hopper-v5", "TD3")
-    assert row[1] == "2 (0, 1)" and row[2] == "1 (0)" and row[3] == "3000 (one seed)"
-    assert row[-1] == "seed 1: non-finite evaluation at step 10,000 (diverged; left out of the statistics)"
+    assert row[1] == "3 (0, 1, 2)" and row[2] == "1 (0); diverged: 2 (1, 2)"
+    final = np.array([3000.0, 30.0, 30.0])
+    assert row[3] == f"{final.mean():.0f} +- {np.std(final, ddof=1):.0f}"
+    # The curve readings are the finished trial's alone.
+    assert row[5] == "3000 (20,000)" and row[6] == "3000 (one seed)"
+    assert row[-1] == ("seed 1: diverged at step 12,345 (ended; its final return counted as a random policy's, 30); "
+                       "seed 2: diverged at step 10,000 (ended; its final return counted as a random policy's, 30)")
+    # Nothing is left to run of TD3 on Hopper: the three trials have ended.
+    cells = left_row(text, "Hopper-v5")
+    assert cells[2:5] == ["3", "0", "6"]
+    with (logs / "summary.csv").open() as f:
+        by_seed = {row["seed"]: row for row in csv.DictReader(f)}
+    assert by_seed["1"]["diverged_at_step"] == "12345" and by_seed["0"]["diverged_at_step"] == ""
 
 
 def test_max_average_and_best_per_trial_are_the_papers_two_readings(tmp_path: Path) -> None:
@@ -345,3 +361,25 @@ def test_max_average_and_best_per_trial_are_the_papers_two_readings(tmp_path: Pa
     assert row[3] == "300 +- 0"
     assert row[5] == "550 +- 495 (10,000)"
     assert row[6] == "900 +- 0"
+
+
+def test_the_headline_table_replaces_its_markers_and_lists_every_cell(tmp_path: Path) -> None:
+    logs = tmp_path / "grid1m"
+    write_trial(logs, "Hopper-v5", "td3-fast-s0", [0.0, 0.0, 0.0, 3000.0])
+    write_trial(logs, "Hopper-v5", "td3-fast-s1", [0.0, 0.0, 0.0, 1000.0])
+    write_trial(logs, "Hopper-v5", "gac-fast-s0", [0.0, 700.0])
+    md = tmp_path / "RESULTS.md"
+    md.write_text(f"# R\n\n{grid_report.HEAD_BEGIN}\nstale\n{grid_report.HEAD_END}\n\nprose\n\n"
+                  f"{grid_report.BEGIN}\nold\n{grid_report.END}\n")
+    sys.argv = ["grid_report.py", "--logs", str(logs), "--results", str(md), "--final-step", str(STEPS), "--reps", "300"]
+    assert grid_report.main() == 0
+    text = md.read_text()
+    head = text.split(grid_report.HEAD_BEGIN, 1)[1].split(grid_report.HEAD_END, 1)[0]
+    assert "stale" not in head and "prose" in text and text.index(grid_report.HEAD_END) < text.index("prose")
+    rows = {cells[1]: cells for line in head.splitlines() if line.startswith("| Hopper-v5 |")
+            for cells in [[c.strip() for c in line.strip("|").split("|")]]}
+    assert rows["TD3"][2:5] == ["2 of 2", "3000 (seed 0), 1000 (seed 1)", "2000 +- 1414"]
+    assert rows["TD3"][5] == "TD3 2521 +- 1429" and rows["TD3"][6] == "-"
+    assert rows["GAC"][2:5] == ["0 of 1", "-", "-"] and rows["GAC"][6] == "seed 0: 10,000: 700"
+    # A RESULTS.md without the headline's markers gets the grid's section alone.
+    assert "| Hopper-v5 | TD3 |" not in run(tmp_path, logs).split(grid_report.BEGIN, 1)[0]
