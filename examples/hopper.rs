@@ -17,8 +17,9 @@
 //! Output under `--out` (default `runs/<env>-<algo>-<seed>`): `config.toml`, `progress.csv`,
 //! `curve.png` (redrawn after each evaluation) and `checkpoint.safetensors` (after each
 //! evaluation, on Ctrl-C and at the end). Ctrl-C stops at the end of the current episode, saves
-//! and exits with status 130; `--resume` continues bit-identically. Everything lives in
-//! `gac_py::runner`.
+//! and exits with status 130; `--resume` continues bit-identically. An agent that diverges (a
+//! non-finite action, or at an evaluation a non-finite tensor) stops with `DIVERGED` under `--out`
+//! and exit status 3. Everything lives in `gac_py::runner`.
 
 fn main() -> std::process::ExitCode {
     gac_py::runner::main()

@@ -1,7 +1,8 @@
 //! A run whose agent diverges (its action comes out non-finite, or a tensor of it at an
 //! evaluation) ends with `RunError::Diverged` and a `DIVERGED` record under `--out` that names the
-//! step, so that a grid script can tell the agent's failure from the program's; a later start in
-//! the folder removes the stale record.
+//! step, so that a grid script can tell the agent's failure from the program's. A resume of it is
+//! refused; a fresh start in the folder removes the stale record. Without evaluations the check
+//! comes at the final checkpoint.
 
 use gac_py::runner::{self, Args, Outcome, RunError, DIVERGED};
 use serde_json::json;
@@ -15,11 +16,20 @@ fn a_diverging_agent_writes_its_record_and_a_sound_run_removes_it() {
     for algo in [runner::AlgoArg::Td3, runner::AlgoArg::Gac] {
         diverge_then_train(&root.join(format!("{algo:?}")), algo);
     }
+    // No evaluation at all: GAC's NaN critic is found before the final checkpoint is written.
+    let out = root.join("gac-no-evaluations");
+    let args = Args { eval_every: Some(0), ..diverging(&out, runner::AlgoArg::Gac, 1e30) };
+    let err = runner::run(&args).unwrap_err();
+    assert!(matches!(err, RunError::Diverged { step: 600, .. }), "{err:?}");
+    assert!(err.to_string().contains("holds a NaN or an infinity after 600 training steps"), "{err}");
+    assert!(out.join(DIVERGED).exists() && !out.join(runner::CHECKPOINT).exists(), "a diverged agent was saved");
     let _ = std::fs::remove_dir_all(&root);
 }
 
-fn diverge_then_train(out: &std::path::Path, algo: runner::AlgoArg) {
-    let args = |critic_lr: f64| Args {
+/// A run of `algo` on Pendulum for 600 steps (learning from 200, evaluations every 200) with the
+/// critic's learning rate `critic_lr`.
+fn diverging(out: &std::path::Path, algo: runner::AlgoArg, critic_lr: f64) -> Args {
+    Args {
         env: Some("Pendulum-v1".into()),
         algo: Some(algo),
         steps: Some(600),
@@ -32,7 +42,11 @@ fn diverge_then_train(out: &std::path::Path, algo: runner::AlgoArg) {
         // critic's products, and its NaN gradient reaches the actor.
         overrides: vec![("critic_lr".into(), json!(critic_lr))],
         ..Args::default()
-    };
+    }
+}
+
+fn diverge_then_train(out: &std::path::Path, algo: runner::AlgoArg) {
+    let args = |critic_lr: f64| diverging(out, algo, critic_lr);
     let err = runner::run(&args(1e30)).unwrap_err();
     let RunError::Diverged { step, message } = &err else { panic!("{algo:?}: expected Diverged, got {err:?}") };
     assert!((200..=600).contains(step), "{algo:?} diverged at {step}, after learning started at 200");
@@ -41,6 +55,12 @@ fn diverge_then_train(out: &std::path::Path, algo: runner::AlgoArg) {
     let record: toml::Table = std::fs::read_to_string(out.join(DIVERGED)).unwrap().parse().unwrap();
     assert_eq!(record["step"].as_integer(), Some(*step as i64));
     assert_eq!(record["message"].as_str(), Some(message.as_str()));
+    // Resuming it is refused while the record is there, and leaves the record.
+    let resume = Args { resume: true, out: Some(out.to_path_buf()), ..Args::default() };
+    let refused = runner::run(&resume).unwrap_err();
+    assert!(matches!(refused, RunError::Usage(_)), "{refused:?}");
+    assert!(refused.to_string().contains(&format!("diverged at step {step}")), "{refused}");
+    assert!(out.join(DIVERGED).exists());
 
     // The same folder, started afresh with a learning rate that trains: the record goes.
     std::fs::remove_file(out.join(runner::CHECKPOINT)).unwrap();

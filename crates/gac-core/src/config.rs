@@ -336,7 +336,9 @@ pub struct TrainConfig {
     pub updates_per_step: usize,
     /// Replay capacity in transitions.
     pub replay_capacity: usize,
-    /// Evaluate every this many environment steps (0: never).
+    /// Evaluate every this many environment steps (0: never). Each evaluation first looks for a
+    /// NaN or infinity in the agent's tensors (`TrainError::Diverged`); between evaluations, or
+    /// with none, only a non-finite action shows that the agent diverged.
     pub eval_every: u64,
     /// Evaluation episodes, with seeds distinct from training.
     pub eval_episodes: usize,

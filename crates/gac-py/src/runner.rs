@@ -326,6 +326,17 @@ fn plan(args: &Args) -> Result<Plan, String> {
         if !path.exists() {
             return Err(format!("--resume: there is no checkpoint at {} (pass the run's --out)", path.display()));
         }
+        // Resumed on the same binary and CPU it diverges again at the same step; elsewhere it may
+        // not, which would make one trial two runs. Deleting the record is the user's choice.
+        if let Ok(record) = std::fs::read_to_string(out.join(DIVERGED)) {
+            let step = record.parse::<toml::Table>().ok().and_then(|t| t.get("step").and_then(|v| v.as_integer()));
+            return Err(format!(
+                "--resume: this run's agent diverged{} ({}); delete that file to resume from the last checkpoint \
+                 anyway",
+                step.map_or(String::new(), |s| format!(" at step {s}")),
+                out.join(DIVERGED).display()
+            ));
+        }
         let ckpt = Checkpoint::open(&path).map_err(|e| e.to_string())?;
         let mut notices = Vec::new();
         if !ckpt.has_checksum() {
@@ -579,7 +590,8 @@ pub fn run_with(args: &Args, frontend: &mut dyn Frontend) -> Result<Outcome, Run
         crate::bridge::check_video_support().map_err(RunError::Usage)?;
     }
     std::fs::create_dir_all(&plan.out).map_err(|e| format!("creating {}: {e}", plan.out.display()))?;
-    // A divergence record is about the attempt that wrote it; this one may end otherwise.
+    // A divergence record is about the run that wrote it, and a fresh start replaces that run
+    // (a resume of it was refused while planning).
     match std::fs::remove_file(plan.out.join(DIVERGED)) {
         Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
             return Err(format!("removing {}: {e}", plan.out.join(DIVERGED).display()).into())
@@ -705,6 +717,30 @@ fn train<A: Agent>(
     }
 
     let state_path = plan.out.join(LOG_STATE);
+    let diverged_path = plan.out.join(DIVERGED);
+    let diverged = |step: u64, message: String| -> RunError {
+        let message = format!("the agent diverged: {message}");
+        match write_diverged(&diverged_path, step, &message) {
+            Ok(()) => RunError::Diverged { step, message },
+            Err(e) => RunError::Failed(format!("{message}; {e}")),
+        }
+    };
+    // The trainer looks at the agent's tensors at each evaluation; a checkpoint written between
+    // them (Ctrl-C, the end) is looked at here, so that none holds a diverged agent unsaid.
+    let check_sound = |trainer: &Trainer<A>| -> Result<(), RunError> {
+        match trainer.agent.non_finite_tensor() {
+            Some(tensor) => Err(diverged(
+                trainer.step(),
+                format!(
+                    "the agent's tensor `{tensor}` holds a NaN or an infinity after {} training steps (the last sound \
+                     checkpoint is in {})",
+                    trainer.step(),
+                    ckpt_path.display()
+                ),
+            )),
+            None => Ok(()),
+        }
+    };
     let save = |trainer: &Trainer<A>, log: &Log| -> Result<(), String> {
         checkpoint::save(&ckpt_path, trainer, config).map_err(|e| format!("saving the checkpoint: {e}"))?;
         log.save_state(&state_path, trainer.step())
@@ -782,9 +818,7 @@ fn train<A: Agent>(
             // An env's error names the step it happened at.
             let message = format!("training stopped: {e} (the last checkpoint, if any, is in {})", ckpt_path.display());
             if let Some(step) = e.diverged_at() {
-                let message = format!("the agent diverged: {message}");
-                write_diverged(&plan.out.join(DIVERGED), step, &message)?;
-                return Err(RunError::Diverged { step, message });
+                return Err(diverged(step, message));
             }
             return Err(if e.is_bad_value() { RunError::BadEnv(message) } else { RunError::Failed(message) });
         }
@@ -804,6 +838,7 @@ fn train<A: Agent>(
                 }
             }
             Some(Stop::Interrupted) => {
+                check_sound(&trainer)?;
                 save(&trainer, &log)?;
                 save_best(&trainer, &mut best)?;
                 break Some(Stop::Interrupted);
@@ -813,6 +848,7 @@ fn train<A: Agent>(
     };
     log.flush()?;
     if status.is_none() {
+        check_sound(&trainer)?;
         save(&trainer, &log)?;
     }
     bar.abandon();

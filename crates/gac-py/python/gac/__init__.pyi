@@ -110,9 +110,10 @@ class _Agent:
 
         Errors name the env, the step and the cause: ValueError when the env returns something
         that breaks its contract (NaN or inf, a wrong shape or dtype, a malformed result),
-        RuntimeError when the env raises (its exception's type and message included), and when
-        the agent diverges (its action is NaN or inf, or at an evaluation one of its tensors);
-        the model stays usable and the next call starts a new episode. A Rust panic (a gac bug) is a
+        RuntimeError when the env raises (its exception's type and message included); the model
+        stays usable and the next call starts a new episode. RuntimeError too when the agent
+        diverges (its action is NaN or inf, or at an evaluation one of its weights or optimiser
+        moments): the model's weights are then no longer finite, so load a saved one. A Rust panic (a gac bug) is a
         RuntimeError, after which the model refuses work until a saved one is loaded.
         """
     def predict(
