@@ -33,7 +33,7 @@ def main() -> None:
     if len(sys.argv) != 3:
         sys.exit(__doc__)
     root, dest = Path(sys.argv[1]), Path(sys.argv[2])
-    copied = skipped = 0
+    copied = skipped = removed = 0
     for trial in sorted(p for p in root.glob("*/*") if p.is_dir() and (p / "progress.csv").exists()):
         out = dest / trial.parent.name / trial.name
         copy_at = last_step(out / "progress.csv") if (out / "progress.csv").exists() else 0
@@ -49,7 +49,13 @@ def main() -> None:
             if (trial / name).exists():
                 shutil.copy2(trial / name, out / name)
                 copied += 1
-    print(f"copied {copied} files into {dest}" + (f"; {skipped} trials left alone (see the warnings)" if skipped else ""))
+            elif (out / name).exists():
+                # Gone from the trial (a DIVERGED record a fresh start removed): the copy goes too,
+                # or it would speak for a run that no longer says it.
+                (out / name).unlink()
+                removed += 1
+    print(f"copied {copied} files into {dest}" + (f"; removed {removed} that their trials no longer have" if removed else "")
+          + (f"; {skipped} trials left alone (see the warnings)" if skipped else ""))
 
 
 if __name__ == "__main__":

@@ -7,8 +7,9 @@ example's binary with `--via binary`), writing its CSV, curve and checkpoints un
 (`<algo>-<preset>-bf16-s<seed>` for --precision bf16) and a file DONE holding the step count once it has finished. Running the same grid again resumes
 it trial by trial: finished trials are skipped, interrupted ones continue bit-identically from
 their last checkpoint (written at every evaluation), new ones start. A trial whose agent diverged
-(its action came out non-finite: the runner writes DIVERGED and exits with status 3) has ended
-there: it is not run again, and the grid goes on to the next. So a grid longer than one
+(its action, or at an evaluation one of its tensors, came out non-finite: the runner writes
+DIVERGED and exits with status 3) has ended there: it is not run again, and the grid goes on to
+the next. So a grid longer than one
 session is run by starting this script again in the next.
 
     # the Hopper grid of results/RESULTS.md, one trial at a time, 1 thread each, no Ray

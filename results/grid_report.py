@@ -34,8 +34,9 @@ tasks where every algorithm has finished trials, each algorithm with as many run
 (its lowest finished seeds; the others are named as waiting); IQM, mean, median and optimality
 gap (below 1) with 95% stratified-bootstrap intervals, performance profiles, and the probability
 that one algorithm's trial beats another's. Trials that started but have no evaluation yet are
-listed. A trial whose agent diverged (the runner's DIVERGED record: its action came out
-non-finite, and the trial ended there; or a non-finite evaluation) has ended too: it is named, and
+listed. A trial whose agent diverged (the runner's DIVERGED record: its action, or at an
+evaluation one of its tensors, came out non-finite, and the trial ended there; or a non-finite
+evaluation) has ended too: it is named, and
 its final return counts as the task's random score (normalised 0) in the final-return statistics
 and the aggregate, so that a failure weighs as one rather than vanishing; the curve statistics
 (max-average, best evaluation) are the finished trials'. Last, what is left of the planned
@@ -152,15 +153,22 @@ def first_non_finite(t: Trial, final_step: int) -> int | None:
     return int(t.eval_steps[bad[0]]) if len(bad) else None
 
 
+def diverged_record(folder: Path) -> int | None:
+    """The step of a trial folder's DIVERGED record (the runner's: the agent's action, or at an
+    evaluation one of its tensors, was not finite), 0 where it names none; None without one."""
+    record = folder / "DIVERGED"
+    if not record.exists():
+        return None
+    found = re.search(r"^\s*step\s*=\s*(\d+)\s*$", record.read_text(), re.MULTILINE)
+    return int(found.group(1)) if found else 0
+
+
 def diverged_at(t: Trial, final_step: int) -> int | None:
     """The training step at which the trial's agent diverged within the budget: its DIVERGED
-    record (the runner's: the agent's action came out non-finite), or a non-finite evaluation."""
-    record = t.path / "DIVERGED"
-    if record.exists():
-        found = re.search(r"^\s*step\s*=\s*(\d+)\s*$", record.read_text(), re.MULTILINE)
-        step = int(found.group(1)) if found else t.last_step
-        if step <= final_step:
-            return step
+    record, unless the log has evaluations after it (a stale record), or a non-finite evaluation."""
+    step = diverged_record(t.path)
+    if step is not None and step <= final_step and not (t.eval_steps > step).any():
+        return step
     return first_non_finite(t, final_step)
 
 
@@ -178,6 +186,8 @@ class Unevaluated:
     algorithm: str
     seed: int
     last_step: int
+    # The step its agent diverged at (its DIVERGED record), before any evaluation; None if not.
+    diverged_at: int | None = None
 
 
 def unevaluated(env: str, folders: list[Path]) -> list[Unevaluated]:
@@ -191,7 +201,8 @@ def unevaluated(env: str, folders: list[Path]) -> list[Unevaluated]:
             steps = [int(row["step"]) for row in csv.DictReader(f)]
         if steps:
             precision = report.read_precision(d / "config.toml") if (d / "config.toml").exists() else m["precision"]
-            out.append(Unevaluated(d.name, algorithm_name(m["algo"], m["preset"], precision), int(m["seed"]), steps[-1]))
+            out.append(Unevaluated(d.name, algorithm_name(m["algo"], m["preset"], precision), int(m["seed"]), steps[-1],
+                                   diverged_record(d)))
     return out
 
 
@@ -342,12 +353,14 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
     colours = {}
     for i, (name, group) in enumerate(groups.items()):
         colour = colours[name] = COLOURS.get(name, f"C{i + 3}")
-        diverged = {t.seed: step for t in group if (step := diverged_at(t, final_step)) is not None}
+        diverged = {t.seed: step for t in group if (step := diverged_at(t, final_step)) is not None} | {
+            u.seed: u.diverged_at for u in waiting_eval
+            if u.algorithm == name and u.diverged_at is not None and u.diverged_at <= final_step}
         done = [t for t in group if final_return(t, final_step) is not None and t.seed not in diverged]
         running = [t for t in group if t not in done and t.seed not in diverged]
         waiting = sorted((r for r in lost_only.values() if algorithm(r.trial) == name), key=lambda r: r.trial.seed)
-        no_eval = sorted((u for u in waiting_eval if u.algorithm == name), key=lambda u: u.seed)
-        seeds = sorted({t.seed for t in group} | {r.trial.seed for r in waiting} | {u.seed for u in no_eval})
+        no_eval = sorted((u for u in waiting_eval if u.algorithm == name and u.seed not in diverged), key=lambda u: u.seed)
+        seeds = sorted({t.seed for t in group} | {r.trial.seed for r in waiting} | {u.seed for u in no_eval} | set(diverged))
         finals[name] = {t.seed: final_return(t, final_step) for t in done} | {seed: diverged_score for seed in diverged}
         paper = "-"
         if name == "GAC" and task in PAPER_GAC:
@@ -514,9 +527,9 @@ def aggregate_section(finals: dict[str, dict[str, dict[int, float]]], out: Path,
                       for env, per in finals.items() if env not in tasks]
     if "TD3" not in algos or not tasks:
         return lines + [
-            "Not yet: the aggregate needs a task on which every algorithm (TD3 among them) has finished trials. "
-            "The tasks so far: "
-            + "; ".join(f"{env}: " + ", ".join(f"{a} {len(per.get(a, {}))} finished" for a in algos)
+            "Not yet: the aggregate needs a task on which every algorithm (TD3 among them) has ended trials "
+            "(finished or diverged). The tasks so far: "
+            + "; ".join(f"{env}: " + ", ".join(f"{a} {len(per.get(a, {}))} ended" for a in algos)
                         for env, per in finals.items()) + ".",
             "",
         ]
@@ -637,14 +650,16 @@ def left_section(trials_by_env: dict[str, list[Trial]], final_step: int,
             started = {(algorithm(t), t.seed): t for t in trials_by_env.get(env, [])}
             lost_only = {(algorithm(runs[-1].trial), runs[-1].trial.seed) for runs in lost_by_env.get(env, {}).values()}
             no_eval = {(u.algorithm, u.seed): u.last_step for u in unevaluated_by_env.get(env, [])}
+            ended_unevaluated = {(u.algorithm, u.seed) for u in unevaluated_by_env.get(env, [])
+                                 if u.diverged_at is not None and u.diverged_at <= final_step}
             counts = {"finished": 0, "started": 0, "not started": 0}
             per_algo = {m: [] for m in machines}
             for algo in ORDER:
                 steps_left = []
                 for seed in PLAN_SEEDS:
                     t = started.get((algo, seed))
-                    if t is not None and (final_return(t, final_step) is not None
-                                          or diverged_at(t, final_step) is not None):
+                    if (algo, seed) in ended_unevaluated or t is not None and (
+                            final_return(t, final_step) is not None or diverged_at(t, final_step) is not None):
                         counts["finished"] += 1
                         continue
                     began = t is not None or (algo, seed) in lost_only or (algo, seed) in no_eval
@@ -708,7 +723,8 @@ def build(logs: Path, final_step: int, reps: int = BOOTSTRAP_REPS) -> tuple[list
                   diverged_at(t, final_step)]
                  for t, run in runs]
         # Started, not yet evaluated: a row all the same (every trial that started is listed).
-        rows += [[env_dir.name, u.algorithm, u.seed, "current", "", "", "", "", "", "", ""] for u in waiting_eval]
+        rows += [[env_dir.name, u.algorithm, u.seed, "current", "", "", "", "", "", "",
+                  "" if u.diverged_at is None else u.diverged_at] for u in waiting_eval]
     if finals:
         lines += aggregate_section(finals, logs, rly, metrics, reps, random_scores)
     lines += left_section(trials_by_env, final_step, lost_by_env, unevaluated_by_env)

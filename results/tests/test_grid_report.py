@@ -161,7 +161,7 @@ def test_no_aggregate_until_an_algorithm_finishes_everywhere(tmp_path: Path) -> 
     write_trial(logs, "Hopper-v5", "gac-fast-s0", [100.0, 200.0])
     text = run(tmp_path, logs)
     assert "Not yet: the aggregate needs" in text
-    assert "Hopper-v5: GAC 0 finished, TD3 1 finished" in text
+    assert "Hopper-v5: GAC 0 ended, TD3 1 ended" in text
     assert table_row(text, "Hopper-v5", "GAC")[3] == "-"
 
 
@@ -383,3 +383,23 @@ def test_the_headline_table_replaces_its_markers_and_lists_every_cell(tmp_path: 
     assert rows["GAC"][2:5] == ["0 of 1", "-", "-"] and rows["GAC"][6] == "seed 0: 10,000: 700"
     # A RESULTS.md without the headline's markers gets the grid's section alone.
     assert "| Hopper-v5 | TD3 |" not in run(tmp_path, logs).split(grid_report.BEGIN, 1)[0]
+
+
+def test_a_trial_that_diverged_before_its_first_evaluation_has_ended(tmp_path: Path) -> None:
+    # TD3 seed 1 diverged at 3,500, before any evaluation; seed 2's record is stale (its log has
+    # evaluations after the step it names), so seed 2 is a running trial.
+    logs = tmp_path / "grid1m"
+    write_trial(logs, "Hopper-v5", "td3-fast-s0", [0.0, 0.0, 0.0, 3000.0], random_return=30.0)
+    folder = logs / "Hopper-v5" / "td3-fast-s1"
+    folder.mkdir(parents=True)
+    (folder / "progress.csv").write_text("step,wall_clock_s,episode_return,eval_return\n1000,1.0,30.0,\n3000,9.0,7.0,\n")
+    (folder / "DIVERGED").write_text("step = 3500\n")
+    write_trial(logs, "Hopper-v5", "td3-fast-s2", [0.0, 500.0])
+    (logs / "Hopper-v5" / "td3-fast-s2" / "DIVERGED").write_text("step = 7000\n")
+    text = run(tmp_path, logs)
+    row = table_row(text, "Hopper-v5", "TD3")
+    assert row[1] == "3 (0, 1, 2)" and row[2] == "1 (0); diverged: 1 (1)"
+    assert row[3] == f"{np.mean([3000.0, 30.0]):.0f} +- {np.std([3000.0, 30.0], ddof=1):.0f}"
+    assert row[-1].startswith("seed 2: 10,000: 500; seed 1: diverged at step 3,500")
+    cells = left_row(text, "Hopper-v5")
+    assert cells[2:5] == ["2", "1", "6"]
