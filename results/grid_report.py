@@ -79,6 +79,8 @@ PAPER_TD3 = {"Hopper": (2521, 1429), "Walker2d": (3824, 995), "HalfCheetah": (96
              "Humanoid": (184, 67), "Swimmer": (60, 20)}
 # The late table's last column: the mean of a trial's last evaluations (the final return is one).
 LAST_EVALUATIONS = 10
+# The smoothed figure: each trial's evaluations averaged over its last this many.
+SMOOTH_EVALUATIONS = 10
 # Steps per second of one trial on one quiet thread (f32), per machine the grid has run on, from
 # RESULTS.md's "What the 1M-step grid costs" (measured on Hopper for all three, and on Zen 4 GAC on
 # Walker2d and Humanoid; the rest estimated there): what "What is left" prices the remaining steps at.
@@ -145,6 +147,18 @@ def family(env: str) -> str:
 def final_return(t: Trial, final_step: int) -> float | None:
     hit = np.nonzero(t.eval_steps == final_step)[0]
     return float(t.eval_returns[hit[0]]) if len(hit) else None
+
+
+def trailing_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """Each value replaced by the mean of it and the `window - 1` before it (fewer at the start),
+    along the last axis."""
+    values = np.asarray(values, dtype=float)
+    if window <= 1:
+        return values
+    sums = np.cumsum(values, axis=-1)
+    ahead = np.concatenate([np.zeros(values.shape[:-1] + (window,)), sums[..., :-window]], axis=-1)[..., :values.shape[-1]]
+    counts = np.minimum(np.arange(1, values.shape[-1] + 1), window)
+    return (sums - ahead) / counts
 
 
 def first_non_finite(t: Trial, final_step: int) -> int | None:
@@ -347,6 +361,8 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
     ]
     finals: dict[str, dict[int, float]] = {}
     headline: list[str] = []
+    # (name, colour, its trials, its finished trials) of every algorithm with a trial to draw.
+    drawn: list[tuple[str, str, list[Trial], list[Trial]]] = []
     interpolated: list[str] = []
     small: list[str] = []
     fig, ax = plt.subplots(figsize=(8, 4.8), dpi=110)
@@ -425,40 +441,58 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
             + f" | {' | '.join(final_cells)} | {paper} "
             f"| {fmt(learn_sps, 1)} | {fmt(hours, 1)} | {'; '.join(unfinished) or '-'} |"
         )
-        if not group:
-            continue
-        # The mean and its band over the finished trials (an unfinished one would cut them short at
-        # its step); while none has finished, each trial drawn plainly instead.
-        trials_text = f"{len(group)} trial{'s' if len(group) > 1 else ''}"
-        if done:
-            steps, curves, _ = report.common_curve(done)
-            if len(done) > 1:
-                lo, hi = report.seed_band(curves)
-                ax.fill_between(steps, lo, hi, color=colour, alpha=0.2, linewidth=0)
-            ax.plot(steps, curves.mean(axis=0), color=colour, lw=1.8,
-                    label=f"{name} ({trials_text}; mean of the {len(done)} finished)")
-        for i, t in enumerate(group):
-            plain = not done
-            ax.plot(t.eval_steps, t.eval_returns, color=colour, alpha=0.8 if plain else 0.3, lw=1.0 if plain else 0.7,
-                    label=f"{name} ({trials_text}, none finished; each)" if plain and i == 0 else None)
-    labelled = False
-    for runs in lost.values():
-        for r in runs:
-            ax.plot(r.trial.eval_steps, r.trial.eval_returns, color=colours.get(algorithm(r.trial), "grey"), alpha=0.5,
-                    lw=0.8, ls=":", label=None if labelled else "lost runs (their checkpoints gone)")
-            labelled = True
-    if task in PAPER_GAC:
-        ax.axhline(PAPER_GAC[task][0], color=COLOURS["GAC"], ls=":", lw=1)
-        ax.text(final_step, PAPER_GAC[task][0], "the paper's GAC (v2) ", color=COLOURS["GAC"], va="bottom", ha="right",
-                fontsize=7)
-    ax.set_xlim(0, final_step)
-    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k" if x else "0"))
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("evaluation return (mean of 10 episodes)")
+        if group:
+            drawn.append((name, colour, group, done))
+
+    def draw(ax, window: int) -> None:
+        """The curves, each trial's evaluations first averaged over its last `window` (1: as logged)."""
+        for name, colour, group, done in drawn:
+            # The mean and its band over the finished trials (an unfinished one would cut them
+            # short at its step); while none has finished, each trial drawn plainly instead.
+            trials_text = f"{len(group)} trial{'s' if len(group) > 1 else ''}"
+            if done:
+                steps, curves, _ = report.common_curve(done)
+                curves = trailing_mean(curves, window)
+                if len(done) > 1:
+                    lo, hi = report.seed_band(curves)
+                    ax.fill_between(steps, lo, hi, color=colour, alpha=0.2, linewidth=0)
+                ax.plot(steps, curves.mean(axis=0), color=colour, lw=1.8,
+                        label=f"{name} ({trials_text}; mean of the {len(done)} finished)")
+            for i, t in enumerate(group):
+                plain = not done
+                ax.plot(t.eval_steps, trailing_mean(t.eval_returns, window), color=colour, alpha=0.8 if plain else 0.3,
+                        lw=1.0 if plain else 0.7,
+                        label=f"{name} ({trials_text}, none finished; each)" if plain and i == 0 else None)
+        labelled = False
+        for runs in lost.values():
+            for r in runs:
+                ax.plot(r.trial.eval_steps, trailing_mean(r.trial.eval_returns, window),
+                        color=colours.get(algorithm(r.trial), "grey"), alpha=0.5, lw=0.8, ls=":",
+                        label=None if labelled else "lost runs (their checkpoints gone)")
+                labelled = True
+        if task in PAPER_GAC:
+            ax.axhline(PAPER_GAC[task][0], color=COLOURS["GAC"], ls=":", lw=1)
+            ax.text(final_step, PAPER_GAC[task][0], "the paper's GAC (v2) ", color=COLOURS["GAC"], va="bottom",
+                    ha="right", fontsize=7)
+        ax.set_xlim(0, final_step)
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:.0f}k" if x else "0"))
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("evaluation return (mean of 10 episodes)" if window == 1 else
+                      f"evaluation return, mean of the last {window} evaluations")
+
+    draw(ax, 1)
     ax.set_title(f"{env}: mean of each algorithm's finished trials, 95% bootstrap band over seeds (with 4 or fewer,\n"
                  "their range); thin: each trial; an algorithm with none finished: each trial, plain", fontsize=8)
     png = out / f"{env}_curves.png"
     report.save_figure(fig, ax, png)
+    fig, ax = plt.subplots(figsize=(8, 4.8), dpi=110)
+    draw(ax, SMOOTH_EVALUATIONS)
+    every = [int(np.median(np.diff(t.eval_steps))) for t in trials if len(t.eval_steps) > 1]
+    span = f" ({SMOOTH_EVALUATIONS * every[0]:,} steps)" if every else ""
+    ax.set_title(f"{env}: the same, each trial's evaluations first averaged over its last {SMOOTH_EVALUATIONS}{span},\n"
+                 "so that the levels show through the swings from one evaluation to the next", fontsize=8)
+    smoothed_png = out / f"{env}_curves_smoothed.png"
+    report.save_figure(fig, ax, smoothed_png)
     lines += [
         "",
         "Final return: the evaluation at the last step (10 episodes). Max-average: the largest value of the "
@@ -474,6 +508,9 @@ def task_section(env: str, trials: list[Trial], out: Path, final_step: int, rly,
            if interpolated else ""),
         "",
         f"![{env} learning curves]({out.name}/{png.name})",
+        "",
+        f"![{env} learning curves, each trial averaged over {SMOOTH_EVALUATIONS} evaluations]"
+        f"({out.name}/{smoothed_png.name})",
         "",
     ]
     unevaluated_at = {u.name: u.last_step for u in waiting_eval}

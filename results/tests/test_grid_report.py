@@ -381,6 +381,9 @@ def test_the_headline_table_replaces_its_markers_and_lists_every_cell(tmp_path: 
     assert rows["TD3"][2:5] == ["2 of 2", "3000 (seed 0), 1000 (seed 1)", "2000 +- 1414"]
     assert rows["TD3"][5] == "TD3 2521 +- 1429" and rows["TD3"][6] == "-"
     assert rows["GAC"][2:5] == ["0 of 1", "-", "-"] and rows["GAC"][6] == "seed 0: 10,000: 700"
+    # Both figures, the smoothed one beside the curves as logged.
+    assert (logs / "Hopper-v5_curves_smoothed.png").stat().st_size > 0
+    assert "(grid1m/Hopper-v5_curves_smoothed.png)" in text and "(grid1m/Hopper-v5_curves.png)" in text
     # A RESULTS.md without the headline's markers gets the grid's section alone.
     assert "| Hopper-v5 | TD3 |" not in run(tmp_path, logs).split(grid_report.BEGIN, 1)[0]
 
@@ -403,3 +406,10 @@ def test_a_trial_that_diverged_before_its_first_evaluation_has_ended(tmp_path: P
     assert row[-1].startswith("seed 2: 10,000: 500; seed 1: diverged at step 3,500")
     cells = left_row(text, "Hopper-v5")
     assert cells[2:5] == ["2", "1", "6"]
+
+
+def test_trailing_mean_averages_over_the_evaluations_so_far_up_to_its_window() -> None:
+    x = np.array([[2.0, 4.0, 6.0, 8.0, 10.0], [1.0, 1.0, 1.0, 1.0, 5.0]])
+    assert np.allclose(grid_report.trailing_mean(x, 3), [[2.0, 3.0, 4.0, 6.0, 8.0], [1.0, 1.0, 1.0, 1.0, 7 / 3]])
+    assert np.allclose(grid_report.trailing_mean(x[0], 1), x[0])
+    assert np.allclose(grid_report.trailing_mean(x[0], 10), [2.0, 3.0, 4.0, 5.0, 6.0])
