@@ -37,6 +37,20 @@ fn fields<'a>(root: &'a Map<String, Value>, section: &str) -> Vec<&'a str> {
     root.get(section).and_then(Value::as_object).map(|m| m.keys().map(String::as_str).collect()).unwrap_or_default()
 }
 
+/// `NAME=VALUE` from the command line (`--set gac.actor_lr=1e-4`): the value as JSON where it
+/// parses, else as a string, so that `target=uniform` needs no quotes.
+pub fn parse_assignment(text: &str) -> Result<Override, String> {
+    let Some((name, value)) = text.split_once('=') else {
+        return Err(format!("`{text}`: expected NAME=VALUE, as in gac.actor_lr=1e-4"));
+    };
+    let name = name.trim();
+    if name.is_empty() {
+        return Err(format!("`{text}`: the field's name is missing before `=`"));
+    }
+    let value = value.trim();
+    Ok((name.to_string(), serde_json::from_str(value).unwrap_or_else(|_| Value::String(value.to_string()))))
+}
+
 /// The names a bare override may use for `config`'s algorithm: its own section's fields, then
 /// `train`'s (`section.field` reaches every section).
 pub fn valid_names(config: &Config) -> Vec<String> {
@@ -178,5 +192,23 @@ mod tests {
         let e = set(&mut c, &[("td3.nope", json!(2.0))]).unwrap_err();
         assert!(e.contains("td3.nope"), "{e}");
         assert_eq!(c, before);
+    }
+
+    #[test]
+    fn command_line_assignments_parse_as_json_or_as_strings() {
+        assert_eq!(parse_assignment("gac.actor_lr=1e-4"), Ok(("gac.actor_lr".into(), json!(1e-4))));
+        assert_eq!(parse_assignment(" batch_size = 128 "), Ok(("batch_size".into(), json!(128))));
+        assert_eq!(parse_assignment("actor_grad_clip=null"), Ok(("actor_grad_clip".into(), Value::Null)));
+        assert_eq!(parse_assignment("target=uniform"), Ok(("target".into(), json!("uniform"))));
+        assert_eq!(parse_assignment("env_kwargs={\"a\": 1}"), Ok(("env_kwargs".into(), json!({"a": 1}))));
+        assert!(parse_assignment("actor_lr").unwrap_err().contains("NAME=VALUE"));
+        assert!(parse_assignment("=3").unwrap_err().contains("name is missing"));
+        // Parsed pairs reach the config as the Python front end's do.
+        let mut c = Config::default();
+        let o: Vec<Override> =
+            ["actor_lr=1e-5", "target=uniform"].iter().map(|a| parse_assignment(a).unwrap()).collect();
+        apply(&mut c, &o).unwrap();
+        assert_eq!(c.gac.actor_lr, 1e-5);
+        assert_eq!(serde_json::to_value(c.gac.target).unwrap()["kind"], json!("uniform"));
     }
 }

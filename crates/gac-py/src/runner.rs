@@ -127,9 +127,12 @@ pub struct Args {
     /// train.learning_starts says otherwise, learning starts [default: the preset's, 10000]
     #[arg(long)]
     pub warmup: Option<u64>,
-    /// Config fields set by name (`batch_size`, `gac.actor_lr`, ...; see [`overrides`]) on top
-    /// of the preset or file, before the flags; the Python front end's `config=dict(...)`.
-    #[arg(skip)]
+    /// A config field set by name, on top of the preset or the --config file and before the
+    /// other flags: `--set gac.actor_lr=1e-4 --set batch_size=128` (a bare name is the
+    /// algorithm's own field, then train's). The value is JSON (`null` for none, `true`), else a
+    /// string (`--set target=uniform`); stored in config.toml, so --resume takes none. The Python
+    /// front end's `config=dict(...)`.
+    #[arg(long = "set", value_name = "NAME=VALUE", value_parser = overrides::parse_assignment)]
     pub overrides: Vec<Override>,
 }
 
@@ -307,7 +310,7 @@ fn plan(args: &Args) -> Result<Plan, String> {
             ("--eval-episodes", args.eval_episodes.is_some()),
             ("--warmup", args.warmup.is_some()),
             ("--env-kwargs", args.env_kwargs.is_some()),
-            ("config overrides", !args.overrides.is_empty()),
+            ("--set (config overrides)", !args.overrides.is_empty()),
         ]
         .into_iter()
         .filter_map(|(name, set)| set.then_some(name))
@@ -1233,6 +1236,20 @@ mod tests {
         std::fs::write(&path, "[[session]]\nstart_step = 0\n").unwrap();
         assert_eq!(record_session(&path, &config, 100, true), Ok(None));
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn set_flags_are_the_config_overrides_in_order() {
+        let args = Args::try_parse_from(["hopper", "--set", "gac.actor_lr=1e-4", "--set", "batch_size=32"]).unwrap();
+        assert_eq!(
+            args.overrides,
+            vec![
+                ("gac.actor_lr".to_string(), serde_json::json!(1e-4)),
+                ("batch_size".to_string(), serde_json::json!(32))
+            ]
+        );
+        let err = Args::try_parse_from(["hopper", "--set", "actor_lr"]).unwrap_err().to_string();
+        assert!(err.contains("NAME=VALUE"), "{err}");
     }
 
     #[test]
