@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import re
 import sys
 import warnings
 from dataclasses import dataclass
@@ -57,6 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
+import grid
 import report
 from report import TRIAL_DIR, Trial, fmt, read_trial, read_warmup
 
@@ -156,9 +156,9 @@ def trailing_mean(values: np.ndarray, window: int) -> np.ndarray:
     if window <= 1:
         return values
     sums = np.cumsum(values, axis=-1)
-    ahead = np.concatenate([np.zeros(values.shape[:-1] + (window,)), sums[..., :-window]], axis=-1)[..., :values.shape[-1]]
-    counts = np.minimum(np.arange(1, values.shape[-1] + 1), window)
-    return (sums - ahead) / counts
+    # The sum of the window: all so far, less what had been summed `window` values before.
+    sums[..., window:] -= sums[..., :-window].copy()
+    return sums / np.minimum(np.arange(1, values.shape[-1] + 1), window)
 
 
 def first_non_finite(t: Trial, final_step: int) -> int | None:
@@ -167,14 +167,9 @@ def first_non_finite(t: Trial, final_step: int) -> int | None:
     return int(t.eval_steps[bad[0]]) if len(bad) else None
 
 
-def diverged_record(folder: Path) -> int | None:
-    """The step of a trial folder's DIVERGED record (the runner's: the agent's action, or at an
-    evaluation one of its tensors, was not finite), 0 where it names none; None without one."""
-    record = folder / "DIVERGED"
-    if not record.exists():
-        return None
-    found = re.search(r"^\s*step\s*=\s*(\d+)\s*$", record.read_text(), re.MULTILINE)
-    return int(found.group(1)) if found else 0
+# The step of a trial folder's DIVERGED record (0 where it names none; None without one): the
+# grid's own reading of it.
+diverged_record = grid.diverged_at
 
 
 def diverged_at(t: Trial, final_step: int) -> int | None:

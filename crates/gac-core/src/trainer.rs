@@ -81,8 +81,9 @@ pub enum TrainError {
         step: u64,
     },
     Replay(ReplayError),
-    /// A tensor of the agent (`tensor`, its checkpoint name) held a NaN or an infinity at the
-    /// evaluation after `step` training steps: the agent diverged.
+    /// A tensor of the agent (`tensor`, its checkpoint name) held a NaN or an infinity after
+    /// `step` training steps (at an evaluation, or where [`Trainer::check_finite`] was asked):
+    /// the agent diverged.
     Diverged {
         tensor: String,
         step: u64,
@@ -150,11 +151,9 @@ impl fmt::Display for TrainError {
             ),
             TrainError::Replay(e) => write!(f, "replay buffer: {e}"),
             TrainError::Setup(msg) => write!(f, "trainer setup: {msg}"),
-            TrainError::Diverged { tensor, step } => write!(
-                f,
-                "the agent's tensor `{tensor}` holds a NaN or an infinity at the evaluation after {step} training \
-                 steps"
-            ),
+            TrainError::Diverged { tensor, step } => {
+                write!(f, "the agent's tensor `{tensor}` holds a NaN or an infinity after {step} training steps")
+            }
         }
     }
 }
@@ -253,6 +252,16 @@ impl<A: Agent> Trainer<A> {
             unit_action: vec![0.0; ad],
             env_action: vec![0.0; ad],
         })
+    }
+
+    /// `TrainError::Diverged` if a tensor of the agent holds a NaN or an infinity now: what the
+    /// loop asks at each evaluation, and what a caller about to save a checkpoint between them
+    /// can ask too.
+    pub fn check_finite(&self) -> Result<(), TrainError> {
+        match self.agent.non_finite_tensor() {
+            Some(tensor) => Err(TrainError::Diverged { tensor, step: self.step }),
+            None => Ok(()),
+        }
     }
 
     /// Environment steps done.
@@ -399,9 +408,7 @@ impl<A: Agent> Trainer<A> {
         if self.cfg.eval_every > 0 && self.step.is_multiple_of(self.cfg.eval_every) {
             // A critic gone NaN can leave the actor finite (GAC's keeps no candidate and stops
             // learning), so the actions alone would not say it; the evaluations are where to look.
-            if let Some(tensor) = self.agent.non_finite_tensor() {
-                return Err(TrainError::Diverged { tensor, step: self.step });
-            }
+            self.check_finite()?;
             let result = self.evaluate(self.cfg.eval_episodes)?;
             stop |= on_event(&Event::Eval { step: self.step, result: &result }).is_break();
         }

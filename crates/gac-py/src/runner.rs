@@ -728,21 +728,13 @@ fn train<A: Agent>(
             Err(e) => RunError::Failed(format!("{message}; {e}")),
         }
     };
+    let stopped = |e: &dyn std::fmt::Display| {
+        format!("training stopped: {e} (the last checkpoint, if any, is in {})", ckpt_path.display())
+    };
     // The trainer looks at the agent's tensors at each evaluation; a checkpoint written between
     // them (Ctrl-C, the end) is looked at here, so that none holds a diverged agent unsaid.
     let check_sound = |trainer: &Trainer<A>| -> Result<(), RunError> {
-        match trainer.agent.non_finite_tensor() {
-            Some(tensor) => Err(diverged(
-                trainer.step(),
-                format!(
-                    "the agent's tensor `{tensor}` holds a NaN or an infinity after {} training steps (the last sound \
-                     checkpoint is in {})",
-                    trainer.step(),
-                    ckpt_path.display()
-                ),
-            )),
-            None => Ok(()),
-        }
+        trainer.check_finite().map_err(|e| diverged(trainer.step(), stopped(&e)))
     };
     let save = |trainer: &Trainer<A>, log: &Log| -> Result<(), String> {
         checkpoint::save(&ckpt_path, trainer, config).map_err(|e| format!("saving the checkpoint: {e}"))?;
@@ -819,7 +811,7 @@ fn train<A: Agent>(
             bar.abandon();
             frontend.progress_finished();
             // An env's error names the step it happened at.
-            let message = format!("training stopped: {e} (the last checkpoint, if any, is in {})", ckpt_path.display());
+            let message = stopped(&e);
             if let Some(step) = e.diverged_at() {
                 return Err(diverged(step, message));
             }
